@@ -1,0 +1,45 @@
+"""The environment protocol shared by the ALFWorld twin and the MJX tabletop skill environments.
+
+EMAC+ acts at the level of *skills* (ALFWorld commands, tabletop action-dictionary entries), and sees each
+state twice: as pixels (the visual world E_v) and as text (the parallel text world E_l). Every skill-level
+environment in this package follows one protocol, Brax's:
+
+    env.reset(rng: PRNGKey) -> State
+    env.step(state: State, action: int32[]) -> State
+
+with `State` being Brax's own `brax.envs.base.State` (fields `pipeline_state, obs, reward, done, metrics,
+info`), so Brax's wrappers (`VmapWrapper`, `EpisodeWrapper`, `AutoResetWrapper`) compose with our
+environments unchanged. `state.obs` is an `Observation` (below). Actions are int32 ids into the environment's
+fixed command space of size `env.num_actions`; `obs.admissible` masks the ids that are valid now.
+
+Batching is by `jax.vmap` (or Brax's `VmapWrapper`): every function here is written for one environment.
+"""
+
+from __future__ import annotations
+
+import jax
+from brax.envs.base import State
+from flax import struct
+
+__all__ = ["Observation", "State"]
+
+
+@struct.dataclass
+class Observation:
+    """What the agent observes at one step (one environment; add a leading batch axis under vmap).
+
+    Attributes:
+      image: uint8[H, W, 3], the visual observation s_v.
+      text: int32[L], tokens of the text observation s_l (the environment's `Vocab`), padded with 0.
+      text_len: int32[], number of valid tokens in `text`.
+      task: int32[Lt], tokens of the task instruction x_task, padded with 0.
+      task_len: int32[], number of valid tokens in `task`.
+      admissible: bool[A], which of the `A = env.num_actions` command ids are admissible now.
+    """
+
+    image: jax.Array
+    text: jax.Array
+    text_len: jax.Array
+    task: jax.Array
+    task_len: jax.Array
+    admissible: jax.Array
