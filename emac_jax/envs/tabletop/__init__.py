@@ -1,0 +1,1 @@
+"""MJX tabletop environments for the paper's three RT-1 domains (TAMP, pushing, manipulation)."""
