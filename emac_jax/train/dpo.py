@@ -1,0 +1,136 @@
+"""The DPO train step of the VLM (Eq. 2), projection-only, as one jittable pure function.
+
+Only the projection trains, and pi_ref is a frozen copy of pi_theta, so the two models share every weight but the
+projection. The step therefore runs the frozen ViT + Q-Former once per image, and the LM on chosen and rejected
+sequences together (one forward over 2B rows, TRL's "concatenated forward") for the policy (with gradients into
+the projection only) and for the reference projection (no gradients). Weight gradients of the frozen parts are
+never formed.
+
+    >>> init, step = make_dpo_step(model, optimizer=optim.adamw(5e-6, total_steps=1000, warmup_steps=300))
+    >>> state = init(params)                    # pi_ref := the current projection
+    >>> state, metrics = jax.jit(step, donate_argnums=0)(state, batch)
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from emac_jax import _checks
+from emac_jax.losses import dpo_loss, sequence_logprobs
+from emac_jax.nn.vlm import PROJECTION, VLM
+from emac_jax.optim import combine, partition
+
+__all__ = ["PreferenceBatch", "DPOState", "make_dpo_step"]
+
+
+@struct.dataclass
+class PreferenceBatch:
+    """B preference pairs sharing an image and a prompt. Text is right-padded `[prompt, response, pad...]`.
+
+    Attributes:
+      image: uint8 or float[B, S, S, 3].
+      chosen_tokens, rejected_tokens: int32[B, T] (prompt + response). x_a* (expert) is chosen, x_a (agent) rejected.
+      chosen_attention, rejected_attention: bool[B, T], False on padding.
+      chosen_response, rejected_response: bool[B, T], True on the response tokens (the scored ones).
+    """
+
+    image: jax.Array
+    chosen_tokens: jax.Array
+    chosen_attention: jax.Array
+    chosen_response: jax.Array
+    rejected_tokens: jax.Array
+    rejected_attention: jax.Array
+    rejected_response: jax.Array
+
+    def validate(self) -> None:
+        fn = "PreferenceBatch"
+        b, t = _checks.check_rank(fn, "chosen_tokens", self.chosen_tokens, 2, "int32[B, T]")
+        _checks.check_integer(fn, "chosen_tokens", self.chosen_tokens, "int32[B, T]")
+        _checks.check_integer(fn, "rejected_tokens", self.rejected_tokens, "int32[B, T]")
+        for name in ("chosen_attention", "chosen_response", "rejected_tokens", "rejected_attention",
+                     "rejected_response"):
+            _checks.check_shape(fn, name, getattr(self, name), (b, t), "[B, T]", "the shape of `chosen_tokens`")
+        if jnp.shape(self.image)[:1] != (b,):
+            raise ValueError(f"{fn}: `image` has shape {jnp.shape(self.image)}; expected [B={b}, S, S, 3].")
+
+
+@struct.dataclass
+class DPOState:
+    """`trainable`/`ref_trainable`: the projection subtrees of pi_theta and pi_ref; `frozen`: everything else."""
+
+    step: jax.Array
+    trainable: Any
+    frozen: Any
+    ref_trainable: Any
+    opt_state: Any
+
+    @property
+    def params(self):
+        return combine(self.trainable, self.frozen)
+
+
+def make_dpo_step(
+    model: VLM,
+    *,
+    optimizer: optax.GradientTransformation,
+    beta: float = 0.1,
+    loss_type: str = "sigmoid",
+    label_smoothing: float = 0.0,
+    nll_weight: float = 0.0,
+    average: bool = False,
+    trainable: str = PROJECTION,
+) -> tuple[Callable[..., DPOState], Callable[[DPOState, PreferenceBatch], tuple[DPOState, dict]]]:
+    """`(init(params) -> DPOState, step(state, batch) -> (state, metrics))` for DPO on the VLM's projection.
+
+    `average=True` scores length-averaged log-probs (EMMA; use it for IPO). Pairs whose chosen and rejected
+    responses are token-for-token equal are masked out of the preference term (their NLL term still counts).
+    """
+    dpo_loss(jnp.zeros(1), jnp.zeros(1), jnp.zeros(1), jnp.zeros(1), beta=beta, loss_type=loss_type,
+             label_smoothing=label_smoothing)  # validates the options now, not at trace time
+
+    def init(params) -> DPOState:
+        train, frozen = partition(params, trainable)
+        return DPOState(step=jnp.zeros((), jnp.int32), trainable=train, frozen=frozen,
+                        ref_trainable=jax.tree.map(jnp.copy, train), opt_state=optimizer.init(train))
+
+    def step(state: DPOState, batch: PreferenceBatch):
+        batch.validate()
+        b = batch.chosen_tokens.shape[0]
+        features = model.apply({"params": state.params}, batch.image, method=VLM.image_features)
+        features = jax.lax.stop_gradient(jnp.concatenate([features, features], axis=0))
+        tokens = jnp.concatenate([batch.chosen_tokens, batch.rejected_tokens], axis=0)
+        attention = jnp.concatenate([batch.chosen_attention, batch.rejected_attention], axis=0).astype(bool)
+        response = jnp.concatenate([batch.chosen_response, batch.rejected_response], axis=0).astype(bool)
+        response = response & attention
+
+        def logps(train):
+            params = combine(train, state.frozen)
+            logits, _ = model.apply({"params": params}, features, tokens, attention,
+                                    method=VLM.logits_from_features)
+            return sequence_logprobs(logits, tokens, response, average=average)
+
+        ref = jax.lax.stop_gradient(logps(state.ref_trainable))
+        # A pair whose two sides are the same sequence carries no preference.
+        same = jnp.all((jnp.where(attention[:b], tokens[:b], -1) == jnp.where(attention[b:], tokens[b:], -1))
+                       & (response[:b] == response[b:]), axis=-1)
+        chosen_len = jnp.maximum(jnp.sum(response[:b, 1:], axis=-1), 1).astype(jnp.float32)
+
+        def loss_fn(train):
+            lp = logps(train)
+            nll = -lp[:b] if average else -lp[:b] / chosen_len
+            return dpo_loss(lp[:b], lp[b:], ref[:b], ref[b:], beta=beta, loss_type=loss_type,
+                            label_smoothing=label_smoothing, chosen_nll=nll, nll_weight=nll_weight,
+                            pair_mask=~same)
+
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
+        train = optax.apply_updates(state.trainable, updates)
+        metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads)}
+        return state.replace(step=state.step + 1, trainable=train, opt_state=opt_state), metrics
+
+    return init, step
