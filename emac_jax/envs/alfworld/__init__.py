@@ -1,0 +1,21 @@
+"""The vmapped ALFWorld twin: ALFWorld's text games (textworld PddlEnv + AlfredDemangler) as pure JAX arrays.
+
+    games = load_games(paths)            # parse game.tw-pddl files into one batched Scene (+ Vocab)
+    env = AlfworldEnv(games)             # Brax-protocol reset/step over int32 command ids
+    host = AlfworldTextEnv(paths, batch_size=len(paths))   # textworld.gym-style batch interface (strings)
+
+Modules: `pddl` (parsing), `names` (demangling), `phrases` (grammar templates), `info` (per-game structure and
+goal), `vocab`, `scene` (limits and arrays), `commands` (id layout, admissible mask), `text` (token assembly),
+`engine` (rules and feedback), `env`, `render` (pixels), `noise`, `reference` (pure-Python oracle), `host`.
+"""
+
+from .commands import KINDS, Layout, admissible_commands, admissible_mask, command_text
+from .engine import GameState, game_step, goal_reached, init_game, intro_text
+from .env import AlfState, AlfworldEnv
+from .pddl import GameFormatError, parse_game_file
+from .scene import GameSet, Limits, Scene, SceneLimitError, TextSpec, load_games
+from .vocab import Vocab
+
+__all__ = ["KINDS", "Layout", "admissible_commands", "admissible_mask", "command_text", "GameState", "game_step",
+           "goal_reached", "init_game", "intro_text", "AlfState", "AlfworldEnv", "GameFormatError",
+           "parse_game_file", "GameSet", "Limits", "Scene", "SceneLimitError", "TextSpec", "load_games", "Vocab"]

@@ -57,6 +57,7 @@ class Phrases:
     last_sep: str
     empty: str
     item_join: str       # between indefinite and name (`' '`)
+    commands: tuple      # ((command kind, format string with {r} {o} {k}), ...) from the grammar's templates
     nothing: str = "Nothing happens."
 
     # ---- string rendering (the Python reference) -----------------------------------------------------------
@@ -173,6 +174,22 @@ def compile_phrases(grammar: dict, *, where: str) -> Phrases:
         if [a["rhs"] for a in rules.get(item_sym, [])] != [item_rhs]:
             raise GameFormatError(f"{where}: grammar rule {item_sym!r} is not {item_rhs!r} as the twin expects.")
 
+    acts = grammar["actions"]
+    cmd_src = {"look": "look", "inventory": "inventory", "goto": "gotolocation", "open": "openobject",
+               "close": "closeobject", "examine_r": "examinereceptacle", "put": "putobject", "heat": "heatobject",
+               "cool": "coolobject", "clean": "cleanobject", "take": "pickupobject", "use": "toggleobject",
+               "slice": "sliceobject", "examine_o": "examineobject"}
+    commands = []
+    for kind, act in cmd_src.items():
+        if act not in acts:
+            raise GameFormatError(f"{where}: grammar lacks the action {act!r}; the file is truncated or not ALFWorld's.")
+        fmt = acts[act]["template"].replace("[{r.name | receptacleatlocation(r:receptacle, lend:location)}]", "{r}")
+        fmt = fmt.replace("{co}", "{o}").replace("{ko}", "{k}")
+        if re.search(r"[\[\]#]|\{(?![rok]\})", fmt):
+            raise GameFormatError(f"{where}: command template {acts[act]['template']!r} of {act!r} is not one the "
+                                  "twin implements.")
+        commands.append((kind, fmt))
+
     intro = one("intro", {"#look.feedback#": "LOOK", "#task#": "TASK"})
     task = one("task", {})
     if len(task) != 1:
@@ -193,5 +210,5 @@ def compile_phrases(grammar: dict, *, where: str) -> Phrases:
         slice=one("sliceObject.feedback", {"{co.name}": "O", "{ko.name}": "K"}),
         look_facing=look_facing, look_middle=look_middle,
         sep=rules["list_separator"][0]["rhs"], last_sep=rules["list_last_separator"][0]["rhs"],
-        empty=rules["list_empty"][0]["rhs"], item_join=" ",
+        empty=rules["list_empty"][0]["rhs"], item_join=" ", commands=tuple(commands),
     )

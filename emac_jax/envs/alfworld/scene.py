@@ -18,7 +18,7 @@ from flax import struct
 
 from .info import GameInfo, compile_info
 from .pddl import GameFormatError, parse_game_file
-from .phrases import OBJ_PROPS, Phrases
+from .phrases import Phrases
 from .vocab import Vocab, split_words
 
 __all__ = ["Limits", "Scene", "SceneLimitError", "TextSpec", "GameSet", "load_games", "build_vocab",
@@ -152,6 +152,7 @@ class TextSpec:
     last_sep: int
     empty: int
     item_join: int
+    indef: int
 
     @staticmethod
     def build(ph: Phrases, vocab: Vocab) -> "TextSpec":
@@ -165,7 +166,7 @@ class TextSpec:
             heat=t(ph.heat), cool=t(ph.cool), clean=t(ph.clean), slice=t(ph.slice),
             look_facing=t(ph.look_facing), look_middle=t(ph.look_middle), nothing=(vocab.id(ph.nothing),),
             sep=vocab.id(ph.sep), last_sep=vocab.id(ph.last_sep), empty=vocab.id(ph.empty),
-            item_join=vocab.id(ph.item_join))
+            item_join=vocab.id(ph.item_join), indef=vocab.id("a"))
 
 
 def _num_piece(k: int) -> str:

@@ -1,0 +1,127 @@
+"""The structured command space: id layout, the admissible mask (jittable), and host-side id <-> string.
+
+Layout (R, O, P from `Limits`), in order: `look`, `inventory`, then R ids each of `go to r`, `open r`, `close r`,
+`examine r`, `put <held> in/on r`, `heat <held> with r`, `cool <held> with r`, `clean <held> with r`; then O*P ids
+`take o from <the receptacle of rank j at the agent's location>` (id = base + o*P + j); then O ids each of `use o`,
+`slice o with <held>`, `examine o`; last, one `noop` id that is never admissible (what unknown strings map to:
+the engine answers `Nothing happens.`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from .scene import OBJ_STATIC, Limits
+
+__all__ = ["Layout", "KINDS", "admissible_mask", "command_text", "admissible_commands"]
+
+KINDS = ("look", "inventory", "goto", "open", "close", "examine_r", "put", "heat", "cool", "clean", "take", "use",
+         "slice", "examine_o", "noop")
+_S = {k: i for i, k in enumerate(OBJ_STATIC)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Offsets of each command kind in the id space (static)."""
+
+    limits: Limits
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        r, o, p = self.limits.max_receptacles, self.limits.max_objects, self.limits.max_per_location
+        return (1, 1, r, r, r, r, r, r, r, r, o * p, o, o, o, 1)
+
+    @property
+    def offsets(self) -> tuple[int, ...]:
+        return tuple(int(x) for x in np.cumsum((0,) + self.sizes)[:-1])
+
+    @property
+    def num_actions(self) -> int:
+        return sum(self.sizes)
+
+    def id(self, kind: str, arg: int = 0) -> int:
+        return self.offsets[KINDS.index(kind)] + arg
+
+    def split(self, action):
+        """(kind index int32[], argument int32[]) of an int32 action id (traced or not)."""
+        offs = jnp.asarray(self.offsets[1:], jnp.int32)
+        kind = jnp.sum(action >= offs).astype(jnp.int32)
+        arg = action - jnp.asarray(self.offsets, jnp.int32)[kind]
+        return kind, arg
+
+    def split_host(self, action: int):
+        kind = int(np.searchsorted(np.asarray(self.offsets), action, side="right") - 1)
+        return KINDS[kind], action - self.offsets[kind]
+
+
+def admissible_mask(scene, gs, layout: Layout):
+    """bool[A]: which command ids the real engine would list as admissible in state `gs` of `scene`."""
+    lim = layout.limits
+    here = scene.recep_valid & (scene.recep_loc == gs.loc)
+    visible = ~scene.recep_openable | gs.opened
+    held_any = gs.held >= 0
+    h = jnp.maximum(gs.held, 0)
+    hs = scene.obj_static[h] & held_any
+    goto = scene.recep_valid & ~here
+    opn = here & scene.recep_openable & ~gs.opened
+    cls = here & scene.recep_openable & gs.opened
+    put = here & visible & held_any & scene.can_put[h]
+    heat = here & scene.recep_microwave & hs[_S["heatable"]]
+    cool = here & scene.recep_fridge & hs[_S["coolable"]]
+    clean = here & scene.recep_sink & hs[_S["cleanable"]]
+    slots = scene.loc_slots[gs.loc]
+    slot_ok = slots >= 0
+    sr = jnp.maximum(slots, 0)
+    in_slot = gs.in_recep[:, sr] & (slot_ok & visible[sr])[None, :]
+    take = in_slot & (scene.obj_static[:, _S["pickupable"]] & ~held_any)[:, None]
+    use = scene.obj_static[:, _S["toggleable"]] & jnp.any(gs.in_recep & here[None, :], axis=1)
+    slc = hs[_S["knife"]] & scene.obj_static[:, _S["sliceable"]] & gs.obj_at[:, gs.loc]
+    exo = jnp.arange(lim.max_objects) == gs.held
+    t = jnp.ones((1,), bool)
+    return jnp.concatenate([t, t, goto, opn, cls, here, put, heat, cool, clean, take.reshape(-1), use, slc, exo,
+                            jnp.zeros((1,), bool)])
+
+
+def command_text(info, layout: Layout, action: int, loc: int, held: int) -> str | None:
+    """The command string of id `action` in a state with agent location `loc` and held object `held` (host side).
+
+    `info` is the game's `GameInfo`. Returns None for ids that name nothing (padding, noop).
+    """
+    kind, arg = layout.split_host(int(action))
+    fmt = dict(info.phrases.commands).get(kind)
+    if fmt is None:
+        return None
+    P = layout.limits.max_per_location
+    if kind == "take":
+        o, j = divmod(arg, P)
+        here = [r for r in info.receptacles if info.recep_loc[r] == info.locations[loc]]
+        if o >= len(info.objects) or j >= len(here):
+            return None
+        return fmt.format(o=info.name[info.objects[o]], r=info.name[here[j]])
+    names = {}
+    if kind in ("goto", "open", "close", "examine_r", "put", "heat", "cool", "clean"):
+        if arg >= len(info.receptacles):
+            return None
+        names["r"] = info.name[info.receptacles[arg]]
+    if kind in ("put", "heat", "cool", "clean", "slice"):
+        if held < 0:
+            return None
+        names["o" if kind != "slice" else "k"] = info.name[info.objects[held]]
+    if kind in ("use", "slice", "examine_o"):
+        if arg >= len(info.objects):
+            return None
+        names["o"] = info.name[info.objects[arg]]
+    return fmt.format(**names)
+
+
+def admissible_commands(info, layout: Layout, mask, loc: int, held: int) -> dict[str, int]:
+    """{command string: id} of the admissible ids in bool[A] `mask` (host side)."""
+    out = {}
+    for a in np.flatnonzero(np.asarray(mask)):
+        s = command_text(info, layout, int(a), loc, held)
+        if s is not None:
+            out.setdefault(s, int(a))
+    return out

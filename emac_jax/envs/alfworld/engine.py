@@ -1,0 +1,263 @@
+"""The rules of ALFWorld's PDDL domain as pure functions over arrays, and the feedback text they produce.
+
+`init_game(scene)` is the initial `GameState`; `game_step(scene, gs, action, text, layout)` applies one command
+id and returns the new state, the feedback tokens and the admissible mask. Every rule is a masked update
+(`jnp.where`); a command that is not admissible changes nothing and answers `Nothing happens.`.
+
+TextWorld details the twin reproduces: deleting `inReceptacle(o, r)` (a pickup) leaves an explicit fact
+`not_inreceptacle(o, r)`, which `look` lists (`Next to it, you see ...`) once per such fact at the agent's
+location; `not_istoggled` is never created, so an untoggled lamp is "nothing special".
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from .commands import KINDS, Layout, admissible_mask
+from .scene import OBJ_STATIC, STATE_COLS, Scene, TextSpec
+from .text import assemble, pad_to, render_list
+
+__all__ = ["GameState", "init_game", "game_step", "intro_text", "goal_reached"]
+
+_K = {k: i for i, k in enumerate(KINDS)}
+_S = {k: i for i, k in enumerate(OBJ_STATIC)}
+_P = {k: i for i, k in enumerate(STATE_COLS)}
+_SEG = 24  # static length of a literal/entity segment of a template
+
+
+@struct.dataclass
+class GameState:
+    """Dynamic state of one game (R, O, NL from `Limits`).
+
+    Attributes:
+      loc: int32[] agent location; held: int32[] held object (-1 none); opened: bool[R];
+      in_recep: bool[O, R] inReceptacle; not_in: bool[O, R] TextWorld's not_inreceptacle facts;
+      obj_at: bool[O, NL] objectAtLocation; props: bool[O, len(STATE_COLS)]; won: bool[].
+    """
+
+    loc: jax.Array
+    held: jax.Array
+    opened: jax.Array
+    in_recep: jax.Array
+    not_in: jax.Array
+    obj_at: jax.Array
+    props: jax.Array
+    won: jax.Array
+
+
+def init_game(scene: Scene) -> GameState:
+    return GameState(loc=scene.agent_loc, held=jnp.int32(-1), opened=jnp.zeros_like(scene.recep_valid),
+                     in_recep=scene.in_recep, not_in=jnp.zeros_like(scene.in_recep), obj_at=scene.obj_at,
+                     props=scene.props, won=jnp.bool_(False))
+
+
+def goal_reached(scene: Scene, gs: GameState):
+    """bool[]: the PDDL goal holds in `gs`."""
+    need = scene.goal_props
+    props_ok = jnp.all(gs.props[:, :4] | ~need[None, :], axis=1)
+    good = scene.obj_goal & props_ok
+    count = jnp.sum(gs.in_recep & good[:, None], axis=0)
+    place = jnp.any(scene.recep_goal & (count >= scene.goal_count))
+    here = scene.recep_valid & (scene.recep_loc == gs.loc)
+    lamp = scene.obj_lamp & gs.props[:, _P["istoggled"]] & jnp.any(gs.in_recep & here[None, :], axis=1)
+    holds = (gs.held >= 0) & scene.obj_goal[jnp.maximum(gs.held, 0)]
+    return jnp.where(scene.goal_light, jnp.any(lamp) & holds, place)
+
+
+def _apply(scene: Scene, gs: GameState, kind, o, r, ok):
+    """The effect of the (admissible, if ok) command of `kind` on object o / receptacle r."""
+    R, O = gs.opened.shape[0], gs.props.shape[0]
+    is_ = lambda k: ok & (kind == _K[k])  # noqa: E731
+    r1 = jnp.arange(R) == r
+    o1 = jnp.arange(O) == o
+    h1 = jnp.arange(O) == gs.held
+    loc1 = jnp.arange(gs.obj_at.shape[1]) == gs.loc
+    loc = jnp.where(is_("goto"), scene.recep_loc[r], gs.loc)
+    opened = jnp.where(is_("open") & r1, True, jnp.where(is_("close") & r1, False, gs.opened))
+    take_m = is_("take") & o1[:, None] & r1[None, :]
+    put_m = is_("put") & h1[:, None] & r1[None, :]
+    in_recep = (gs.in_recep & ~take_m) | put_m
+    not_in = (gs.not_in | take_m) & ~put_m
+    obj_at = (gs.obj_at & ~(is_("take") & o1[:, None] & loc1[None, :])) | (is_("put") & h1[:, None] & loc1[None, :])
+    held = jnp.where(is_("take"), o, jnp.where(is_("put"), -1, gs.held))
+    col = jnp.arange(len(STATE_COLS))
+    p = gs.props
+    on = lambda m, c: jnp.where(m[:, None] & (col == _P[c])[None, :], True, p)  # noqa: E731
+    off = lambda m, c: jnp.where(m[:, None] & (col == _P[c])[None, :], False, p)  # noqa: E731
+    p = on(is_("heat") & h1, "ishot")
+    p = off(is_("heat") & h1, "iscool")
+    p = on(is_("cool") & h1, "iscool")
+    p = off(is_("cool") & h1, "ishot")
+    p = on(is_("clean") & h1, "isclean")
+    p = on(is_("use") & o1, "istoggled")
+    p = on(is_("slice") & o1, "issliced")
+    return gs.replace(loc=loc, held=held, opened=opened, in_recep=in_recep, not_in=not_in, obj_at=obj_at, props=p)
+
+
+# ---- feedback text -----------------------------------------------------------------------------------------------
+# List kinds filling a template's LIST slot.
+_L_NONE, _L_IN_R, _L_HELD, _L_INNER, _L_HERE_PLAIN, _L_HERE, _L_ALL = range(7)
+
+
+def _variants(spec: TextSpec):
+    """[(name, template, list kind)] of every feedback a step can print (RECEP expanded)."""
+    recep = (("open", spec.recep_open, _L_IN_R), ("closed", spec.recep_closed, _L_NONE),
+             ("on", spec.recep_on, _L_IN_R))
+    sub = lambda t, rt: tuple(q for x in t for q in (rt if x == "RECEP" else (x,)))  # noqa: E731
+    out = [("nothing", spec.nothing, _L_NONE)]
+    out += [(f"goto_{n}", sub(spec.goto, t), k) for n, t, k in recep]
+    out += [("open", sub(spec.open, spec.recep_open), _L_IN_R)]
+    out += [(n, getattr(spec, n), _L_NONE) for n in ("close", "take", "put", "heat", "cool", "clean", "slice")]
+    out += [(f"exr_{n}", t, k) for n, t, k in recep]
+    out += [("inv_some", spec.inv_some, _L_HELD), ("inv_none", spec.inv_none, _L_NONE)]
+    out += [("look_facing", spec.look_facing, _L_HERE_PLAIN), ("look_middle", spec.look_middle, _L_HERE)]
+    out += [(f"exo_{i}", t, _L_INNER if "LIST" in t else _L_NONE) for i, (_, t) in enumerate(spec.examine_alts)]
+    out += [(f"tog_{i}", t, _L_NONE) for i, (_, t) in enumerate(spec.toggle_alts)]
+    return out
+
+
+def _segments(template, ents):
+    """Splits a template at its list slots: three (tokens int32[_SEG], length) segments, entity slots filled."""
+    segs, cur = [], []
+    for x in template:
+        if x in ("LIST", "APPL", "FLOOR"):
+            segs.append(cur)
+            cur = []
+        elif isinstance(x, str):
+            cur += list(ents[x])
+        else:
+            cur.append(jnp.int32(x))
+    segs.append(cur)
+    segs += [[]] * (3 - len(segs))
+    out = []
+    for s in segs:
+        if len(s) > _SEG:
+            raise ValueError(f"a template segment has {len(s)} tokens, over {_SEG}; raise engine._SEG.")
+        arr = jnp.stack(s) if s else jnp.zeros((0,), jnp.int32)
+        out.append((pad_to(arr.astype(jnp.int32), _SEG), len(s)))
+    return out
+
+
+def _first_alt(alts, props_row):
+    """Index of the first alternative whose need-true mask holds for props_row (bool[len(OBJ_PROPS)])."""
+    hits = jnp.stack([jnp.all(props_row | ~jnp.asarray(nt)) for nt, _ in alts])
+    return jnp.argmax(hits)
+
+
+def _obj_props(scene, gs, o):
+    """bool[len(phrases.OBJ_PROPS)] of object o: isreceptacleobject, isclean, ishot, iscool, issliced,
+    toggleable, istoggled, not_istoggled (never set), sliceable."""
+    s, p = scene.obj_static[o], gs.props[o]
+    return jnp.stack([s[_S["isreceptacleobject"]], p[_P["isclean"]], p[_P["ishot"]], p[_P["iscool"]],
+                      p[_P["issliced"]], s[_S["toggleable"]], p[_P["istoggled"]], jnp.bool_(False),
+                      s[_S["sliceable"]]])
+
+
+def _lists(scene, gs, spec, list_kind, r, o, max_tokens):
+    """(list1 tokens, len, list2 tokens, len): list1 per `list_kind`, list2 the `look` floor list."""
+    R, O = scene.recep_valid.shape[0], scene.obj_valid.shape[0]
+    here = scene.recep_valid & (scene.recep_loc == gs.loc)
+    objs = jnp.select(
+        [list_kind == _L_IN_R, list_kind == _L_HELD, list_kind == _L_INNER],
+        [gs.in_recep[:, r], jnp.arange(O) == gs.held, (scene.inner_of == o) & scene.obj_valid],
+        jnp.zeros((O,), bool))
+    receps = jnp.select([list_kind == _L_HERE_PLAIN, list_kind == _L_HERE, list_kind == _L_ALL],
+                        [here, here, scene.recep_valid], jnp.zeros((R,), bool))
+    a = jnp.full((R,), spec.indef, jnp.int32)
+    kw = dict(sep=spec.sep, last_sep=spec.last_sep, empty=spec.empty, join=spec.item_join, max_tokens=max_tokens)
+    l1, n1 = render_list(jnp.concatenate([scene.obj_name, scene.recep_name]),
+                         jnp.concatenate([scene.obj_num, scene.recep_num]),
+                         jnp.concatenate([scene.obj_indef, a]), jnp.concatenate([objs, receps]),
+                         width=jnp.where(list_kind == _L_HERE_PLAIN, 3, 5), **kw)
+    P = scene.loc_slots.shape[1]
+    slots = scene.loc_slots[gs.loc]
+    cnt = jnp.sum(gs.not_in[:, jnp.maximum(slots, 0)] & (slots >= 0)[None, :], axis=1) * gs.obj_at[:, gs.loc]
+    rep = jnp.arange(P)[None, :] < cnt[:, None]
+    l2, n2 = render_list(jnp.repeat(scene.obj_name, P), jnp.repeat(scene.obj_num, P),
+                         jnp.repeat(scene.obj_indef, P), rep.reshape(-1), width=jnp.int32(5), **kw)
+    return l1, n1, l2, n2
+
+
+def _text(scene, gs, spec, variant_templates, v, list_kind, ents, r, o, max_tokens, tail=()):
+    segs = [_segments(t, ents) for t in variant_templates]
+    seg_tok = jnp.stack([jnp.stack([s[i][0] for s in segs]) for i in range(3)])    # [3, V, _SEG]
+    seg_len = jnp.asarray([[s[i][1] for s in segs] for i in range(3)], jnp.int32)  # [3, V]
+    l1, n1, l2, n2 = _lists(scene, gs, spec, list_kind, r, o, max_tokens)
+    has1 = list_kind != _L_NONE
+    has2 = jnp.asarray(["FLOOR" in t for t in variant_templates])[v]
+    parts = [(seg_tok[0, v], seg_len[0, v]), (l1, jnp.where(has1, n1, 0)), (seg_tok[1, v], seg_len[1, v]),
+             (l2, jnp.where(has2, n2, 0)), (seg_tok[2, v], seg_len[2, v])] + list(tail)
+    return assemble(parts, max_tokens)
+
+
+def _ents(scene, gs, r, o, k):
+    return {"L": (scene.loc_name[gs.loc], scene.loc_num[gs.loc]), "R": (scene.recep_name[r], scene.recep_num[r]),
+            "O": (scene.obj_name[o], scene.obj_num[o]), "K": (scene.obj_name[k], scene.obj_num[k])}
+
+
+def game_step(scene: Scene, gs: GameState, action, spec: TextSpec, layout: Layout):
+    """One command.
+
+    Args:
+      scene: one game's `Scene`; gs: its `GameState`; action: int32[] command id.
+      spec: the batch's `TextSpec` (static); layout: the command `Layout` (static).
+    Returns:
+      (new GameState, text int32[L], text_len int32[], admissible bool[A], valid bool[] the command was admissible).
+    """
+    lim = layout.limits
+    P = lim.max_per_location
+    adm0 = admissible_mask(scene, gs, layout)
+    ok = adm0[action]
+    kind, arg = layout.split(action)
+    is_take = kind == _K["take"]
+    slot_r = scene.loc_slots[gs.loc, jnp.where(is_take, arg % P, 0)]
+    r = jnp.where(is_take, slot_r, jnp.clip(arg, 0, lim.max_receptacles - 1))
+    r = jnp.maximum(r, 0)
+    o_arg = jnp.where(is_take, arg // P, arg)
+    o_arg = jnp.clip(o_arg, 0, lim.max_objects - 1)
+    held_before = jnp.maximum(gs.held, 0)
+    uses_held = (kind == _K["put"]) | (kind == _K["heat"]) | (kind == _K["cool"]) | (kind == _K["clean"])
+    o = jnp.where(uses_held, held_before, o_arg)
+    new = _apply(scene, gs, kind, o_arg, r, ok)
+    new = new.replace(won=gs.won | goal_reached(scene, new))
+
+    variants = _variants(spec)
+    names = [n for n, _, _ in variants]
+    vid = {n: i for i, n in enumerate(names)}
+    recep_v = jnp.where(scene.recep_openable[r], jnp.where(new.opened[r], 0, 1), 2)
+    exo_alt = _first_alt(spec.examine_alts, _obj_props(scene, new, o))
+    tog_alt = _first_alt(spec.toggle_alts, _obj_props(scene, new, o))
+    here_any = jnp.any(scene.recep_valid & (scene.recep_loc == new.loc))
+    table = {
+        "look": jnp.where(here_any, vid["look_facing"], vid["look_middle"]),
+        "inventory": jnp.where(new.held >= 0, vid["inv_some"], vid["inv_none"]),
+        "goto": vid["goto_open"] + recep_v, "open": vid["open"], "close": vid["close"],
+        "examine_r": vid["exr_open"] + recep_v, "put": vid["put"], "heat": vid["heat"], "cool": vid["cool"],
+        "clean": vid["clean"], "take": vid["take"], "use": vid["tog_0"] + tog_alt, "slice": vid["slice"],
+        "examine_o": vid["exo_0"] + exo_alt, "noop": vid["nothing"]}
+    per_kind = jnp.stack([jnp.asarray(table[k], jnp.int32) for k in KINDS])
+    v = jnp.where(ok, per_kind[kind], vid["nothing"])
+    list_kind = jnp.asarray([k for _, _, k in variants], jnp.int32)[v]
+    ents = _ents(scene, new, r, o, held_before)
+    tokens, length = _text(scene, new, spec, [t for _, t, _ in variants], v, list_kind, ents, r, o,
+                           lim.max_text)
+    return new, tokens, length, admissible_mask(scene, new, layout), ok
+
+
+def intro_text(scene: Scene, gs: GameState, spec: TextSpec, layout: Layout):
+    """(tokens int32[L], length int32[]) of the first observation: welcome line, `look` text (all appliances when
+    in the middle of the room), the task."""
+    lim = layout.limits
+    here_any = jnp.any(scene.recep_valid & (scene.recep_loc == gs.loc))
+    pre, post = spec.intro[: spec.intro.index("LOOK")], spec.intro[spec.intro.index("LOOK") + 1:]
+    if post[-1:] != ("TASK",):
+        raise ValueError("the intro rule must end with #task#")
+    post = post[:-1]
+    templates = [tuple(pre) + spec.look_facing + tuple(post), tuple(pre) + spec.look_middle + tuple(post)]
+    v = jnp.where(here_any, 0, 1)
+    list_kind = jnp.where(here_any, _L_HERE_PLAIN, _L_ALL)
+    ents = _ents(scene, gs, 0, 0, 0)
+    task = (scene.task, scene.task_len)
+    return _text(scene, gs, spec, templates, v, list_kind, ents, 0, 0, lim.max_text, tail=(task,))

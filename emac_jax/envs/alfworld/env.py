@@ -1,0 +1,97 @@
+"""`AlfworldEnv`: the twin behind the project's environment protocol (Brax `State`, `Observation`).
+
+    env = AlfworldEnv(load_games(paths))
+    state = env.reset(rng)              # a random game of the set
+    state = env.reset_to(env.scene(i))  # game i
+    state = env.step(state, action)     # action: int32[] command id (see commands.py)
+
+Everything is for one environment; `jax.vmap` (or Brax's `VmapWrapper`) batches. `state.pipeline_state` is an
+`AlfState` carrying the game's `Scene` with its `GameState`, so one compiled step serves a batch that mixes games.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ..core import Observation, State
+from .commands import Layout
+from .engine import GameState, game_step, init_game, intro_text
+from .render import render_image
+from .scene import GameSet, Scene
+
+__all__ = ["AlfState", "AlfworldEnv"]
+
+
+@struct.dataclass
+class AlfState:
+    """`State.pipeline_state` of the twin: the game's arrays and its dynamic state."""
+
+    scene: Scene
+    game: GameState
+    steps: jax.Array  # int32[]
+
+
+class AlfworldEnv:
+    """The ALFWorld twin over a `GameSet` (from `load_games`).
+
+    Attributes:
+      num_actions: A, size of the command-id space (`Limits.num_actions`).
+      layout: the `Layout` of command ids; vocab: the `Vocab` of text tokens.
+    Args:
+      render: draw the egocentric image inside the step (else `obs.image` is a zero uint8[S, S, 3]).
+    """
+
+    def __init__(self, games: GameSet, *, render: bool = True):
+        self.games = games
+        self.limits = games.limits
+        self.layout = Layout(games.limits)
+        self.vocab = games.vocab
+        self.text_spec = games.text
+        self.render = render
+
+    @property
+    def num_actions(self) -> int:
+        return self.layout.num_actions
+
+    def scene(self, i) -> Scene:
+        """The Scene of game i (int or int32[])."""
+        return jax.tree.map(lambda x: x[i], self.games.scenes)
+
+    def _image(self, scene, gs):
+        s = self.limits.image_size
+        if not self.render:
+            return jnp.zeros((s, s, 3), jnp.uint8)
+        return render_image(scene, gs, size=s)
+
+    def reset(self, rng: jax.Array) -> State:
+        """A random game of the set, at its start."""
+        i = jax.random.randint(rng, (), 0, len(self.games))
+        return self.reset_to(self.scene(i))
+
+    def reset_to(self, scene: Scene) -> State:
+        """The given game at its start."""
+        from .commands import admissible_mask
+        gs = init_game(scene)
+        text, n = intro_text(scene, gs, self.text_spec, self.layout)
+        obs = Observation(image=self._image(scene, gs), text=text, text_len=jnp.minimum(n, self.limits.max_text),
+                          task=scene.task, task_len=scene.task_len,
+                          admissible=admissible_mask(scene, gs, self.layout))
+        zero = jnp.float32(0.0)
+        return State(pipeline_state=AlfState(scene=scene, game=gs, steps=jnp.int32(0)), obs=obs, reward=zero,
+                     done=zero, metrics={"won": zero},
+                     info={"valid": jnp.bool_(True), "text_overflow": n > self.limits.max_text})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One command id. reward 1 on the step that wins; done once won (stays 1)."""
+        ps = state.pipeline_state
+        gs, text, n, adm, ok = game_step(ps.scene, ps.game, jnp.asarray(action, jnp.int32), self.text_spec,
+                                         self.layout)
+        obs = Observation(image=self._image(ps.scene, gs), text=text, text_len=jnp.minimum(n, self.limits.max_text),
+                          task=ps.scene.task, task_len=ps.scene.task_len, admissible=adm)
+        won = gs.won.astype(jnp.float32)
+        reward = won - ps.game.won.astype(jnp.float32)
+        return State(pipeline_state=AlfState(scene=ps.scene, game=gs, steps=ps.steps + 1), obs=obs, reward=reward,
+                     done=won, metrics={"won": won},
+                     info={"valid": ok, "text_overflow": n > self.limits.max_text})

@@ -1,0 +1,73 @@
+"""Building observation token sequences inside jit: lists of entities and concatenation of variable-length parts.
+
+All functions are pure, for one environment (vmap for batches), and never branch on traced values: a list is
+compacted with a cumulative sum and read back with gathers; parts are concatenated by computing, for each output
+position, which part it falls in.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+__all__ = ["render_list", "assemble", "pad_to"]
+
+
+def render_list(name, num, indef, mask, *, width, sep: int, last_sep: int, empty: int, join: int, max_tokens: int):
+    """The grammar's `[a X, a Y, and a Z]` list (or `nothing`), as tokens.
+
+    Args:
+      name, num, indef: int32[C] name, number and indefinite-article tokens of the C candidates, in list order.
+      mask: bool[C], which candidates are listed.
+      width: int32[] 5 for `a X 1` items (article, join, name, number, separator) or 3 for `X 1` items.
+      sep, last_sep, empty, join: token ids of ", ", ", and ", "nothing", " ".
+      max_tokens: static length of the output buffer.
+    Returns:
+      tokens int32[max_tokens] (0-padded) and length int32[] (which may exceed max_tokens: the caller flags it).
+    """
+    c = mask.shape[0]
+    n_items = max_tokens // 3 + 1
+    rank = jnp.cumsum(mask) - 1
+    n = rank[-1] + 1 if c else jnp.int32(0)
+    slot = jnp.where(mask, rank, n_items)
+    item = jnp.zeros((n_items,), jnp.int32).at[slot].set(jnp.arange(c, dtype=jnp.int32), mode="drop")
+    q = jnp.arange(max_tokens)
+    k = q // width
+    sub = q % width
+    e = item[jnp.minimum(k, n_items - 1)]
+    sep_k = jnp.where(k == n - 2, last_sep, sep)
+    tok5 = jnp.stack([indef[e], jnp.full_like(e, join), name[e], num[e], sep_k])
+    tok3 = jnp.stack([name[e], num[e], sep_k, sep_k, sep_k])
+    tok = jnp.where(width == 5, tok5, tok3)[jnp.minimum(sub, 4), q]
+    length = jnp.where(n > 0, n * width - 1, 1)
+    tok = jnp.where(n > 0, tok, jnp.where(q == 0, empty, 0))
+    tok = jnp.where(q < length, tok, 0)
+    return tok.astype(jnp.int32), length.astype(jnp.int32)
+
+
+def assemble(parts, max_tokens: int):
+    """Concatenates variable-length parts into one buffer.
+
+    Args:
+      parts: sequence of (tokens int32[K_i], length int32[]) with length <= K_i.
+      max_tokens: static output length.
+    Returns:
+      tokens int32[max_tokens] (0-padded), total length int32[] (may exceed max_tokens: the caller flags it).
+    """
+    flat = jnp.concatenate([t for t, _ in parts])
+    sizes = [t.shape[0] for t, _ in parts]
+    bases = jnp.asarray([sum(sizes[:i]) for i in range(len(sizes))], jnp.int32)
+    lens = jnp.stack([jnp.asarray(n, jnp.int32) for _, n in parts])
+    ends = jnp.cumsum(lens)
+    starts = ends - lens
+    q = jnp.arange(max_tokens)
+    which = jnp.sum(q[:, None] >= ends[None, :], axis=1)
+    which_c = jnp.minimum(which, len(parts) - 1)
+    src = bases[which_c] + q - starts[which_c]
+    tok = jnp.where(which < len(parts), flat[jnp.clip(src, 0, flat.shape[0] - 1)], 0)
+    return tok.astype(jnp.int32), ends[-1]
+
+
+def pad_to(tokens, size: int):
+    """int32[size] from a static-length token array (size >= len)."""
+    return jnp.pad(tokens, (0, size - tokens.shape[0]))
+
