@@ -130,7 +130,7 @@ def make_dpo_step(
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
         train = optax.apply_updates(state.trainable, updates)
-        metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads)}
+        metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads)}
         return state.replace(step=state.step + 1, trainable=train, opt_state=opt_state), metrics
 
     return init, step
