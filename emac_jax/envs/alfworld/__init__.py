@@ -12,10 +12,11 @@ goal), `vocab`, `scene` (limits and arrays), `commands` (id layout, admissible m
 from .commands import KINDS, Layout, admissible_commands, admissible_mask, command_text
 from .engine import GameState, game_step, goal_reached, init_game, intro_text
 from .env import AlfState, AlfworldEnv
+from .host import AlfworldTextEnv
 from .pddl import GameFormatError, parse_game_file
 from .scene import GameSet, Limits, Scene, SceneLimitError, TextSpec, load_games
 from .vocab import Vocab
 
 __all__ = ["KINDS", "Layout", "admissible_commands", "admissible_mask", "command_text", "GameState", "game_step",
-           "goal_reached", "init_game", "intro_text", "AlfState", "AlfworldEnv", "GameFormatError",
+           "goal_reached", "init_game", "intro_text", "AlfState", "AlfworldEnv", "AlfworldTextEnv", "GameFormatError",
            "parse_game_file", "GameSet", "Limits", "Scene", "SceneLimitError", "TextSpec", "load_games", "Vocab"]

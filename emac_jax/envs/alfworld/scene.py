@@ -69,11 +69,12 @@ class Scene:
 
     Attributes:
       recep_valid: bool[R]; recep_loc: int32[R] location index (-1 padding); recep_rank: int32[R] rank among the
-        receptacles at its location; recep_name, recep_num: int32[R] name and number tokens;
+        receptacles at its location; recep_name, recep_num: int32[R] name and number tokens; recep_k: int32[R] the
+        instance number itself (for pixels);
       recep_openable, recep_microwave, recep_fridge, recep_sink, recep_goal: bool[R] (recep_goal: the goal's
         receptacle type);
       loc_slots: int32[NL, P] receptacles at each location, by rank (-1 none); loc_name, loc_num: int32[NL];
-      obj_valid: bool[O]; obj_name, obj_num, obj_indef: int32[O] tokens; obj_static: bool[O, len(OBJ_STATIC)];
+      obj_valid: bool[O]; obj_name, obj_num, obj_indef: int32[O] tokens; obj_k: int32[O] instance numbers; obj_static: bool[O, len(OBJ_STATIC)];
       obj_goal: bool[O] objects that satisfy the goal's type and static conditions; obj_lamp: bool[O] (light goal);
       can_put: bool[O, R] canContain(receptacle type, object type); inner_of: int32[O] the object whose inside holds
         this one (inReceptacleObject), -1 none;
@@ -87,6 +88,7 @@ class Scene:
     recep_rank: jax.Array
     recep_name: jax.Array
     recep_num: jax.Array
+    recep_k: jax.Array
     recep_openable: jax.Array
     recep_microwave: jax.Array
     recep_fridge: jax.Array
@@ -98,6 +100,7 @@ class Scene:
     obj_valid: jax.Array
     obj_name: jax.Array
     obj_num: jax.Array
+    obj_k: jax.Array
     obj_indef: jax.Array
     obj_static: jax.Array
     obj_goal: jax.Array
@@ -216,6 +219,7 @@ def compile_scene(info: GameInfo, vocab: Vocab, limits: Limits) -> Scene:
     loc_slots = np.full((NL, P), -1, np.int32)
     recep_name = np.zeros(R, np.int32)
     recep_num = np.zeros(R, np.int32)
+    recep_k = np.zeros(R, np.int32)
     flags = {k: np.zeros(R, bool) for k in ("openable", "microwave", "fridge", "sink", "goal")}
     for i, r in enumerate(info.receptacles):
         li = loc_index[info.recep_loc[r]]
@@ -225,6 +229,7 @@ def compile_scene(info: GameInfo, vocab: Vocab, limits: Limits) -> Scene:
         loc_slots[li, rank] = i
         recep_rank[i] = rank
         recep_name[i], recep_num[i] = tok(r)
+        recep_k[i] = info.name_parts[r][1]
         rt = info.rtype[r]
         flags["openable"][i] = r in info.openable
         flags["microwave"][i] = rt == "microwavetype"
@@ -238,6 +243,7 @@ def compile_scene(info: GameInfo, vocab: Vocab, limits: Limits) -> Scene:
 
     obj_name = np.zeros(O, np.int32)
     obj_num = np.zeros(O, np.int32)
+    obj_k = np.zeros(O, np.int32)
     obj_static = np.zeros((O, len(OBJ_STATIC)), bool)
     obj_goal = np.zeros(O, bool)
     obj_lamp = np.zeros(O, bool)
@@ -249,6 +255,7 @@ def compile_scene(info: GameInfo, vocab: Vocab, limits: Limits) -> Scene:
     g = info.goal
     for i, o in enumerate(info.objects):
         obj_name[i], obj_num[i] = tok(o)
+        obj_k[i] = info.name_parts[o][1]
         ot = info.otype[o]
         for c, p in enumerate(OBJ_STATIC[:-1]):
             obj_static[i, c] = o in info.statics[p]
@@ -276,10 +283,10 @@ def compile_scene(info: GameInfo, vocab: Vocab, limits: Limits) -> Scene:
     obj_valid = np.arange(O) < len(info.objects)
     return Scene(
         recep_valid=np.arange(R) < len(info.receptacles), recep_loc=recep_loc, recep_rank=recep_rank,
-        recep_name=recep_name, recep_num=recep_num, recep_openable=flags["openable"],
+        recep_name=recep_name, recep_num=recep_num, recep_k=recep_k, recep_openable=flags["openable"],
         recep_microwave=flags["microwave"], recep_fridge=flags["fridge"], recep_sink=flags["sink"],
         recep_goal=flags["goal"], loc_slots=loc_slots, loc_name=loc_name, loc_num=loc_num, obj_valid=obj_valid,
-        obj_name=obj_name, obj_num=obj_num, obj_indef=np.where(obj_valid, vocab.id("a"), 0).astype(np.int32),
+        obj_name=obj_name, obj_num=obj_num, obj_k=obj_k, obj_indef=np.where(obj_valid, vocab.id("a"), 0).astype(np.int32),
         obj_static=obj_static, obj_goal=obj_goal, obj_lamp=obj_lamp, can_put=can_put, inner_of=inner_of,
         agent_loc=np.int32(loc_index[info.agent_loc]), in_recep=in_recep, obj_at=obj_at, props=props,
         goal_light=np.bool_(g.kind == "light"), goal_count=np.int32(g.count),
