@@ -89,7 +89,7 @@ class TabletopEnv(Env):
             obs=self.observation(data, state.info),
             reward=jnp.where(bad, 0.0, reward),
             done=bad.astype(jnp.float32),
-            metrics=metrics,
+            metrics={**state.metrics, **metrics},  # keep keys wrappers added (e.g. PPO's "reward")
         )
 
     def observation(self, data: mjx.Data, info: dict) -> jax.Array:

@@ -33,7 +33,7 @@ WORKSPACE_LO = jnp.array([-TABLE_X, -TABLE_Y, TIP_RADIUS])
 WORKSPACE_HI = jnp.array([TABLE_X, TABLE_Y, 0.35])
 CAPTURE_XY = 0.012  # how far outside an object's footprint the tip may be and still grasp it, m
 CAPTURE_Z = (-0.012, 0.015)  # tip bottom minus object top must lie in this range to grasp, m
-SLIP_DIST = 0.03  # a held object further than this from its place under the tip slips out, m
+SLIP_DIST = 0.045  # a held object further than this from its place under the tip slips out, m
 HANDLE_OFFSET = jnp.array([0.0, -0.092, 0.015])
 HANDLE_CAPTURE = 0.025
 

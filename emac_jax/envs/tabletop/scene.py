@@ -241,12 +241,12 @@ def build_mjcf(spec: SceneSpec) -> str:
         off = TIP_RADIUS + o.half[2] + GRASP_GAP
         lines.append(
             f"    <weld name='grasp_{i}' body1='gripper' body2='obj_{i}' relpose='0 0 {-off:.6g} 1 0 0 0' "
-            "active='false' solref='0.02 1'/>"
+            "active='false' solref='0.01 1'/>"
         )
     if spec.drawer:
         lines.append(
             "    <weld name='grasp_drawer' body1='gripper' body2='drawer' relpose='0 0.092 -0.015 1 0 0 0' "
-            "active='false' solref='0.02 1'/>"
+            "active='false' solref='0.01 1'/>"
         )
     lines.append("  </equality>")
     lines.append("</mujoco>")

@@ -56,7 +56,7 @@ _CORNER_XY = np.array([[-1, 1], [1, 1], [-1, -1], [1, -1]], np.float32) * np.arr
 _DIR_XY = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]], np.float32)
 
 # Segment lengths (control steps) per kind: pick-and-place style vs push style.
-_PP = (18, 10, 4, 10, 22, 10, 4, 10)
+_PP = (16, 10, 4, 10, 30, 10, 4, 10)
 _PUSH = (18, 10, 2, 52, 8, 2, 2, 2)
 _DUR = np.array(
     [(18, 10, 4, 10, 2, 2, 2, 2) if k in ("pick", "open", "close") else (_PUSH if k.startswith("push") or k == "knock" else _PP)
@@ -179,7 +179,9 @@ def waypoints(data: mjx.Data, info: SceneInfo, entry: jax.Array, hover: float, r
     tip0 = physics.tip_pos(data, info)
     r = TIP_RADIUS
     xa = pos[a]
-    hov = jnp.float32(hover)
+    pres = physics.present(data, info)
+    highest = jnp.max(jnp.where(pres, pos[:, 2] + ext[:, 2], 0.0))
+    hov = jnp.maximum(hover, highest + 2 * half[a, 2] + r + 0.015)  # carry a held object over every stack
 
     def up(xy, z=hov):
         return jnp.concatenate([xy, jnp.atleast_1d(z)])
@@ -302,17 +304,18 @@ def containment(data: mjx.Data, info: SceneInfo) -> jax.Array:
     return jnp.stack([col0, inside], -1)
 
 
-def succeeded(before: mjx.Data, after: mjx.Data, info: SceneInfo, entry: jax.Array) -> jax.Array:
-    """bool[]: whether the skill `entry` achieved its effect, judged from the physics states before/after."""
+def succeeded(p0: jax.Array, cont0: jax.Array, after: mjx.Data, info: SceneInfo, entry: jax.Array) -> jax.Array:
+    """bool[]: whether the skill `entry` achieved its effect in `after`, given the object positions
+    float32[N, 3] and `containment` bool[N, 2] before it."""
     kind, a, b = entry[0], entry[1], entry[2]
-    p0, p1 = physics.object_pos(before, info), physics.object_pos(after, info)
+    p1 = physics.object_pos(after, info)
     ext1 = physics.object_extent(after, info)
     held = physics.held_object(after, info)
     rest = physics.resting(after, info)
     on = physics.on_top(after, info)
     bottom = p1[:, 2] - ext1[:, 2]
     on_table = (bottom < 0.006) & rest
-    cont0, cont1 = containment(before, info), containment(after, info)
+    cont1 = containment(after, info)
     reg = jnp.clip(jnp.floor((p1[a, 0] + TABLE_X) / (2 * TABLE_X / 3)), 0, 2)
     dxy = jnp.linalg.norm(p1[a, :2] - p1[b, :2])
     corner = jnp.asarray(_CORNER_XY)[jnp.clip(b, 0, 3)]
