@@ -3,7 +3,9 @@
 * `tiny`: tests; builds and steps in seconds on a CPU.
 * `small`: CPU experiments (minutes).
 * `paper`: the paper's architecture table: ViT-L/14 at 224, a 12-layer BERT-base-sized Q-Former with 32 queries,
-  a 7B Llama/Vicuna-sized LM (4096 wide, 32 layers, 32 heads, SwiGLU 11008, vocabulary 32000). bf16 compute.
+  a 7B Llama/Vicuna-sized LM (4096 wide, 32 layers, 32 heads, SwiGLU 11008, vocabulary 32000). The frozen parts
+  are stored and computed in bfloat16 (the trained projection keeps float32 master weights); the LM's layers are
+  rematerialised, so backpropagating into the projection through 32 layers fits one GPU.
 
 `python -m emac_jax.nn` prints the table of parameters and FLOPs (built with `jax.eval_shape`, so even
 `paper` allocates nothing).
@@ -45,11 +47,11 @@ def _small() -> VLMConfig:
 def _paper() -> VLMConfig:
     return VLMConfig(
         vit=ViTConfig(image_size=224, patch_size=14, width=1024, depth=24, num_heads=16, mlp_dim=4096,
-                      dtype="bfloat16"),
+                      dtype="bfloat16", param_dtype="bfloat16"),
         qformer=QFormerConfig(num_queries=32, width=768, depth=12, num_heads=12, mlp_dim=3072,
-                              cross_attention_freq=2, encoder_width=1024, dtype="bfloat16"),
+                              cross_attention_freq=2, encoder_width=1024, dtype="bfloat16", param_dtype="bfloat16"),
         lm=DecoderConfig(vocab_size=32000, dim=4096, num_layers=32, num_heads=32, num_kv_heads=32, mlp_dim=11008,
-                         max_len=2048, norm_eps=1e-6, dtype="bfloat16"),
+                         max_len=2048, norm_eps=1e-6, dtype="bfloat16", param_dtype="bfloat16", remat="full"),
     )
 
 

@@ -35,8 +35,8 @@ class VLM(nn.Module):
         cfg = self.config
         self.vit = ViT(cfg.vit)
         self.qformer = QFormer(cfg.qformer)
-        dtype, pdtype = dtypes(cfg.lm)
-        self.projection = nn.Dense(cfg.lm.dim, dtype=dtype, param_dtype=pdtype)
+        # The projection trains: float32 master weights whatever the frozen parts are stored in.
+        self.projection = nn.Dense(cfg.lm.dim, dtype=dtypes(cfg.lm)[0], param_dtype=jnp.float32)
         self.lm = DecoderLM(cfg.lm)
 
     def image_features(self, image):
@@ -127,4 +127,4 @@ def init_vlm(config: VLMConfig, key: jax.Array, *, batch: int = 1, text_len: int
     size = config.vit.image_size
     image = jnp.zeros((batch, size, size, 3), jnp.float32)
     tokens = jnp.zeros((batch, text_len), jnp.int32)
-    return model, model.init(key, image, tokens)["params"]
+    return model, jax.jit(model.init)(key, image, tokens)["params"]
