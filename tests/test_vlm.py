@@ -33,13 +33,14 @@ def test_logits_cover_text_only_and_visual_tokens_matter(vlm):
     model, params = vlm
     img = _images(jax.random.key(1), jnp.array([0, 1]))
     tokens = jnp.array([[5, 6, 7, 8], [5, 6, 7, 8]])
-    logits = model.apply({"params": params}, img, tokens)
+    forward = jax.jit(model.apply)
+    logits = forward({"params": params}, img, tokens)
     assert logits.shape == (2, 4, CFG.lm.vocab_size) and logits.dtype == jnp.float32
     assert float(jnp.abs(logits[0] - logits[1]).max()) > 1e-4  # different images, different predictions
     # uint8 images are scaled to [0, 1] first
     as_u8 = (img * 255).round().astype(jnp.uint8)
-    np.testing.assert_allclose(np.asarray(model.apply({"params": params}, as_u8, tokens)),
-                               np.asarray(model.apply({"params": params}, as_u8.astype(jnp.float32) / 255, tokens)),
+    np.testing.assert_allclose(np.asarray(forward({"params": params}, as_u8, tokens)),
+                               np.asarray(forward({"params": params}, as_u8.astype(jnp.float32) / 255, tokens)),
                                rtol=1e-5, atol=1e-5)
 
 
@@ -53,11 +54,11 @@ def test_projection_only_mask_zeroes_every_other_gradient(vlm):
     def loss(p):
         return -jnp.mean(vlm_sequence_logprobs(model, p, img, tokens, att, jnp.broadcast_to(resp, tokens.shape)))
 
-    grads = jax.grad(loss)(params)
+    grads = jax.jit(jax.grad(loss))(params)
     # without the mask, the frozen parts would move: their raw gradients are not zero
     assert float(optax.tree.norm(grads["vit"])) > 0 and float(optax.tree.norm(grads["lm"])) > 0
     tx = optim.masked_adamw(params, trainable=PROJECTION, learning_rate=1e-3, total_steps=10)
-    updates, _ = tx.update(grads, tx.init(params), params)
+    updates, _ = jax.jit(tx.update)(grads, tx.init(params), params)
     for part in ("vit", "qformer", "lm"):
         assert all(float(jnp.abs(u).max()) == 0.0 for u in jax.tree.leaves(updates[part])), part
     assert float(optax.tree.norm(updates["projection"])) > 0
@@ -74,8 +75,9 @@ def test_generation_matches_full_forward_and_beam(vlm):
     mask = jnp.array([[False, True, True, True], [True, True, True, True]])
     gen, _ = jax.jit(lambda p, i, t, m: vlm_generate(model, p, i, t, m, max_new_tokens=4))(params, img, prompt, mask)
     seq, seq_mask = prompt, mask
+    forward = jax.jit(model.apply)
     for i in range(4):
-        logits = model.apply({"params": params}, img, seq, seq_mask)
+        logits = forward({"params": params}, img, seq, seq_mask)
         nxt = jnp.argmax(logits[:, -1], -1)
         np.testing.assert_array_equal(np.asarray(gen[:, i]), np.asarray(nxt))
         seq = jnp.concatenate([seq, nxt[:, None].astype(seq.dtype)], 1)
@@ -138,6 +140,6 @@ def test_equal_pairs_are_masked(vlm):
     init, step = make_dpo_step(model, optimizer=optim.adamw(1e-3, total_steps=2), nll_weight=0.5)
     batch = _toy_batch(jax.random.key(0), 4)
     batch = batch.replace(rejected_tokens=batch.rejected_tokens.at[0].set(batch.chosen_tokens[0]))
-    _, m = step(init(params), batch)
+    _, m = jax.jit(step)(init(params), batch)
     assert float(m["pairs/masked"]) == 1.0
     assert np.isfinite(float(m["loss"])) and float(m["loss/nll"]) > 0
