@@ -77,7 +77,8 @@ def admissible_mask(scene, gs, layout: Layout):
     sr = jnp.maximum(slots, 0)
     in_slot = gs.in_recep[:, sr] & (slot_ok & visible[sr])[None, :]
     take = in_slot & (scene.obj_static[:, _S["pickupable"]] & ~held_any)[:, None]
-    use = scene.obj_static[:, _S["toggleable"]] & jnp.any(gs.in_recep & here[None, :], axis=1)
+    in_here = gs.in_recep[:, sr] & slot_ok[None, :]   # bool[O, P]: in a receptacle at the agent's location
+    use = scene.obj_static[:, _S["toggleable"]] & jnp.any(in_here, axis=1)
     slc = hs[_S["knife"]] & scene.obj_static[:, _S["sliceable"]] & gs.obj_at[:, gs.loc]
     exo = jnp.arange(lim.max_objects) == gs.held
     t = jnp.ones((1,), bool)

@@ -89,15 +89,19 @@ class _Twin:
 
 
 def compare_game(env: AlfworldEnv, games: GameSet, i: int, *, walkthrough=(), seed: int = 0, n_random: int = 40,
-                 invalid_rate: float = 0.1, step_fn=None):
-    """Plays game i in both engines (walkthrough, then random) and returns (list of Divergence, steps compared)."""
+                 invalid_rate: float = 0.1, interact_rate: float = 0.5, step_fn=None):
+    """Plays game i in both engines (walkthrough, then random) and returns (list of Divergence, steps compared).
+
+    Random commands: w.p. `invalid_rate` an invalid string, else an admissible command, drawn w.p.
+    `interact_rate` among those that are not `go to` (to exercise take/put/open/heat/...)."""
     step_fn = step_fn or jax.jit(env.step)
     path = games.infos[i].path
     out, n = [], 0
+    real = RealEngine(path)  # loaded once (slow), reset per mode
     for mode in ("walkthrough", "random"):
         if mode == "walkthrough" and not walkthrough:
             continue
-        real, twin = RealEngine(path), _Twin(env, games, i, step_fn)
+        twin = _Twin(env, games, i, step_fn)
         r_obs, r_adm, r_won = real.reset()
         t_obs, t_adm, t_won, _ = twin.view()
         fields = [("obs", t_obs, r_obs), ("admissible", t_adm, r_adm), ("won", t_won, r_won)]
@@ -113,7 +117,13 @@ def compare_game(env: AlfworldEnv, games: GameSet, i: int, *, walkthrough=(), se
             else:
                 if k >= n_random:
                     break
-                cmd = rng.choice(INVALID_COMMANDS) if rng.random() < invalid_rate else rng.choice(r_adm)
+                other = [c for c in r_adm if not c.startswith("go to ")]
+                if rng.random() < invalid_rate:
+                    cmd = rng.choice(INVALID_COMMANDS)
+                elif other and rng.random() < interact_rate:
+                    cmd = rng.choice(other)
+                else:
+                    cmd = rng.choice(r_adm)
             r_obs, r_adm, r_won, r_done = real.step(cmd)
             t_obs, t_adm, t_won, t_done = twin.step(cmd)
             n += 1
@@ -123,8 +133,8 @@ def compare_game(env: AlfworldEnv, games: GameSet, i: int, *, walkthrough=(), se
             k += 1
             if r_done:
                 break
-        real.close()
         out += bad
+    real.close()
     return out, n
 
 

@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from .commands import KINDS, Layout, admissible_mask
 from .scene import OBJ_STATIC, STATE_COLS, Scene, TextSpec
-from .text import assemble, pad_to, render_list
+from .text import assemble, render_list
 
-__all__ = ["GameState", "init_game", "game_step", "intro_text", "goal_reached"]
+__all__ = ["GameState", "init_game", "game_step", "symbolic_step", "intro_text", "goal_reached"]
 
 _K = {k: i for i, k in enumerate(KINDS)}
 _S = {k: i for i, k in enumerate(OBJ_STATIC)}
@@ -48,9 +49,10 @@ class GameState:
 
 
 def init_game(scene: Scene) -> GameState:
-    return GameState(loc=scene.agent_loc, held=jnp.int32(-1), opened=jnp.zeros_like(scene.recep_valid),
-                     in_recep=scene.in_recep, not_in=jnp.zeros_like(scene.in_recep), obj_at=scene.obj_at,
-                     props=scene.props, won=jnp.bool_(False))
+    gs = GameState(loc=scene.agent_loc, held=jnp.int32(-1), opened=jnp.zeros_like(scene.recep_valid),
+                   in_recep=scene.in_recep, not_in=jnp.zeros_like(scene.in_recep), obj_at=scene.obj_at,
+                   props=scene.props, won=jnp.bool_(False))
+    return gs.replace(won=goal_reached(scene, gs))
 
 
 def goal_reached(scene: Scene, gs: GameState):
@@ -60,40 +62,60 @@ def goal_reached(scene: Scene, gs: GameState):
     good = scene.obj_goal & props_ok
     count = jnp.sum(gs.in_recep & good[:, None], axis=0)
     place = jnp.any(scene.recep_goal & (count >= scene.goal_count))
-    here = scene.recep_valid & (scene.recep_loc == gs.loc)
-    lamp = scene.obj_lamp & gs.props[:, _P["istoggled"]] & jnp.any(gs.in_recep & here[None, :], axis=1)
+    slots = scene.loc_slots[gs.loc]
+    in_here = jnp.any(gs.in_recep[:, jnp.maximum(slots, 0)] & (slots >= 0)[None, :], axis=1)
+    lamp = scene.obj_lamp & gs.props[:, _P["istoggled"]] & in_here
     holds = (gs.held >= 0) & scene.obj_goal[jnp.maximum(gs.held, 0)]
     return jnp.where(scene.goal_light, jnp.any(lamp) & holds, place)
 
 
+def _goal_after(scene: Scene, gs: GameState, new: GameState, kind, o, ok, max_memberships: int):
+    """bool[]: won after a step, checked incrementally (O(O) instead of O(O*R)).
+
+    A place goal can only become true in a receptacle holding the object the step changed: the put, heated,
+    cooled or cleaned (held) object, or the sliced one. Such an object is in at most `max_memberships`
+    receptacles (a load-time limit), so those columns are all that need counting. Light goals are checked in
+    full (cheap: lamps at the agent's location).
+    """
+    changed = jnp.where(kind == _K["slice"], o, jnp.maximum(gs.held, 0))
+    can_change = ok & ((kind == _K["put"]) | (kind == _K["heat"]) | (kind == _K["cool"]) | (kind == _K["clean"])
+                       | (kind == _K["slice"]))
+    member = new.in_recep[changed]
+    rank = jnp.cumsum(member) - 1
+    cols = jnp.zeros((max_memberships,), jnp.int32).at[jnp.where(member, rank, max_memberships)].set(
+        jnp.arange(member.shape[0], dtype=jnp.int32), mode="drop")
+    col_ok = jnp.arange(max_memberships) < jnp.sum(member)
+    props_ok = jnp.all(new.props[:, :4] | ~scene.goal_props[None, :], axis=1)
+    good = scene.obj_goal & props_ok
+    count = jnp.sum(new.in_recep[:, cols] & good[:, None], axis=0)
+    place = can_change & jnp.any(col_ok & scene.recep_goal[cols] & (count >= scene.goal_count))
+    return gs.won | jnp.where(scene.goal_light, goal_reached(scene, new), place)
+
+
 def _apply(scene: Scene, gs: GameState, kind, o, r, ok):
-    """The effect of the (admissible, if ok) command of `kind` on object o / receptacle r."""
-    R, O = gs.opened.shape[0], gs.props.shape[0]
+    """The effect of the (admissible, if ok) command of `kind` on object o / receptacle r: O(1) scatters."""
     is_ = lambda k: ok & (kind == _K[k])  # noqa: E731
-    r1 = jnp.arange(R) == r
-    o1 = jnp.arange(O) == o
-    h1 = jnp.arange(O) == gs.held
-    loc1 = jnp.arange(gs.obj_at.shape[1]) == gs.loc
+    take, put = is_("take"), is_("put")
+    h = jnp.maximum(gs.held, 0)
     loc = jnp.where(is_("goto"), scene.recep_loc[r], gs.loc)
-    opened = jnp.where(is_("open") & r1, True, jnp.where(is_("close") & r1, False, gs.opened))
-    take_m = is_("take") & o1[:, None] & r1[None, :]
-    put_m = is_("put") & h1[:, None] & r1[None, :]
-    in_recep = (gs.in_recep & ~take_m) | put_m
-    not_in = (gs.not_in | take_m) & ~put_m
-    obj_at = (gs.obj_at & ~(is_("take") & o1[:, None] & loc1[None, :])) | (is_("put") & h1[:, None] & loc1[None, :])
-    held = jnp.where(is_("take"), o, jnp.where(is_("put"), -1, gs.held))
+    opened = gs.opened.at[r].set(jnp.where(is_("open"), True, jnp.where(is_("close"), False, gs.opened[r])))
+    mo = jnp.where(take, o, h)  # the object moved by take/put
+    in_recep = gs.in_recep.at[mo, r].set(jnp.where(take, False, jnp.where(put, True, gs.in_recep[mo, r])))
+    not_in = gs.not_in.at[mo, r].set(jnp.where(take, True, jnp.where(put, False, gs.not_in[mo, r])))
+    obj_at = gs.obj_at.at[mo, gs.loc].set(jnp.where(take, False, jnp.where(put, True, gs.obj_at[mo, gs.loc])))
+    held = jnp.where(take, o, jnp.where(put, -1, gs.held))
+    # state properties: heat/cool/clean act on the held object, use/slice on o
+    target = jnp.where(is_("use") | is_("slice"), o, h)
+    row = gs.props[target]
     col = jnp.arange(len(STATE_COLS))
-    p = gs.props
-    on = lambda m, c: jnp.where(m[:, None] & (col == _P[c])[None, :], True, p)  # noqa: E731
-    off = lambda m, c: jnp.where(m[:, None] & (col == _P[c])[None, :], False, p)  # noqa: E731
-    p = on(is_("heat") & h1, "ishot")
-    p = off(is_("heat") & h1, "iscool")
-    p = on(is_("cool") & h1, "iscool")
-    p = off(is_("cool") & h1, "ishot")
-    p = on(is_("clean") & h1, "isclean")
-    p = on(is_("use") & o1, "istoggled")
-    p = on(is_("slice") & o1, "issliced")
-    return gs.replace(loc=loc, held=held, opened=opened, in_recep=in_recep, not_in=not_in, obj_at=obj_at, props=p)
+    c = lambda name: col == _P[name]  # noqa: E731
+    row = jnp.where(is_("heat") & c("ishot"), True, jnp.where(is_("heat") & c("iscool"), False, row))
+    row = jnp.where(is_("cool") & c("iscool"), True, jnp.where(is_("cool") & c("ishot"), False, row))
+    row = jnp.where((is_("clean") & c("isclean")) | (is_("use") & c("istoggled")) | (is_("slice") & c("issliced")),
+                    True, row)
+    props = gs.props.at[target].set(row)
+    return gs.replace(loc=loc, held=held, opened=opened, in_recep=in_recep, not_in=not_in, obj_at=obj_at,
+                      props=props)
 
 
 # ---- feedback text -----------------------------------------------------------------------------------------------
@@ -118,26 +140,33 @@ def _variants(spec: TextSpec):
     return out
 
 
-def _segments(template, ents):
-    """Splits a template at its list slots: three (tokens int32[_SEG], length) segments, entity slots filled."""
-    segs, cur = [], []
-    for x in template:
-        if x in ("LIST", "APPL", "FLOOR"):
-            segs.append(cur)
-            cur = []
-        elif isinstance(x, str):
-            cur += list(ents[x])
-        else:
-            cur.append(jnp.int32(x))
-    segs.append(cur)
-    segs += [[]] * (3 - len(segs))
-    out = []
-    for s in segs:
-        if len(s) > _SEG:
-            raise ValueError(f"a template segment has {len(s)} tokens, over {_SEG}; raise engine._SEG.")
-        arr = jnp.stack(s) if s else jnp.zeros((0,), jnp.int32)
-        out.append((pad_to(arr.astype(jnp.int32), _SEG), len(s)))
-    return out
+_SLOT_CODES = {"L": (-1, -2), "R": (-3, -4), "O": (-5, -6), "K": (-7, -8)}
+
+
+def _segment_table(templates):
+    """Static tables: int32[V, 3, _SEG] segment codes (token id >= 0, entity slot < 0), int32[V, 3] lengths.
+
+    Each template is split at its list slots (LIST/APPL/FLOOR) into three segments; an entity slot is two codes
+    (its name and its number token)."""
+    table = np.zeros((len(templates), 3, _SEG), np.int32)
+    lens = np.zeros((len(templates), 3), np.int32)
+    for v, template in enumerate(templates):
+        segs, cur = [], []
+        for x in template:
+            if x in ("LIST", "APPL", "FLOOR"):
+                segs.append(cur)
+                cur = []
+            elif isinstance(x, str):
+                cur += list(_SLOT_CODES[x])
+            else:
+                cur.append(int(x))
+        segs.append(cur)
+        for i, seg in enumerate(segs):
+            if len(seg) > _SEG:
+                raise ValueError(f"a template segment has {len(seg)} tokens, over {_SEG}; raise engine._SEG.")
+            table[v, i, :len(seg)] = seg
+            lens[v, i] = len(seg)
+    return table, lens
 
 
 def _first_alt(alts, props_row):
@@ -181,20 +210,46 @@ def _lists(scene, gs, spec, list_kind, r, o, max_tokens):
 
 
 def _text(scene, gs, spec, variant_templates, v, list_kind, ents, r, o, max_tokens, tail=()):
-    segs = [_segments(t, ents) for t in variant_templates]
-    seg_tok = jnp.stack([jnp.stack([s[i][0] for s in segs]) for i in range(3)])    # [3, V, _SEG]
-    seg_len = jnp.asarray([[s[i][1] for s in segs] for i in range(3)], jnp.int32)  # [3, V]
+    table, lens = _segment_table(variant_templates)
+    codes = jnp.asarray(table)[v]                                  # [3, _SEG]
+    seg = jnp.where(codes < 0, ents[jnp.maximum(-codes - 1, 0)], codes)
+    seg_len = jnp.asarray(lens)[v]
     l1, n1, l2, n2 = _lists(scene, gs, spec, list_kind, r, o, max_tokens)
     has1 = list_kind != _L_NONE
     has2 = jnp.asarray(["FLOOR" in t for t in variant_templates])[v]
-    parts = [(seg_tok[0, v], seg_len[0, v]), (l1, jnp.where(has1, n1, 0)), (seg_tok[1, v], seg_len[1, v]),
-             (l2, jnp.where(has2, n2, 0)), (seg_tok[2, v], seg_len[2, v])] + list(tail)
+    parts = [(seg[0], seg_len[0]), (l1, jnp.where(has1, n1, 0)), (seg[1], seg_len[1]),
+             (l2, jnp.where(has2, n2, 0)), (seg[2], seg_len[2])] + list(tail)
     return assemble(parts, max_tokens)
 
 
 def _ents(scene, gs, r, o, k):
-    return {"L": (scene.loc_name[gs.loc], scene.loc_num[gs.loc]), "R": (scene.recep_name[r], scene.recep_num[r]),
-            "O": (scene.obj_name[o], scene.obj_num[o]), "K": (scene.obj_name[k], scene.obj_num[k])}
+    """int32[8]: name and number tokens of the L (location), R, O and K (held tool) slots."""
+    return jnp.stack([scene.loc_name[gs.loc], scene.loc_num[gs.loc], scene.recep_name[r], scene.recep_num[r],
+                      scene.obj_name[o], scene.obj_num[o], scene.obj_name[k], scene.obj_num[k]]).astype(jnp.int32)
+
+
+def _resolve(scene: Scene, gs: GameState, action, layout: Layout):
+    """(kind, object argument, receptacle, object the feedback names) of a command id in state gs."""
+    lim = layout.limits
+    P = lim.max_per_location
+    kind, arg = layout.split(action)
+    is_take = kind == _K["take"]
+    slot_r = scene.loc_slots[gs.loc, jnp.where(is_take, arg % P, 0)]
+    r = jnp.where(is_take, slot_r, jnp.clip(arg, 0, lim.max_receptacles - 1))
+    r = jnp.maximum(r, 0)
+    o_arg = jnp.clip(jnp.where(is_take, arg // P, arg), 0, lim.max_objects - 1)
+    uses_held = (kind == _K["put"]) | (kind == _K["heat"]) | (kind == _K["cool"]) | (kind == _K["clean"])
+    o = jnp.where(uses_held, jnp.maximum(gs.held, 0), o_arg)
+    return kind, o_arg, r, o
+
+
+def symbolic_step(scene: Scene, gs: GameState, action, layout: Layout):
+    """The rules only (no text): (new GameState, admissible bool[A], valid bool[])."""
+    ok = admissible_mask(scene, gs, layout)[action]
+    kind, o_arg, r, _ = _resolve(scene, gs, action, layout)
+    new = _apply(scene, gs, kind, o_arg, r, ok)
+    new = new.replace(won=_goal_after(scene, gs, new, kind, o_arg, ok, layout.limits.max_memberships))
+    return new, admissible_mask(scene, new, layout), ok
 
 
 def game_step(scene: Scene, gs: GameState, action, spec: TextSpec, layout: Layout):
@@ -207,21 +262,11 @@ def game_step(scene: Scene, gs: GameState, action, spec: TextSpec, layout: Layou
       (new GameState, text int32[L], text_len int32[], admissible bool[A], valid bool[] the command was admissible).
     """
     lim = layout.limits
-    P = lim.max_per_location
-    adm0 = admissible_mask(scene, gs, layout)
-    ok = adm0[action]
-    kind, arg = layout.split(action)
-    is_take = kind == _K["take"]
-    slot_r = scene.loc_slots[gs.loc, jnp.where(is_take, arg % P, 0)]
-    r = jnp.where(is_take, slot_r, jnp.clip(arg, 0, lim.max_receptacles - 1))
-    r = jnp.maximum(r, 0)
-    o_arg = jnp.where(is_take, arg // P, arg)
-    o_arg = jnp.clip(o_arg, 0, lim.max_objects - 1)
+    ok = admissible_mask(scene, gs, layout)[action]
+    kind, o_arg, r, o = _resolve(scene, gs, action, layout)
     held_before = jnp.maximum(gs.held, 0)
-    uses_held = (kind == _K["put"]) | (kind == _K["heat"]) | (kind == _K["cool"]) | (kind == _K["clean"])
-    o = jnp.where(uses_held, held_before, o_arg)
     new = _apply(scene, gs, kind, o_arg, r, ok)
-    new = new.replace(won=gs.won | goal_reached(scene, new))
+    new = new.replace(won=_goal_after(scene, gs, new, kind, o_arg, ok, lim.max_memberships))
 
     variants = _variants(spec)
     names = [n for n, _, _ in variants]

@@ -149,7 +149,8 @@ def searching_policy(carry: SearchCarry, scene: Scene, gs, layout: Layout):
 def rollout(env, scene: Scene, n_steps: int, *, searching: bool = False):
     """Plays the expert for n_steps from the start of `scene` with lax.scan (jittable, vmappable).
 
-    Returns (final State, actions int32[n_steps], won-after-step bool[n_steps]).
+    Returns (final State, actions int32[n_steps], won-after-step bool[n_steps], admissible bool[n_steps]) where
+    the last says whether each command was admissible (commands after winning are `noop`s, counted admissible).
     """
     layout = env.layout
     state = env.reset_to(scene)
@@ -163,18 +164,22 @@ def rollout(env, scene: Scene, n_steps: int, *, searching: bool = False):
             a = privileged_policy(scene, gs, layout)
         a = jnp.where(gs.won, layout.id("noop"), a)
         state = env.step(state, a)
-        return (state, carry), (a, state.pipeline_state.game.won)
+        return (state, carry), (a, state.pipeline_state.game.won, state.info["valid"] | gs.won)
 
-    (state, _), (acts, won) = jax.lax.scan(body, (state, init_search(scene)), None, length=n_steps)
-    return state, acts, won
+    (state, _), (acts, won, valid) = jax.lax.scan(body, (state, init_search(scene)), None, length=n_steps)
+    return state, acts, won, valid
 
 
 def expert_walkthrough(env, games, i: int, *, max_steps: int = 50, searching: bool = False) -> list[str]:
     """Command strings of the expert on game i, until won or max_steps (host loop over the jitted policy)."""
     scene = env.scene(i)
-    _, acts, won = jax.jit(lambda s: rollout(env, s, max_steps, searching=searching))(scene)
+    cache = env.__dict__.setdefault("_expert_jit", {})
+    key = (max_steps, searching)
+    if key not in cache:
+        cache[key] = (jax.jit(lambda s: rollout(env, s, max_steps, searching=searching)), jax.jit(env.step))
+    run, step = cache[key]
+    _, acts, won, _ = run(scene)
     state = env.reset_to(scene)
-    step = jax.jit(env.step)
     out = []
     for a, w in zip(np.asarray(acts), np.asarray(won)):
         gs = state.pipeline_state.game

@@ -43,6 +43,7 @@ class Limits:
       max_objects: O, objects per game.
       max_locations: NL, PDDL locations per game.
       max_per_location: P, receptacles sharing one location.
+      max_memberships: receptacles one object may be in at once (ALFWorld's data has up to 4).
       max_text: L, tokens of one observation (an observation that would be longer sets `info['text_overflow']`).
       max_task: Lt, tokens of the task description.
       image_size: side of the square egocentric image, in pixels.
@@ -52,6 +53,7 @@ class Limits:
     max_objects: int = 96
     max_locations: int = 72
     max_per_location: int = 6
+    max_memberships: int = 4
     max_text: int = 512
     max_task: int = 48
     image_size: int = 64
@@ -276,6 +278,9 @@ def compile_scene(info: GameInfo, vocab: Vocab, limits: Limits) -> Scene:
             raise GameFormatError(f"{w}: (inReceptacle {o} {r}) names an entity without an objectType/"
                                   "receptacleType fact.")
         in_recep[o_index[o], r_index[r]] = True
+    if len(info.objects):
+        _check(w, "the most receptacles one object is in", int(in_recep.sum(1).max()), limits.max_memberships,
+               "max_memberships")
     task = vocab.encode(info.task)
     _check(w, "the task length in tokens", len(task), limits.max_task, "max_task")
     task_pad = np.zeros(limits.max_task, np.int32)

@@ -1,0 +1,147 @@
+"""Steps per second of the ALFWorld twin over batch sizes, and of the real engine on the same games.
+
+    ALFWORLD_DATA=/path/to/alfworld python experiments/benchmarks/alfworld.py [--quick]
+
+Three twin modes, each a jitted `lax.scan` of vmapped steps with random admissible commands:
+  symbolic  - rules and admissible mask (engine.symbolic_step);
+  text      - plus the observation's text tokens (env.step without pixels);
+  image     - plus the 64x64 egocentric image (env.step).
+The real engine (textworld PddlEnv + AlfredDemangler, needs the `conformance` extra) plays random admissible
+commands on the same games. The last line is `ratio_vs_textworld: <twin text-mode best steps/s / real steps/s>`.
+`--quick` finishes in under 5 minutes on a 2-core CPU. Prints figures; not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import random
+import sys
+import time
+
+# This file is named alfworld.py: keep its folder off sys.path so `import alfworld` finds the real package.
+sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _games(root, n):
+    out = []
+    for p in sorted(glob.glob(os.path.join(root, "json_2.1.1", "valid_seen", "*", "*", "game.tw-pddl"))):
+        if "movable" in p or "Sliced" in p:
+            continue
+        with open(p) as f:
+            if json.load(f).get("solvable"):
+                out.append(p)
+    return out[:n]
+
+
+def _make_run(env, mode, n_steps):
+    from emac_jax.envs.alfworld.engine import init_game, symbolic_step
+
+    layout = env.layout
+
+    def sample(key, adm):
+        """A uniformly random admissible id, from one uniform draw (cheaper than Gumbel over A ids)."""
+        c = jnp.cumsum(adm)
+        u = jax.random.uniform(key) * c[-1]
+        return jnp.minimum(jnp.searchsorted(c, u, side="right"), adm.shape[0] - 1).astype(jnp.int32)
+
+    if mode == "symbolic":
+        def one(scene, key):
+            from emac_jax.envs.alfworld.commands import admissible_mask
+            gs = init_game(scene)
+            adm = admissible_mask(scene, gs, layout)
+
+            def body(c, k):
+                gs, adm = c
+                gs, adm, _ = symbolic_step(scene, gs, sample(k, adm), layout)
+                return (gs, adm), gs.won
+            (gs, _), won = jax.lax.scan(body, (gs, adm), jax.random.split(key, n_steps))
+            return won[-1]
+    else:
+        def one(scene, key):
+            state = env.reset_to(scene)
+
+            def body(st, k):
+                st = env.step(st, sample(k, st.obs.admissible))
+                return st, st.obs.text_len
+            st, lens = jax.lax.scan(body, state, jax.random.split(key, n_steps))
+            return lens[-1] + st.obs.image[0, 0, 0]
+
+    return jax.jit(jax.vmap(one))
+
+
+def bench_twin(games, mode, batch, n_steps, render):
+    from emac_jax.envs.alfworld import AlfworldEnv
+    env = AlfworldEnv(games, render=render)
+    idx = jnp.arange(batch) % len(games)
+    scenes = jax.tree.map(lambda x: x[idx], games.scenes)
+    run = _make_run(env, mode, n_steps)
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    jax.block_until_ready(run(scenes, keys))  # compile
+    t = time.perf_counter()
+    jax.block_until_ready(run(scenes, keys))
+    return batch * n_steps / (time.perf_counter() - t)
+
+
+def bench_real(paths, n_steps):
+    from emac_jax.envs.alfworld.conformance import RealEngine
+    rng = random.Random(0)
+    steps, spent, loads = 0, 0.0, []
+    for p in paths:
+        t = time.perf_counter()
+        eng = RealEngine(p)
+        _, adm, _ = eng.reset()
+        loads.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        for _ in range(n_steps):
+            _, adm, _, done = eng.step(rng.choice(adm))
+            steps += 1
+            if done:
+                break
+        spent += time.perf_counter() - t
+        eng.close()
+    return steps / spent, float(np.mean(loads))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--data", default=os.environ.get("ALFWORLD_DATA"))
+    args = ap.parse_args(argv)
+    if not args.data:
+        sys.exit("set ALFWORLD_DATA (the folder holding json_2.1.1/) or pass --data")
+    from emac_jax.envs.alfworld import load_games
+    from emac_jax.envs.alfworld.conformance import real_engine_available
+
+    paths = _games(args.data, 64)
+    games = load_games(paths)
+    batches = [1, 64, 1024, 8192] if args.quick else [1, 16, 64, 256, 1024, 4096, 8192]
+    n_steps = 20 if args.quick else 50
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), games: {len(paths)}, "
+          f"steps per run: {n_steps}")
+    best = {}
+    for mode, render in (("symbolic", False), ("text", False), ("image", True)):
+        for b in batches:
+            if args.quick and mode == "image" and b > 1024:
+                continue
+            sps = bench_twin(games, mode, b, n_steps, render)
+            best[mode] = max(best.get(mode, 0.0), sps)
+            print(f"twin {mode:8s} batch {b:5d}: {sps:12.0f} steps/s", flush=True)
+    if real_engine_available():
+        real_sps, load_s = bench_real(paths[: 3 if args.quick else 10], 40 if args.quick else 100)
+        print(f"real engine: {real_sps:.1f} steps/s (random admissible), {load_s:.2f} s per game load")
+        print(f"ratio_vs_textworld: {best['text'] / real_sps:.0f}")
+    else:
+        print("real engine not importable (pip install 'emac_jax[conformance]'); using 16 steps/s "
+              "(ALFWorld README's figure for this machine)")
+        print(f"ratio_vs_textworld: {best['text'] / 16.0:.0f}")
+
+
+if __name__ == "__main__":
+    main()
