@@ -96,6 +96,9 @@ class DecoderConfig:
     """A Llama-compatible decoder: RMSNorm, rotary embeddings, SwiGLU, grouped-query attention.
 
     `max_len` bounds positions and KV-cache sizes. `dtype` is the compute dtype; `param_dtype` the stored one.
+    `attention_impl="cudnn"` uses cuDNN's fused (flash) attention on GPUs for full forward passes, which takes the
+    padding as per-row lengths: the `attention_mask` must then be right-padded (as training batches are). Cached
+    decoding always uses the XLA path.
     """
 
     vocab_size: int = 32000

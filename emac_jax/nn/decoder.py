@@ -107,7 +107,7 @@ class SelfAttention(nn.Module):
     config: DecoderConfig
 
     @nn.compact
-    def __call__(self, x, positions, mask, layer_kv, cache_index):
+    def __call__(self, x, positions, mask, lengths, layer_kv, cache_index):
         cfg = self.config
         dtype, pdtype = dtypes(cfg)
         b, t, _ = x.shape
@@ -127,13 +127,14 @@ class SelfAttention(nn.Module):
             k, v, new_kv = ck.astype(dtype), cv.astype(dtype), (ck, cv)
         else:
             new_kv = None
-        out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=_impl(cfg, mask))
+        if cfg.attention_impl == "cudnn" and layer_kv is None:
+            # cuDNN's fused attention takes causality and right padding as lengths, not as a dense mask.
+            out = jax.nn.dot_product_attention(q, k, v, is_causal=True, query_seq_lengths=lengths,
+                                               key_value_seq_lengths=lengths, implementation="cudnn")
+        else:
+            out = jax.nn.dot_product_attention(q, k, v, mask=mask)
         out = out.reshape(b, t, cfg.num_heads * hd)
         return nn.Dense(cfg.dim, use_bias=False, dtype=dtype, param_dtype=pdtype, name="o_proj")(out), new_kv
-
-
-def _impl(cfg: DecoderConfig, mask):
-    return None if cfg.attention_impl == "xla" else "cudnn"
 
 
 class MLP(nn.Module):
@@ -154,11 +155,11 @@ class DecoderLayer(nn.Module):
     config: DecoderConfig
 
     @nn.compact
-    def __call__(self, x, layer_kv, positions, mask, cache_index):
+    def __call__(self, x, layer_kv, positions, mask, lengths, cache_index):
         cfg = self.config
         dtype, pdtype = dtypes(cfg)
         h = RMSNorm(cfg.norm_eps, dtype, pdtype, name="input_layernorm")(x)
-        attn, new_kv = SelfAttention(cfg, name="self_attn")(h, positions, mask, layer_kv, cache_index)
+        attn, new_kv = SelfAttention(cfg, name="self_attn")(h, positions, mask, lengths, layer_kv, cache_index)
         x = x + attn
         h = RMSNorm(cfg.norm_eps, dtype, pdtype, name="post_attention_layernorm")(x)
         return x + MLP(cfg, name="mlp")(h), new_kv
@@ -189,7 +190,7 @@ class DecoderLM(nn.Module):
             layer,
             variable_axes={"params": 0, _LORA: 0},
             split_rngs={"params": True, "lora_dropout": True},
-            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast),
+            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
             out_axes=0,
             length=cfg.num_layers,
         )(cfg)
@@ -244,7 +245,8 @@ class DecoderLM(nn.Module):
             mask = causal[None, None] & slot_mask[:, None, None, :]
             layer_kv = (cache.k, cache.v)
 
-        x, new_kv = self.layers(x, layer_kv, positions, mask, index)
+        lengths = steps[:, -1].astype(jnp.int32)  # real tokens per row (the cuDNN path assumes right padding)
+        x, new_kv = self.layers(x, layer_kv, positions, mask, lengths, index)
         x = self.norm(x)
         if cfg.tie_embeddings:
             logits = self.embed_tokens.attend(x)

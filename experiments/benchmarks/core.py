@@ -91,6 +91,24 @@ def bench(preset: str, batch: int, text_len: int, steps: int, overrides: dict | 
     return out
 
 
+def attention_parity() -> dict:
+    """cuDNN fused attention vs the XLA path: the same LM logits on right-padded rows (bf16, small LM)."""
+    from emac_jax.nn import DecoderLM
+
+    base = dataclasses.replace(get_preset("small").lm, dtype="bfloat16", head_dim=64, num_heads=4, num_kv_heads=2)
+    tokens = jax.random.randint(jax.random.key(0), (4, 128), 1, base.vocab_size)
+    mask = jnp.arange(128)[None] < jnp.array([[128], [100], [64], [7]])
+    params = DecoderLM(base).init(jax.random.key(1), tokens)["params"]
+    out = {}
+    for impl in ("xla", "cudnn"):
+        model = DecoderLM(dataclasses.replace(base, attention_impl=impl))
+        out[impl] = np.asarray(jax.jit(lambda p, t, m: model.apply({"params": p}, t, m)[0])(params, tokens, mask))
+    valid = np.asarray(mask)[..., None]
+    diff = np.abs(np.where(valid, out["xla"] - out["cudnn"], 0)).max()
+    scale = np.abs(np.where(valid, out["xla"], 0)).max()
+    return {"check": "cudnn_vs_xla_logits", "max_abs_diff": float(diff), "max_abs_logit": float(scale)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--paper", action="store_true", help="benchmark the paper preset (needs a GPU)")
@@ -105,6 +123,8 @@ def main() -> None:
     if args.paper:
         if jax.default_backend() != "gpu":
             raise SystemExit("--paper needs a GPU (jax.default_backend() is %r)." % jax.default_backend())
+        if args.attention == "cudnn":
+            print(json.dumps(attention_parity()))
         lm = {k: v for k, v in (("attention_impl", args.attention), ("remat", args.remat)) if v}
         runs = [("paper", args.batch or 8, args.text_len or 256, args.steps or 5, {"lm": lm} if lm else None)]
     else:
