@@ -40,10 +40,13 @@ def _games(root, n):
     return out[:n]
 
 
-def _make_run(env, mode, n_steps):
-    from emac_jax.envs.alfworld.engine import init_game, symbolic_step
+def _make_run(games, mode, n_steps):
+    """jit(vmap(run one env for n_steps)) over the engine's pure functions (no Brax needed)."""
+    from emac_jax.envs.alfworld.commands import Layout, admissible_mask
+    from emac_jax.envs.alfworld.engine import game_step, init_game, symbolic_step
+    from emac_jax.envs.alfworld.render import render_image
 
-    layout = env.layout
+    layout, spec, size = Layout(games.limits), games.text, games.limits.image_size
 
     def sample(key, adm):
         """A uniformly random admissible id, from one uniform draw (cheaper than Gumbel over A ids)."""
@@ -51,42 +54,39 @@ def _make_run(env, mode, n_steps):
         u = jax.random.uniform(key) * c[-1]
         return jnp.minimum(jnp.searchsorted(c, u, side="right"), adm.shape[0] - 1).astype(jnp.int32)
 
-    if mode == "symbolic":
-        def one(scene, key):
-            from emac_jax.envs.alfworld.commands import admissible_mask
-            gs = init_game(scene)
-            adm = admissible_mask(scene, gs, layout)
+    def one(scene, key):
+        gs = init_game(scene)
+        adm = admissible_mask(scene, gs, layout)
 
-            def body(c, k):
-                gs, adm = c
-                gs, adm, _ = symbolic_step(scene, gs, sample(k, adm), layout)
-                return (gs, adm), gs.won
-            (gs, _), won = jax.lax.scan(body, (gs, adm), jax.random.split(key, n_steps))
-            return won[-1]
-    else:
-        def one(scene, key):
-            state = env.reset_to(scene)
-
-            def body(st, k):
-                st = env.step(st, sample(k, st.obs.admissible))
-                return st, st.obs.text_len
-            st, lens = jax.lax.scan(body, state, jax.random.split(key, n_steps))
-            return lens[-1] + st.obs.image[0, 0, 0]
+        def body(c, k):
+            gs, adm, acc = c
+            a = sample(k, adm)
+            if mode == "symbolic":
+                gs, adm, _ = symbolic_step(scene, gs, a, layout)
+                return (gs, adm, acc + gs.won), None
+            gs, text, n, adm, _ = game_step(scene, gs, a, spec, layout)
+            acc = acc + n + jnp.sum(text)  # consume every token (no dead-code elimination)
+            if mode == "image":
+                acc = acc + jnp.sum(render_image(scene, gs, size=size).astype(jnp.int32))
+            return (gs, adm, acc), None
+        (gs, _, acc), _ = jax.lax.scan(body, (gs, adm, jnp.int32(0)), jax.random.split(key, n_steps))
+        return acc
 
     return jax.jit(jax.vmap(one))
 
 
-def bench_twin(games, mode, batch, n_steps, render):
-    from emac_jax.envs.alfworld import AlfworldEnv
-    env = AlfworldEnv(games, render=render)
+def bench_twin(games, mode, batch, n_steps):
     idx = jnp.arange(batch) % len(games)
     scenes = jax.tree.map(lambda x: x[idx], games.scenes)
-    run = _make_run(env, mode, n_steps)
+    run = _make_run(games, mode, n_steps)
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     jax.block_until_ready(run(scenes, keys))  # compile
-    t = time.perf_counter()
-    jax.block_until_ready(run(scenes, keys))
-    return batch * n_steps / (time.perf_counter() - t)
+    best = float("inf")
+    for _ in range(2):
+        t = time.perf_counter()
+        jax.block_until_ready(run(scenes, keys))
+        best = min(best, time.perf_counter() - t)
+    return batch * n_steps / best
 
 
 def bench_real(paths, n_steps):
@@ -113,6 +113,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--data", default=os.environ.get("ALFWORLD_DATA"))
+    ap.add_argument("--batches", default="", help="comma-separated batch sizes (default per --quick)")
     args = ap.parse_args(argv)
     if not args.data:
         sys.exit("set ALFWORLD_DATA (the folder holding json_2.1.1/) or pass --data")
@@ -121,16 +122,17 @@ def main(argv=None):
 
     paths = _games(args.data, 64)
     games = load_games(paths)
-    batches = [1, 64, 1024, 8192] if args.quick else [1, 16, 64, 256, 1024, 4096, 8192]
+    batches = [int(b) for b in args.batches.split(",")] if args.batches else (
+        [1, 64, 1024, 8192] if args.quick else [1, 16, 64, 256, 1024, 4096, 8192])
     n_steps = 20 if args.quick else 50
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), games: {len(paths)}, "
           f"steps per run: {n_steps}")
     best = {}
-    for mode, render in (("symbolic", False), ("text", False), ("image", True)):
+    for mode in ("symbolic", "text", "image"):
         for b in batches:
             if args.quick and mode == "image" and b > 1024:
                 continue
-            sps = bench_twin(games, mode, b, n_steps, render)
+            sps = bench_twin(games, mode, b, n_steps)
             best[mode] = max(best.get(mode, 0.0), sps)
             print(f"twin {mode:8s} batch {b:5d}: {sps:12.0f} steps/s", flush=True)
     if real_engine_available():

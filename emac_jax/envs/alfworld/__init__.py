@@ -11,11 +11,19 @@ goal), `vocab`, `scene` (limits and arrays), `commands` (id layout, admissible m
 
 from .commands import KINDS, Layout, admissible_commands, admissible_mask, command_text
 from .engine import GameState, game_step, goal_reached, init_game, intro_text
-from .env import AlfState, AlfworldEnv
-from .host import AlfworldTextEnv
 from .pddl import GameFormatError, parse_game_file
 from .scene import GameSet, Limits, Scene, SceneLimitError, TextSpec, load_games
 from .vocab import Vocab
+
+_LAZY = {"AlfState": ".env", "AlfworldEnv": ".env", "AlfworldTextEnv": ".host"}
+
+
+def __getattr__(name):
+    """The env classes need Brax (the protocol's State); they load on first use, so the pure engine does not."""
+    if name in _LAZY:
+        import importlib
+        return getattr(importlib.import_module(_LAZY[name], __name__), name)
+    raise AttributeError(name)
 
 __all__ = ["KINDS", "Layout", "admissible_commands", "admissible_mask", "command_text", "GameState", "game_step",
            "goal_reached", "init_game", "intro_text", "AlfState", "AlfworldEnv", "AlfworldTextEnv", "GameFormatError",

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from .commands import admissible_commands
-from .env import AlfworldEnv
+
 from .scene import GameSet
 
 __all__ = ["RealEngine", "Divergence", "compare_game", "divergence_summary", "real_engine_available",
@@ -68,7 +68,7 @@ class Divergence:
 
 
 class _Twin:
-    def __init__(self, env: AlfworldEnv, games: GameSet, i: int, step_fn):
+    def __init__(self, env, games: GameSet, i: int, step_fn):
         self.env, self.games, self.i, self.step_fn = env, games, i, step_fn
         self.state = env.reset_to(env.scene(i))
 
@@ -88,7 +88,7 @@ class _Twin:
         return self.view()
 
 
-def compare_game(env: AlfworldEnv, games: GameSet, i: int, *, walkthrough=(), seed: int = 0, n_random: int = 40,
+def compare_game(env, games: GameSet, i: int, *, walkthrough=(), seed: int = 0, n_random: int = 40,
                  invalid_rate: float = 0.1, interact_rate: float = 0.5, step_fn=None):
     """Plays game i in both engines (walkthrough, then random) and returns (list of Divergence, steps compared).
 
