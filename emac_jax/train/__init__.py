@@ -1,1 +1,1 @@
-"""Training steps of EMAC+ (pure, jittable): the VLM's DPO step (`emac_jax.train.dpo`)."""
+"""Training of EMAC+ (pure, jittable): the VLM's DPO step (`dpo`), the aggregated dataset D (`buffer`)."""
