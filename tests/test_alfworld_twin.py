@@ -171,3 +171,23 @@ def test_one_compilation_serves_any_mix_of_games(sample):
         state = jax.vmap(env.reset_to)(scenes)
         step(state, jnp.zeros((4,), jnp.int32))
     assert step._cache_size() == 1
+
+
+@needs_data
+def test_brax_wrappers_compose(sample):
+    from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
+
+    from emac_jax.envs.alfworld import AlfworldEnv
+    env = AlfworldEnv(sample, render=False)
+    wrapped = AutoResetWrapper(VmapWrapper(EpisodeWrapper(env, episode_length=3, action_repeat=1)))
+    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 4))
+    step = jax.jit(wrapped.step)
+    look = jnp.full((4,), env.layout.id("look"), jnp.int32)
+    dones, steps = [], []
+    for _ in range(4):
+        state = step(state, look)
+        dones.append(np.asarray(state.done))
+        steps.append(np.asarray(state.pipeline_state.steps))
+    np.testing.assert_array_equal(np.stack(dones)[:, 0], [0, 0, 1, 0])   # truncated after 3 steps
+    np.testing.assert_array_equal(np.stack(steps)[:, 0], [1, 2, 0, 1])   # auto-reset to the first state
+    assert bool(jnp.all(state.info["valid"]))

@@ -92,6 +92,7 @@ class AlfworldEnv:
                           task=ps.scene.task, task_len=ps.scene.task_len, admissible=adm)
         won = gs.won.astype(jnp.float32)
         reward = won - ps.game.won.astype(jnp.float32)
-        return State(pipeline_state=AlfState(scene=ps.scene, game=gs, steps=ps.steps + 1), obs=obs, reward=reward,
-                     done=won, metrics={"won": won},
-                     info={"valid": ok, "text_overflow": n > self.limits.max_text})
+        # keep every info/metrics key (Brax wrappers store theirs there), update ours
+        return state.replace(pipeline_state=AlfState(scene=ps.scene, game=gs, steps=ps.steps + 1), obs=obs,
+                             reward=reward, done=won, metrics={**state.metrics, "won": won},
+                             info={**state.info, "valid": ok, "text_overflow": n > self.limits.max_text})
