@@ -1,0 +1,83 @@
+"""The expert's LoRA fine-tune on its verified replans (Eq. 3): only the adapters train; base weights stay frozen.
+
+    tx = optim.adamw(2e-4, total_steps=40 * steps_per_epoch, warmup_steps=12)   # the paper's LoRA rows
+    step = make_finetune_step(expert_model, tx)
+    adapters, opt_state, metrics = jax.jit(step, donate_argnums=(0, 1))(adapters, opt_state, batch, params)
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from emac_jax import _checks
+from emac_jax.lora import LoraAdapters, with_lora
+from emac_jax.losses import token_logprobs
+from emac_jax.nn.decoder import DecoderLM
+
+__all__ = ["PlanBatch", "make_finetune_step"]
+
+
+@struct.dataclass
+class PlanBatch:
+    """B prompts (state s_t, goal g, memory) each followed by its corrected plan x*_a, right-padded.
+
+    Attributes:
+      tokens: int32[B, T], unshifted.
+      attention: bool[B, T], False on padding.
+      plan_mask: bool[B, T], True exactly on the corrected plan's tokens (the ones Eq. 3 scores).
+      weight: float32[B], 1 for real rows, 0 for empty slots of a fixed-size batch.
+    """
+
+    tokens: jax.Array
+    attention: jax.Array
+    plan_mask: jax.Array
+    weight: jax.Array
+
+    def validate(self) -> None:
+        fn = "PlanBatch"
+        b, t = _checks.check_rank(fn, "tokens", self.tokens, 2, "int32[B, T]")
+        _checks.check_integer(fn, "tokens", self.tokens, "int32[B, T]")
+        _checks.check_shape(fn, "attention", self.attention, (b, t), "bool[B, T]", "the shape of `tokens`")
+        _checks.check_shape(fn, "plan_mask", self.plan_mask, (b, t), "bool[B, T]", "the shape of `tokens`")
+        _checks.check_shape(fn, "weight", self.weight, (b,), "float32[B]", "the batch of `tokens`")
+
+
+def plan_logprobs(model: DecoderLM, params, adapters: LoraAdapters | None, batch: PlanBatch, dropout_rng=None):
+    """Per-row summed log-probability of the plan tokens and their count: `(float32[B], float32[B])`."""
+    batch.validate()
+    logits, _ = with_lora(model.apply)(params, adapters, batch.tokens, batch.attention, dropout_rng=dropout_rng)
+    mask = (batch.plan_mask & batch.attention)[:, 1:].astype(jnp.float32)
+    logp = token_logprobs(logits[:, :-1], batch.tokens[:, 1:])
+    return jnp.sum(logp * mask, axis=-1), jnp.sum(mask, axis=-1)
+
+
+def make_finetune_step(model: DecoderLM, optimizer: optax.GradientTransformation, *, average: bool = False
+                       ) -> Callable:
+    """`step(adapters, opt_state, batch, params, dropout_rng=None) -> (adapters, opt_state, metrics)`.
+
+    The loss is Eq. 3, `-sum_i log P(x*_{a,i} | s_t, g, x*_{a,<i})`, averaged over the rows with weight > 0
+    (per-token averaged within a row when `average`). Gradients exist for the adapters only; `params` (the frozen
+    base LM) is an argument rather than a closed-over constant so that large models are not baked into the program.
+    """
+
+    def step(adapters: LoraAdapters, opt_state, batch: PlanBatch, params, dropout_rng=None):
+        w = batch.weight.astype(jnp.float32)
+
+        def loss_fn(ad):
+            lp, n = plan_logprobs(model, params, ad, batch, dropout_rng)
+            nll = -lp / jnp.maximum(n, 1.0) if average else -lp
+            return jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0), n
+
+        (loss, n), grads = jax.value_and_grad(loss_fn, has_aux=True)(adapters)
+        updates, opt_state = optimizer.update(grads, opt_state, adapters)
+        adapters = optax.apply_updates(adapters, updates)
+        metrics = {"lora/loss": loss, "lora/grad_norm": optax.tree.norm(grads),
+                   "lora/plan_tokens": jnp.sum(n * (w > 0))}
+        return adapters, opt_state, metrics
+
+    return step
