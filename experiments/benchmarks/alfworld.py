@@ -62,9 +62,9 @@ def _make_run(games, mode, n_steps):
             gs, adm, acc = c
             a = sample(k, adm)
             if mode == "symbolic":
-                gs, adm, _ = symbolic_step(scene, gs, a, layout)
+                gs, adm, _ = symbolic_step(scene, gs, a, layout, adm=adm)
                 return (gs, adm, acc + gs.won), None
-            gs, text, n, adm, _ = game_step(scene, gs, a, spec, layout)
+            gs, text, n, adm, _ = game_step(scene, gs, a, spec, layout, adm=adm)
             acc = acc + n + jnp.sum(text)  # consume every token (no dead-code elimination)
             if mode == "image":
                 acc = acc + jnp.sum(render_image(scene, gs, size=size).astype(jnp.int32))

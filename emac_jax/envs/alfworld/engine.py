@@ -243,26 +243,30 @@ def _resolve(scene: Scene, gs: GameState, action, layout: Layout):
     return kind, o_arg, r, o
 
 
-def symbolic_step(scene: Scene, gs: GameState, action, layout: Layout):
-    """The rules only (no text): (new GameState, admissible bool[A], valid bool[])."""
-    ok = admissible_mask(scene, gs, layout)[action]
+def symbolic_step(scene: Scene, gs: GameState, action, layout: Layout, adm=None):
+    """The rules only (no text): (new GameState, admissible bool[A], valid bool[]).
+
+    `adm`: the admissible mask of `gs` if the caller has it (the previous step's output), saving its recomputation.
+    """
+    ok = (admissible_mask(scene, gs, layout) if adm is None else adm)[action]
     kind, o_arg, r, _ = _resolve(scene, gs, action, layout)
     new = _apply(scene, gs, kind, o_arg, r, ok)
     new = new.replace(won=_goal_after(scene, gs, new, kind, o_arg, ok, layout.limits.max_memberships))
     return new, admissible_mask(scene, new, layout), ok
 
 
-def game_step(scene: Scene, gs: GameState, action, spec: TextSpec, layout: Layout):
+def game_step(scene: Scene, gs: GameState, action, spec: TextSpec, layout: Layout, adm=None):
     """One command.
 
     Args:
       scene: one game's `Scene`; gs: its `GameState`; action: int32[] command id.
       spec: the batch's `TextSpec` (static); layout: the command `Layout` (static).
+      adm: bool[A], the admissible mask of `gs` if the caller has it (else recomputed).
     Returns:
       (new GameState, text int32[L], text_len int32[], admissible bool[A], valid bool[] the command was admissible).
     """
     lim = layout.limits
-    ok = admissible_mask(scene, gs, layout)[action]
+    ok = (admissible_mask(scene, gs, layout) if adm is None else adm)[action]
     kind, o_arg, r, o = _resolve(scene, gs, action, layout)
     held_before = jnp.maximum(gs.held, 0)
     new = _apply(scene, gs, kind, o_arg, r, ok)

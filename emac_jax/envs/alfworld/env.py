@@ -87,7 +87,7 @@ class AlfworldEnv:
         """One command id. reward 1 on the step that wins; done once won (stays 1)."""
         ps = state.pipeline_state
         gs, text, n, adm, ok = game_step(ps.scene, ps.game, jnp.asarray(action, jnp.int32), self.text_spec,
-                                         self.layout)
+                                         self.layout, adm=state.obs.admissible)
         obs = Observation(image=self._image(ps.scene, gs), text=text, text_len=jnp.minimum(n, self.limits.max_text),
                           task=ps.scene.task, task_len=ps.scene.task_len, admissible=adm)
         won = gs.won.astype(jnp.float32)
