@@ -1,0 +1,114 @@
+"""Checkpoints: orbax's `CheckpointManager` with the run's config saved beside every step, and config cache keys.
+
+    ckpt = Checkpointer(run_dir / "checkpoints", config=config, max_to_keep=3)
+    ckpt.save(step, state)                  # state: any pytree of arrays (params, opt_state, buffers, PRNG keys)
+    state = ckpt.restore(abstract_state)    # the latest complete step; None when there is none
+    key = cache_key(config)                 # a stable hash: "built on first use, reused when the config matches"
+
+Saves are atomic (orbax writes a temporary directory and renames it when complete), so a run killed during a
+save resumes from the last complete step. `restore` checks that the saved config matches the running one and
+that the saved tree matches `abstract_state`, and says what differs otherwise.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+__all__ = ["Checkpointer", "CheckpointMismatchError", "cache_key", "config_to_dict"]
+
+
+class CheckpointMismatchError(ValueError):
+    """A checkpoint that does not fit the running code or config."""
+
+
+def config_to_dict(config: Any) -> Any:
+    """A JSON-able copy of a config: ml_collections.ConfigDict, dataclass, dict, or plain values."""
+    if hasattr(config, "to_dict"):
+        config = config.to_dict()
+    import dataclasses
+
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        config = dataclasses.asdict(config)
+    if isinstance(config, dict):
+        return {str(k): config_to_dict(v) for k, v in sorted(config.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(config, (list, tuple)):
+        return [config_to_dict(v) for v in config]
+    if isinstance(config, (np.integer, np.floating)):
+        return config.item()
+    if config is None or isinstance(config, (bool, int, float, str)):
+        return config
+    return repr(config)
+
+
+def cache_key(config: Any, length: int = 16) -> str:
+    """A short stable hash of a config (sorted JSON), for caching built stages by config."""
+    blob = json.dumps(config_to_dict(config), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:length]
+
+
+class Checkpointer:
+    """Keeps the last `max_to_keep` steps of a pytree state in `directory`, each with `config.json` beside it."""
+
+    def __init__(self, directory, *, config: Any = None, max_to_keep: int | None = 3):
+        self.directory = pathlib.Path(directory).absolute()
+        self.config = None if config is None else config_to_dict(config)
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                               enable_async_checkpointing=False, cleanup_tmp_directories=True)
+        self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "config"))
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._manager.all_steps())
+
+    def save(self, step: int, state: Any, *, force: bool = True) -> None:
+        """Writes `state` (device arrays are fetched) and the config as step `step`, atomically."""
+        args = {"state": ocp.args.StandardSave(state)}
+        if self.config is not None:
+            args["config"] = ocp.args.JsonSave(self.config)
+        self._manager.save(step, args=ocp.args.Composite(**args), force=force)
+        self._manager.wait_until_finished()
+
+    def restore(self, abstract_state: Any, step: int | None = None) -> Any:
+        """The state at `step` (default: the latest complete one) shaped like `abstract_state`, or None if absent.
+
+        Raises `CheckpointMismatchError` when the saved config differs from this run's, or the saved tree does not
+        fit `abstract_state` (e.g. another preset, or a checkpoint of another stage).
+        """
+        step = self.latest_step() if step is None else step
+        if step is None:
+            return None
+        path = self.directory / str(step)
+        if self.config is not None:
+            saved = self._manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+            if saved != self.config:
+                diff = _diff(saved, self.config)
+                raise CheckpointMismatchError(
+                    f"checkpoint {path} was written with another config ({diff}). Use a fresh run directory, or "
+                    "pass the config it was written with.")
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), getattr(x, "dtype", np.asarray(x).dtype))
+                                if not isinstance(x, jax.ShapeDtypeStruct) else x, abstract_state)
+        try:
+            restored = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+        except (ValueError, KeyError, TypeError) as e:
+            raise CheckpointMismatchError(f"checkpoint {path} does not fit the expected state: {e}") from e
+        return restored["state"]
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+def _diff(saved: Any, current: Any, prefix: str = "") -> str:
+    if isinstance(saved, dict) and isinstance(current, dict):
+        for k in sorted(set(saved) | set(current)):
+            if saved.get(k, "<missing>") != current.get(k, "<missing>"):
+                return _diff(saved.get(k, "<missing>"), current.get(k, "<missing>"), f"{prefix}{k}.")
+    return f"{prefix.rstrip('.') or 'config'}: saved {saved!r}, now {current!r}"

@@ -1,0 +1,69 @@
+"""Checkpointer: round trip, keep-last-k, atomic saves, config and tree mismatches named."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from emac_jax import lora, optim
+from emac_jax.nn import DecoderLM, get_preset
+from emac_jax.train.checkpoint import Checkpointer, CheckpointMismatchError, cache_key
+
+
+def _state():
+    cfg = get_preset("tiny").lm
+    params = jax.jit(DecoderLM(cfg).init)(jax.random.key(0), jnp.ones((1, 4), jnp.int32))["params"]
+    adapters = lora.lora_init(jax.random.key(1), params)
+    tx = optim.adamw(1e-3, total_steps=10)
+    return {"params": params, "adapters": adapters, "opt": tx.init(adapters), "step": jnp.int32(3),
+            "key": jax.random.key_data(jax.random.key(5))}
+
+
+def _same(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+
+
+def test_round_trip_keep_last_and_config(tmp_path):
+    state = _state()
+    config = {"preset": "tiny", "lr": 1e-3}
+    ck = Checkpointer(tmp_path / "ckpt", config=config, max_to_keep=2)
+    assert ck.restore(state) is None
+    for step in (1, 2, 3):
+        ck.save(step, state)
+    assert ck.all_steps() == [2, 3] and ck.latest_step() == 3
+    assert (tmp_path / "ckpt" / "3" / "config").exists()
+    _same(ck.restore(state), state)
+    # a second process (a resumed run) sees the same
+    _same(Checkpointer(tmp_path / "ckpt", config=config).restore(jax.eval_shape(lambda: state)), state)
+
+
+def test_incomplete_save_is_ignored(tmp_path):
+    state = _state()
+    ck = Checkpointer(tmp_path / "ckpt", config={"a": 1})
+    ck.save(1, state)
+    # what a kill during a save leaves: orbax's temporary directory for step 2, never renamed
+    (tmp_path / "ckpt" / "2.orbax-checkpoint-tmp-1234").mkdir()
+    again = Checkpointer(tmp_path / "ckpt", config={"a": 1})
+    assert again.latest_step() == 1
+    _same(again.restore(state), state)
+
+
+def test_mismatches_are_named(tmp_path):
+    state = _state()
+    Checkpointer(tmp_path / "c", config={"preset": "tiny", "lr": 1e-3}).save(1, state)
+    with pytest.raises(CheckpointMismatchError, match="lr: saved 0.001, now 0.01"):
+        Checkpointer(tmp_path / "c", config={"preset": "tiny", "lr": 1e-2}).restore(state)
+    other = dict(state, params=jax.tree.map(lambda x: jnp.zeros((*x.shape[:-1], x.shape[-1] + 1)), state["params"]))
+    with pytest.raises(CheckpointMismatchError, match="does not fit"):
+        Checkpointer(tmp_path / "c", config={"preset": "tiny", "lr": 1e-3}).restore(other)
+
+
+def test_cache_key_is_stable_and_sensitive():
+    a = get_preset("tiny")
+    assert cache_key(a) == cache_key(get_preset("tiny"))
+    assert cache_key(a) != cache_key(dataclasses.replace(a, lm=dataclasses.replace(a.lm, num_layers=3)))
+    assert cache_key({"x": 1, "y": 2}) == cache_key({"y": 2, "x": 1})
