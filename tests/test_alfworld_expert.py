@@ -59,7 +59,7 @@ def test_searching_expert_is_valid_and_mostly_succeeds(real):
         by_type[info.goal.kind].append(w)
     print(f"searching expert: success {won[:, -1].mean():.4f}")
     assert valid.all()
-    assert won[:, -1].mean() >= 0.8
+    assert won[:, -1].mean() >= 0.95
     # it must search: on average it needs more steps than the privileged expert
     _, won_p, _ = _run(env, games.scenes, searching=False)
     both = won[:, -1] & won_p[:, -1]

@@ -119,10 +119,12 @@ def init_search(scene: Scene) -> SearchCarry:
 
 
 def search_prior(scene: Scene):
-    """float32[R] search priority (higher first): receptacles of the goal type and closed ones (cabinets,
-    drawers, fridges hide objects) before open surfaces; ties by index."""
+    """float32[R] search priority (higher first): open surfaces (one step to see) before closed receptacles (two
+    steps), fridges and microwaves first among those (food hides there), goal receptacles last (the object is
+    rarely already where it must go); ties by index."""
     R = scene.recep_valid.shape[0]
-    return (scene.recep_goal * 0.5 + scene.recep_openable * 1.0 - jnp.arange(R) * 1e-3).astype(jnp.float32)
+    cheap = ~scene.recep_openable * 1.0 + (scene.recep_fridge | scene.recep_microwave) * 0.5
+    return (cheap - scene.recep_goal * 0.25 - jnp.arange(R) * 1e-3).astype(jnp.float32)
 
 
 def searching_policy(carry: SearchCarry, scene: Scene, gs, layout: Layout):
