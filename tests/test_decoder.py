@@ -17,7 +17,7 @@ CFG = get_preset("tiny").lm
 def lm():
     model = DecoderLM(CFG)
     tokens = jax.random.randint(jax.random.key(0), (3, 10), 1, CFG.vocab_size)
-    params = model.init(jax.random.key(1), tokens)["params"]
+    params = jax.jit(model.init)(jax.random.key(1), tokens)["params"]
     return model, params, tokens
 
 
@@ -73,12 +73,9 @@ def test_greedy_generation_matches_argmax_of_full_forward(lm):
     model, params, tokens = lm
     prompt = tokens[:, :4]
     gen, lengths = lm_generate(model, params, prompt, max_new_tokens=5)
-    seq = prompt
-    for i in range(5):
-        logits, _ = model.apply({"params": params}, seq)
-        nxt = jnp.argmax(logits[:, -1], -1)
-        np.testing.assert_array_equal(np.asarray(gen[:, i]), np.asarray(nxt))
-        seq = jnp.concatenate([seq, nxt[:, None].astype(seq.dtype)], 1)
+    # teacher forcing on the generated sequence: each generated token is the argmax of the full (uncached) pass
+    logits, _ = jax.jit(model.apply)({"params": params}, jnp.concatenate([prompt, gen], 1))
+    np.testing.assert_array_equal(np.asarray(gen), np.asarray(jnp.argmax(logits[:, 3:-1], -1)))
     np.testing.assert_array_equal(np.asarray(lengths), 5)
 
 

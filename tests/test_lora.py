@@ -32,7 +32,7 @@ def lm():
     cfg = get_preset("tiny").lm
     model = DecoderLM(cfg)
     tokens = jax.random.randint(jax.random.key(0), (2, 12), 0, cfg.vocab_size)
-    params = model.init(jax.random.key(1), tokens)["params"]
+    params = jax.jit(model.init)(jax.random.key(1), tokens)["params"]
     return model, params, tokens
 
 

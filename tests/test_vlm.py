@@ -74,14 +74,11 @@ def test_generation_matches_full_forward_and_beam(vlm):
     prompt = jnp.array([[0, 5, 6, 7], [5, 6, 9, 7]])
     mask = jnp.array([[False, True, True, True], [True, True, True, True]])
     gen, _ = jax.jit(lambda p, i, t, m: vlm_generate(model, p, i, t, m, max_new_tokens=4))(params, img, prompt, mask)
-    seq, seq_mask = prompt, mask
-    forward = jax.jit(model.apply)
-    for i in range(4):
-        logits = forward({"params": params}, img, seq, seq_mask)
-        nxt = jnp.argmax(logits[:, -1], -1)
-        np.testing.assert_array_equal(np.asarray(gen[:, i]), np.asarray(nxt))
-        seq = jnp.concatenate([seq, nxt[:, None].astype(seq.dtype)], 1)
-        seq_mask = jnp.concatenate([seq_mask, jnp.ones((2, 1), bool)], 1)
+    # teacher forcing: each generated token is the argmax of the full (uncached) pass over prompt + generation
+    seq = jnp.concatenate([prompt, gen], 1)
+    seq_mask = jnp.concatenate([mask, jnp.ones((2, 4), bool)], 1)
+    logits = jax.jit(model.apply)({"params": params}, img, seq, seq_mask)
+    np.testing.assert_array_equal(np.asarray(gen), np.asarray(jnp.argmax(logits[:, 3:-1], -1)))
     beams, _ = vlm_beam_search(model, params, img, prompt, mask, beam_size=1, max_new_tokens=4)
     np.testing.assert_array_equal(np.asarray(beams[:, 0]), np.asarray(gen))
 
