@@ -191,3 +191,51 @@ def test_brax_wrappers_compose(sample):
     np.testing.assert_array_equal(np.stack(dones)[:, 0], [0, 0, 1, 0])   # truncated after 3 steps
     np.testing.assert_array_equal(np.stack(steps)[:, 0], [1, 2, 0, 1])   # auto-reset to the first state
     assert bool(jnp.all(state.info["valid"]))
+
+
+@needs_data
+def test_hidden_dynamics_sticky_and_slip(sample):
+    from emac_jax.envs.alfworld import AlfworldEnv
+    from emac_jax.envs.alfworld.dynamics import HiddenDynamics, sticky_mask
+
+    env = AlfworldEnv(sample, render=False)
+    lay = env.layout
+    # find a game with a sticky receptacle
+    for i in range(len(sample)):
+        sticky = np.flatnonzero(np.asarray(sticky_mask(env.scene(i))))
+        if len(sticky):
+            break
+    r = int(sticky[0])
+    dyn = HiddenDynamics(env, sticky=True, slip_every=2)
+    step = jax.jit(dyn.step)
+    state = dyn.reset_to(env.scene(i))
+    state = step(state, jnp.int32(lay.id("goto", r)))
+    text = lambda s: sample.vocab.decode(s.obs.text, s.obs.text_len)  # noqa: E731
+    state = step(state, jnp.int32(lay.id("open", r)))
+    assert text(state) == "Nothing happens." and not bool(state.pipeline_state.game.opened[r])
+    state = step(state, jnp.int32(lay.id("open", r)))
+    assert text(state).startswith("You open the ") and bool(state.pipeline_state.game.opened[r])
+    # off by default: the plain env opens at once
+    plain = env.reset_to(env.scene(i))
+    plain = env.step(env.step(plain, jnp.int32(lay.id("goto", r))), jnp.int32(lay.id("open", r)))
+    assert bool(plain.pipeline_state.game.opened[r])
+    # slipping: with slip_every=2 the second take of an episode fails
+    takes, rng = [], np.random.default_rng(0)
+    for _ in range(200):
+        ids = np.flatnonzero(np.asarray(state.obs.admissible))
+        by = {}
+        for a in ids:
+            by.setdefault(lay.split_host(int(a))[0], []).append(int(a))
+        if "put" in by:
+            state = step(state, jnp.int32(by["put"][0]))
+        elif "take" in by:
+            before = int(state.pipeline_state.game.held)
+            state = step(state, jnp.int32(by["take"][0]))
+            takes.append(int(state.pipeline_state.game.held) != before)
+        elif "open" in by:
+            state = step(state, jnp.int32(by["open"][0]))
+        else:
+            state = step(state, jnp.int32(rng.choice(by["goto"])))
+        if len(takes) >= 4:
+            break
+    assert takes == [True, False, True, False]
