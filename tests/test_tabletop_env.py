@@ -19,7 +19,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def fns(env):
-    return jax.jit(env.reset), jax.jit(env.step), jax.jit(env.physics_step)
+    return jax.jit(env.reset), jax.jit(env.step), None
 
 
 def _pairs(model):
@@ -79,31 +79,44 @@ def test_mjx_step_matches_mujoco_cpu(env, fns):
 
 
 def test_grasp_lift_release(env, fns):
-    reset, _, pstep = fns
+    """Continuous actions: go above a block, down, close, lift (it comes along), open (it falls back)."""
+    reset, step, _ = fns
     state = reset(jax.random.PRNGKey(3))
-    data = state.pipeline_state
     info = env.info
+    data = state.pipeline_state
     i = int(np.argmax(np.asarray(physics.present(data, info))))
     p = np.asarray(physics.object_pos(data, info)[i])
     top = p[2] + info.obj_half[i, 2]
     above = np.array([p[0], p[1], top + scene.TIP_RADIUS + 0.05], np.float32)
     at = np.array([p[0], p[1], top + scene.TIP_RADIUS + 0.002], np.float32)
-    tip = np.asarray(physics.tip_pos(data, info))
-    for tgt, g, n in ((above, False, 30), (at, False, 10), (at, True, 3), (above + [0, 0, 0.08], True, 30)):
-        for k in range(n):  # move in a straight line, as a controller would
-            data = pstep(data, jnp.asarray(tip + (tgt - tip) * (k + 1) / n), jnp.bool_(g))
-        tip = tgt
+    lifted = above + np.array([0, 0, 0.08], np.float32)
+    scale = env.config.action_scale
+
+    def go(state, target, grip, n):
+        for _ in range(n):
+            tip = np.asarray(physics.tip_pos(state.pipeline_state, info))
+            a = np.append(np.clip((target - tip) / scale, -1, 1), 1.0 if grip else -1.0)
+            state = step(state, jnp.asarray(a, jnp.float32))
+        return state
+
+    state = go(state, above, False, 25)
+    state = go(state, at, False, 6)
+    state = go(state, at, True, 2)
+    state = go(state, lifted, True, 12)
+    data = state.pipeline_state
     assert int(physics.held_object(data, info)) == i
+    assert float(state.obs[3]) == 1.0  # the observation says it holds something
     z_held = float(physics.object_pos(data, info)[i, 2])
     assert z_held > p[2] + 0.1  # lifted with the tip
-    np.testing.assert_allclose(z_held, above[2] + 0.08 - info.tip_offset[i], atol=0.01)
-    for _ in range(60):
-        data = pstep(data, jnp.asarray(above + [0, 0, 0.08]), jnp.bool_(False))
+    np.testing.assert_allclose(z_held, lifted[2] - info.tip_offset[i], atol=0.01)
+    state = go(state, lifted, False, 40)
+    data = state.pipeline_state
     assert int(physics.held_object(data, info)) == -1
     np.testing.assert_allclose(float(physics.object_pos(data, info)[i, 2]), p[2], atol=3e-3)  # fell back down
     # Closing the gripper in the air grasps nothing.
-    data = pstep(data, jnp.asarray(above + [0.1, 0, 0.1]), jnp.bool_(True))
-    assert int(physics.held_object(data, info)) == -1
+    state = go(state, lifted, True, 2)
+    assert int(physics.held_object(state.pipeline_state, info)) == -1
+    assert float(state.metrics["lift"]) >= 0.0
 
 
 def test_brax_training_wrap_and_vmap(env, fns):
@@ -122,8 +135,7 @@ def test_brax_training_wrap_and_vmap(env, fns):
     np.testing.assert_array_equal(np.asarray(s.info["steps"]), [1, 1])  # a new episode
     # The vmapped reset equals resets one by one (same keys).
     for b in range(2):
-        single = reset(keys[b])
-        np.testing.assert_allclose(np.asarray(single.obs), np.asarray(jax.jit(w.reset)(keys).obs[b]), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(reset(keys[b]).obs), obs0[b], atol=1e-6)
 
 
 def test_config_errors_name_the_key():

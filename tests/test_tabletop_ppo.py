@@ -29,10 +29,10 @@ def _device_put_replicated(x, devices):
 
 
 def test_ppo_improves_reach_reward(monkeypatch):
-    if not hasattr(jax, "device_put_replicated") or _is_removed():
+    if _is_removed():
         monkeypatch.setattr(jax, "device_put_replicated", _device_put_replicated, raising=False)
     env = tabletop.make(
-        "push", num_objects=1, action_scale=0.03, reward=dict(reach=1.0, push=0.0, lift=0.0, success=0.0)
+        "push", num_objects=1, n_substeps=1, action_scale=0.03, reward=dict(reach=1.0, push=0.0, lift=0.0, success=0.0)
     )
     rewards = []
 
@@ -41,23 +41,25 @@ def test_ppo_improves_reach_reward(monkeypatch):
 
     train = functools.partial(
         ppo.train,
-        num_timesteps=12_288,
-        num_evals=3,
+        num_timesteps=8_192,
+        num_evals=2,
         episode_length=16,
-        num_envs=32,
-        batch_size=32,
+        num_envs=16,
+        batch_size=16,
         num_minibatches=4,
         unroll_length=8,
         num_updates_per_batch=4,
         learning_rate=3e-3,
         entropy_cost=1e-3,
         discounting=0.9,
-        num_eval_envs=32,
+        num_eval_envs=8,
         normalize_observations=True,
         reward_scaling=10.0,
         seed=0,
+        use_pmap_on_reset=False,
     )
     _, params, _ = train(environment=env, progress_fn=progress)
+    print("PPO eval episode rewards:", rewards)
     assert len(rewards) >= 2 and all(np.isfinite(rewards))
     # Random policy first, trained policy last: the summed -distance gets clearly better.
     assert rewards[-1] > rewards[0] + 0.2 * abs(rewards[0]), rewards

@@ -93,7 +93,7 @@ class TabletopEnv(Env):
         )
 
     def observation(self, data: mjx.Data, info: dict) -> jax.Array:
-        """float32[8 + 4 N]: tip (3), gripper closed (1), target centre (3), goal (2)... see below.
+        """float32[9 + 4 N], the low-level observation.
 
         Layout: tip xyz (3), holding anything (1), target xyz minus tip (3), goal xy minus target xy (2),
         for each object its xyz (3 N) and whether it is held (N); parked objects read as zeros.

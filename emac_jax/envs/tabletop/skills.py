@@ -55,15 +55,24 @@ _CORNER_XY = np.array([[-1, 1], [1, 1], [-1, -1], [1, -1]], np.float32) * np.arr
 )
 _DIR_XY = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]], np.float32)
 
-# Segment lengths (control steps) per kind: pick-and-place style vs push style.
+# Segment lengths (control steps) per kind: pick only, pick-and-place, pushes, drawer.
+_PICK = (18, 10, 4, 10, 2, 2, 2, 2)
 _PP = (16, 10, 4, 10, 30, 10, 4, 10)
 _PUSH = (18, 10, 2, 52, 8, 2, 2, 2)
-_DUR = np.array(
-    [(18, 10, 4, 10, 2, 2, 2, 2) if k in ("pick", "open", "close") else (_PUSH if k.startswith("push") or k == "knock" else _PP)
-     for k in KINDS],
-    np.int32,
-)
-_DUR[K["open"]] = _DUR[K["close"]] = (18, 10, 4, 30, 4, 10, 2, 2)
+_DRAWER = (18, 10, 4, 30, 4, 10, 2, 2)
+
+
+def _durations(kind: str) -> tuple[int, ...]:
+    if kind == "pick":
+        return _PICK
+    if kind in ("open", "close"):
+        return _DRAWER
+    if kind.startswith("push") or kind == "knock":
+        return _PUSH
+    return _PP
+
+
+_DUR = np.array([_durations(k) for k in KINDS], np.int32)
 assert (_DUR.sum(-1) <= SKILL_STEPS).all()
 
 

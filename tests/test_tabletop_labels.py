@@ -1,0 +1,123 @@
+"""Manipulation affordance / failure-detection labels and pushing-task success, from hand-made physics states
+(no skill compile: only the label functions are jitted)."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from emac_jax.envs.tabletop import domains, layout, scene, skills, tasks
+
+_LYING = layout._Q_LYING
+
+
+def _state(domain, setup, bowl=(0.0, -0.15, 0.0), drawer=0.0):
+    model, info = scene.build_scene(domains.scene_spec(domain))
+    d = mujoco.MjData(model)
+    for i, (p, q) in setup.items():
+        a = info.obj_qadr[i]
+        d.qpos[a : a + 3] = p
+        d.qpos[a + 3 : a + 7] = q
+    if len(info.bowl_mocap):
+        d.mocap_pos[info.bowl_mocap[0]] = bowl
+    if info.drawer_qadr >= 0:
+        d.qpos[info.drawer_qadr] = drawer
+    mujoco.mj_forward(model, d)
+    return model, info, mjx.put_data(model, d)
+
+
+UP = (1.0, 0.0, 0.0, 0.0)
+
+
+@pytest.fixture(scope="module")
+def manip():
+    setup = {
+        0: ((0.0, -0.15, 0.027), UP),  # red block in the bowl
+        1: ((-0.2, 0.05, 0.018), UP),  # blue block on the table
+        2: ((-0.2, 0.05, 0.036 + 0.018), UP),  # green cube on the blue block
+        3: ((0.1, -0.15, 0.05), UP),  # yellow can standing
+        4: ((-0.1, 0.08, 0.016), tuple(_LYING)),  # white can lying
+    }
+    return _state("manipulation", setup)
+
+
+def test_affordance_labels(manip):
+    model, info, data = manip
+    d = skills.make_dictionary(info, "manipulation")
+    aff = np.asarray(jax.jit(lambda x: tasks.affordance(x, info, jnp.asarray(d.table)))(data))
+    lab = dict(zip(d.texts, aff))
+    assert lab["knock the yellow can over"] and not lab["place the yellow can upright"]
+    assert lab["place the white can upright"] and not lab["knock the white can over"]
+    assert lab["open the drawer"] and not lab["close the drawer"]
+    assert lab["pick the red block from the bowl and place it on the table"]
+    assert not lab["pick the blue block from the bowl and place it on the table"]
+    assert not lab["place the red block into the drawer"]  # the drawer is closed
+    assert not lab["place the red block into the bowl"]  # already there
+    assert not lab["place the blue block into the bowl"]  # covered by the green cube
+    assert not lab["pick the blue block"]  # the green cube is on it
+    assert lab["pick the green cube"] and lab["move the green cube near the yellow can"]
+
+
+def test_failure_detection_labels(manip):
+    model, info, data = manip
+    d = skills.make_dictionary(info, "manipulation")
+    pos0 = np.asarray(data.xpos[info.obj_body])
+    cont0 = skills.containment(data, info)
+    np.testing.assert_array_equal(np.asarray(cont0)[:, 0], [True, False, False, False, False])
+    # After: yellow can knocked over, red block out of the bowl onto the table, drawer opened.
+    setup = {
+        0: ((0.2, -0.1, 0.02), UP),
+        1: ((-0.2, 0.05, 0.018), UP),
+        2: ((-0.2, 0.05, 0.036 + 0.018), UP),
+        3: ((0.1, -0.15, 0.017), tuple(_LYING)),
+        4: ((-0.1, 0.08, 0.016), tuple(_LYING)),
+    }
+    _, _, after = _state("manipulation", setup, drawer=0.12)
+    ok = jax.jit(lambda e: skills.succeeded(jnp.asarray(pos0), cont0, after, info, e))
+
+    def lab(t):
+        return bool(ok(jnp.asarray(d.table[d.id(t)])))
+
+    assert lab("knock the yellow can over") and not lab("place the yellow can upright")
+    assert lab("pick the red block from the bowl and place it on the table")
+    assert not lab("place the red block into the bowl")
+    assert lab("open the drawer") and not lab("close the drawer")
+    assert not lab("pick the red block")  # not held
+    assert not lab("move the red block near the blue block")  # 0.4 m apart
+    assert lab("move the white can near the blue block")  # 0.09 m apart, on the table
+
+
+def test_push_task_success():
+    h = 0.02
+    left = {0: ((-0.2, 0.0, h), UP), 2: ((-0.15, 0.02, h), UP), 4: ((-0.18, -0.05, 0.016), UP)}
+    right = {1: ((0.2, 0.1, 0.016), UP), 3: ((0.15, -0.1, h), UP), 5: ((0.25, 0.0, 0.018), UP),
+             6: ((0.1, 0.15, h), UP), 7: ((0.2, -0.15, 0.018), UP)}
+    model, info, data = _state("push", {**left, **right})
+    d = skills.make_dictionary(info, "push")
+    tt = tasks.make_tasks(info, "push", d)
+    pos0 = jnp.asarray(data.xpos[info.obj_body])
+    cont0 = skills.containment(data, info)
+    f = jax.jit(lambda x, p0, row, args: tasks.task_success(x, p0, cont0, info, "push", row, args,
+                                                            jnp.asarray(d.table)))
+    t3_left = jnp.asarray(tt.rows[tt.texts.index(next(t for t in tt.texts if "are on the left side together" in t))])
+    t3_right = jnp.asarray(tt.rows[tt.texts.index(next(t for t in tt.texts if "are on the right side together" in t))])
+    np.testing.assert_array_equal(np.asarray(t3_left), [2, 0, 0])
+    args = jnp.zeros(4, jnp.int32)
+    assert bool(f(data, pos0, t3_left, args))  # left blocks within 0.1 m of their centroid
+    assert not bool(f(data, pos0, t3_right, args))  # right ones are spread out
+    # A left block crossing to the right breaks task 3.
+    moved = {**left, **right, 4: ((0.02, -0.05, 0.016), UP)}
+    _, _, data2 = _state("push", moved)
+    assert not bool(f(data2, pos0, t3_left, args))
+    # Task 1: the block closest to the top-left corner is the red cube (0); its partner is the red bar (1).
+    t1 = jnp.asarray(tt.rows[0])
+    a = np.asarray(tasks.task_args(data, info, t1))
+    assert a[0] == 6 or a[0] == 0
+    assert info.spec.objects[a[1]].colour == info.spec.objects[a[0]].colour and a[0] != a[1]
+    assert not bool(f(data, pos0, t1, jnp.asarray(a)))
+    together = {**left, **right, int(a[1]): ((float(data.xpos[info.obj_body[a[0]], 0]) + 0.05,
+                                              float(data.xpos[info.obj_body[a[0]], 1]), 0.02), UP)}
+    _, _, data3 = _state("push", together)
+    assert bool(f(data3, pos0, t1, jnp.asarray(a)))
