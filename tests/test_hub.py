@@ -64,6 +64,21 @@ def test_llama_round_trip_sharded_is_bitwise(llama_dir, lm_params):
     assert_trees_equal(params, lm_params)
 
 
+def test_llama3_rope_scaling_round_trips(tmp_path, lm_params):
+    cfg = DecoderConfig(**{**LM.__dict__, "rope_scaling": "llama3", "rope_factor": 8.0, "rope_original_max_len": 64})
+    save_llama(tmp_path, cfg, lm_params)
+    hf = json.loads((tmp_path / "config.json").read_text())
+    assert hf["rope_scaling"] == {"rope_type": "llama3", "factor": 8.0, "low_freq_factor": 1.0,
+                                  "high_freq_factor": 4.0, "original_max_position_embeddings": 64}
+    assert load_llama(tmp_path)[0] == cfg
+    # transformers 5's spelling: rope_parameters holds theta and scaling
+    del hf["rope_scaling"], hf["rope_theta"]
+    hf["rope_parameters"] = {"rope_type": "linear", "factor": 2.0, "rope_theta": 1234.0}
+    (tmp_path / "config.json").write_text(json.dumps(hf))
+    got = load_llama(tmp_path)[0]
+    assert (got.rope_scaling, got.rope_factor, got.rope_theta) == ("linear", 2.0, 1234.0)
+
+
 def test_llama_bfloat16_and_tied(tmp_path, lm_params):
     tied = DecoderConfig(**{**LM.__dict__, "tie_embeddings": True})
     p = {k: v for k, v in lm_params.items() if k != "lm_head"}
@@ -162,7 +177,8 @@ def test_error_unknown_architecture(tmp_path, lm_params, arch, loader):
 
 
 @pytest.mark.parametrize("key,value,match", [
-    ("rope_scaling", {"rope_type": "llama3", "factor": 8.0}, "rope_scaling type 'llama3' is not supported"),
+    ("rope_scaling", {"rope_type": "yarn", "factor": 8.0}, "rope_scaling type 'yarn' is not supported"),
+    ("rope_scaling", {"rope_type": "llama3", "factor": 8.0}, "type 'llama3' has no 'low_freq_factor'"),
     ("hidden_act", "gelu", "hidden_act='gelu'"),
     ("attention_bias", True, "attention_bias=true"),
     ("hidden_size", None, "has no 'hidden_size'"),

@@ -117,11 +117,25 @@ def random_params(module, *args, seed=0):
                          else rng.normal(0, 0.2, s.shape)).astype(np.float32), shapes)
 
 
-def test_llama_export_parity_transformers_reads_ours(tmp_path):
+def test_llama_parity_llama3_rope_scaling(tmp_path_factory):
+    """Llama 3.1+'s 'llama3' RoPE; a short original context so that all three frequency bands occur."""
+    scaling = {"rope_type": "llama3", "factor": 8.0, "low_freq_factor": 1.0, "high_freq_factor": 4.0,
+               "original_max_position_embeddings": 16}
+    hf, path = _llama(tmp_path_factory, "llama31", rope_scaling=scaling, rope_theta=10000.0)
+    cfg, params = load_llama(path)
+    assert (cfg.rope_scaling, cfg.rope_factor, cfg.rope_original_max_len) == ("llama3", 8.0, 16)
+    tokens = np.random.default_rng(4).integers(0, 96, (1, 40))
+    with torch.no_grad():
+        ref = hf(torch.tensor(tokens)).logits
+    rel("llama logits, llama3 rope scaling", DecoderLM(cfg).apply({"params": params}, jnp.asarray(tokens))[0], ref)
+
+
+@pytest.mark.parametrize("rope", [{}, {"rope_scaling": "llama3", "rope_factor": 4.0, "rope_original_max_len": 8}])
+def test_llama_export_parity_transformers_reads_ours(tmp_path, rope):
     cfg = DecoderConfig(vocab_size=80, dim=32, num_layers=2, num_heads=4, num_kv_heads=1, mlp_dim=48, max_len=32,
-                        rope_theta=20000.0, norm_eps=1e-5)
+                        rope_theta=20000.0, norm_eps=1e-5, **rope)
     model = DecoderLM(cfg)
-    tokens = np.random.default_rng(3).integers(0, 80, (2, 8))
+    tokens = np.random.default_rng(3).integers(0, 80, (2, 24))
     params = random_params(model, jnp.asarray(tokens))
     save_llama(tmp_path, cfg, params, max_shard_size="16KB")
     hf = transformers.LlamaForCausalLM.from_pretrained(tmp_path, attn_implementation="eager").eval()

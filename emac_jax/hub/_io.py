@@ -22,7 +22,7 @@ _SHARD_RE = re.compile(r"^(?P<stem>.+)-(?P<i>\d{5})-of-(?P<n>\d{5})\.safetensors
 
 
 class CheckpointError(ValueError):
-    """A checkpoint directory that cannot be loaded or written: the message names the file, key or tensor and the fix."""
+    """A checkpoint that cannot be loaded or written: the message names the file, key or tensor, and the fix."""
 
 
 def _safe_open(path: Path):
@@ -105,8 +105,9 @@ class SafetensorsDir:
             lost = sorted(set(range(1, n + 1)) - have)
             if lost:
                 stem = next(m["stem"] for f in files if (m := _SHARD_RE.match(f.name)))
-                raise CheckpointError(f"{self.path}: shard(s) {', '.join(f'{stem}-{i:05d}-of-{n:05d}.safetensors' for i in lost)}"
-                                      f" are missing (and so is {INDEX_NAME}). Download every shard.")
+                names = ", ".join(f"{stem}-{i:05d}-of-{n:05d}.safetensors" for i in lost)
+                raise CheckpointError(f"{self.path}: shard(s) {names} are missing (and so is {INDEX_NAME}). "
+                                      "Download every shard.")
         for f in files:
             for k in self._open(f).keys():
                 self._files.setdefault(k, f)

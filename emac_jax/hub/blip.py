@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from emac_jax.hub._convert import check_shape, dtype_name, finish, get_path, need, np_dtype, set_path, stored_dtype
+from emac_jax.hub._convert import check_shape, dtype_name, finish, get_path, np_dtype, stored_dtype
 from emac_jax.hub._io import CheckpointError, SafetensorsDir, write_safetensors_dir
 from emac_jax.hub.llama import llama_config_from_hf, llama_config_to_hf, llama_params_from_hf, llama_params_to_hf
 from emac_jax.nn.config import DecoderConfig, QFormerConfig, ViTConfig, VLMConfig
@@ -127,7 +127,8 @@ def _vit_from_hf(ckpt: SafetensorsDir, cfg: ViTConfig, p: str = "vision_model.")
         "cls_token": ckpt.get(f"{p}embeddings.class_embedding", (1, 1, d), what),
         "pos_embed": ckpt.get(f"{p}embeddings.position_embedding", (1, cfg.num_patches + 1, d), what),
         "patch_embed": {
-            "kernel": ckpt.get(f"{p}embeddings.patch_embedding.weight", (d, 3, patch, patch), what).transpose(2, 3, 1, 0),
+            "kernel": ckpt.get(f"{p}embeddings.patch_embedding.weight", (d, 3, patch, patch),
+                               what).transpose(2, 3, 1, 0),
             "bias": ckpt.get(f"{p}embeddings.patch_embedding.bias", (d,), what),
         },
         "post_layernorm": _ln(ckpt, f"{p}post_layernorm", d, "the ViT's post_layernorm"),
@@ -151,7 +152,8 @@ def _vit_from_hf(ckpt: SafetensorsDir, cfg: ViTConfig, p: str = "vision_model.")
             "attn": {"query": {"kernel": qw.T, "bias": qb}, "key": {"kernel": kw.T, "bias": kb},
                      "value": {"kernel": vw.T, "bias": vb},
                      "out": _dense(ckpt, f"{base}self_attn.projection", d, d, what)},
-            "mlp": {"fc1": _dense(ckpt, f"{base}mlp.fc1", m, d, what), "fc2": _dense(ckpt, f"{base}mlp.fc2", d, m, what)},
+            "mlp": {"fc1": _dense(ckpt, f"{base}mlp.fc1", m, d, what),
+                    "fc2": _dense(ckpt, f"{base}mlp.fc2", d, m, what)},
         })
     extra = f"{p}encoder.layers.{cfg.depth}.layer_norm1.weight"
     if extra in ckpt:
@@ -354,9 +356,10 @@ def save_instructblip(path: str | os.PathLike, vit: ViTConfig, qformer: QFormerC
     safetensors directory that transformers and `load_instructblip` / `load_vlm` read.
 
     `qkv_bias`: "fused" writes transformers 5's `qkv.bias` (what transformers 5 reads); "split" writes the
-    `q_bias`/`v_bias` pair of the original checkpoints and transformers 4 (the key bias must then be zero). With `lm` (and `params["lm"]`), the Llama language model is written too;
-    without it, config.json gets `text_config` (default: a Llama config as wide as the projection) and HF would
-    initialise that language model randomly. The Q-Former's unused text branch is not written.
+    `q_bias`/`v_bias` pair of the original checkpoints and transformers 4 (the key bias must then be zero).
+    With `lm` (and `params["lm"]`), the Llama language model is written too; without it, config.json gets
+    `text_config` (default: a Llama config as wide as the projection) and HF would initialise that language model
+    randomly. The Q-Former's unused text branch is not written.
     `config_extra`: more top-level config.json keys, e.g. `image_token_index` (transformers 5 places the visual
     tokens at that placeholder id in `input_ids`).
     """

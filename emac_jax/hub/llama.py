@@ -34,18 +34,30 @@ _LAYER = (
 )
 
 
-def _rope(hf: dict, where: str) -> float:
-    theta = hf.get("rope_theta")
+def _rope(hf: dict, where: str) -> dict[str, Any]:
+    """DecoderConfig's rope fields from `rope_theta` + `rope_scaling` (transformers 4) or `rope_parameters` (5)."""
     scaling = hf.get("rope_scaling") or hf.get("rope_parameters") or {}
     if not isinstance(scaling, dict):
         raise CheckpointError(f"{where}: rope_scaling={scaling!r} is not a dict.")
-    kind = scaling.get("rope_type", scaling.get("type", "default"))
-    if kind not in (None, "default"):
-        raise CheckpointError(f"{where}: rope_scaling type {kind!r} is not supported (DecoderLM implements plain "
-                              "rotary embeddings with rope_theta, i.e. rope_type 'default': Llama 2, Llama 3.0, "
-                              "Vicuna, TinyLlama). Llama 3.1+'s 'llama3' scaling needs a DecoderLM extension.")
-    theta = theta if theta is not None else scaling.get("rope_theta", 10000.0)
-    return float(theta)
+    theta = hf.get("rope_theta")
+    out: dict[str, Any] = {"rope_theta": float(theta if theta is not None else scaling.get("rope_theta", 10000.0))}
+    kind = scaling.get("rope_type", scaling.get("type")) or "default"
+    if kind == "default":
+        return out
+    if kind not in ("linear", "llama3"):
+        raise CheckpointError(f"{where}: rope_scaling type {kind!r} is not supported; DecoderLM implements "
+                              "'default' (Llama 2, Llama 3.0, Vicuna, TinyLlama), 'linear' and 'llama3' (Llama 3.1+).")
+    keys = ("factor",) + (("low_freq_factor", "high_freq_factor", "original_max_position_embeddings")
+                          if kind == "llama3" else ())
+    for key in keys:
+        if scaling.get(key) is None:
+            raise CheckpointError(f"{where}: rope_scaling of type {kind!r} has no {key!r}.")
+    out.update(rope_scaling=kind, rope_factor=float(scaling["factor"]))
+    if kind == "llama3":
+        out.update(rope_low_freq_factor=float(scaling["low_freq_factor"]),
+                   rope_high_freq_factor=float(scaling["high_freq_factor"]),
+                   rope_original_max_len=int(scaling["original_max_position_embeddings"]))
+    return out
 
 
 def llama_config_from_hf(hf: dict[str, Any], *, where: str = "config.json", max_len: int | None = None,
@@ -79,7 +91,7 @@ def llama_config_from_hf(hf: dict[str, Any], *, where: str = "config.json", max_
         head_dim=0 if head_dim * heads == dim else head_dim,
         mlp_dim=int(need(hf, "intermediate_size", where)),
         max_len=int(max_len or hf.get("max_position_embeddings") or 2048),
-        rope_theta=_rope(hf, where),
+        **_rope(hf, where),
         norm_eps=float(hf.get("rms_norm_eps", 1e-6)),
         tie_embeddings=bool(hf.get("tie_word_embeddings", False)),
         dtype=dtype or param_dtype,
@@ -107,7 +119,7 @@ def llama_config_to_hf(cfg: DecoderConfig, *, dtype: str | None = None, **extra)
         "max_position_embeddings": cfg.max_len,
         "rms_norm_eps": cfg.norm_eps,
         "rope_theta": cfg.rope_theta,
-        "rope_scaling": None,
+        "rope_scaling": _rope_scaling_to_hf(cfg),
         "tie_word_embeddings": cfg.tie_embeddings,
         "hidden_act": "silu",
         "attention_bias": False,
@@ -115,6 +127,16 @@ def llama_config_to_hf(cfg: DecoderConfig, *, dtype: str | None = None, **extra)
         "torch_dtype": dtype or cfg.param_dtype,
     }
     out.update(extra)
+    return out
+
+
+def _rope_scaling_to_hf(cfg: DecoderConfig) -> dict | None:
+    if cfg.rope_scaling == "none":
+        return None
+    out = {"rope_type": cfg.rope_scaling, "factor": cfg.rope_factor}
+    if cfg.rope_scaling == "llama3":
+        out.update(low_freq_factor=cfg.rope_low_freq_factor, high_freq_factor=cfg.rope_high_freq_factor,
+                   original_max_position_embeddings=cfg.rope_original_max_len)
     return out
 
 

@@ -45,7 +45,8 @@ class Tokenizer:
         if not file.is_file():
             other = [p.name for p in path.glob("tokenizer.model")] if path.is_dir() else []
             hint = (" It has only a sentencepiece tokenizer.model: convert it once with transformers "
-                    "(`AutoTokenizer.from_pretrained(dir).save_pretrained(dir)` writes tokenizer.json).") if other else ""
+                    "(`AutoTokenizer.from_pretrained(dir).save_pretrained(dir)` writes tokenizer.json)."
+                    if other else "")
             raise CheckpointError(f"no tokenizer.json at {file}.{hint}")
         try:
             tok = tokenizers.Tokenizer.from_file(str(file))

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 __all__ = ["ViTConfig", "QFormerConfig", "DecoderConfig", "VLMConfig", "REMAT_POLICIES", "ATTENTION_IMPLS"]
 
 REMAT_POLICIES = ("none", "full", "dots", "dots_no_batch")
+ROPE_SCALINGS = ("none", "linear", "llama3")
 ATTENTION_IMPLS = ("xla", "cudnn")
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
@@ -96,6 +97,9 @@ class DecoderConfig:
     """A Llama-compatible decoder: RMSNorm, rotary embeddings, SwiGLU, grouped-query attention.
 
     `max_len` bounds positions and KV-cache sizes. `dtype` is the compute dtype; `param_dtype` the stored one.
+    `rope_scaling` rescales the rotary frequencies as Hugging Face's rope types of the same names do: "linear"
+    divides them by `rope_factor`; "llama3" (Llama 3.1+) divides the low ones by `rope_factor` and blends the middle
+    band, set by `rope_low_freq_factor`, `rope_high_freq_factor` and `rope_original_max_len`.
     `attention_impl="cudnn"` uses cuDNN's fused (flash) attention on GPUs for full forward passes, which takes the
     padding as per-row lengths: the `attention_mask` must then be right-padded (as training batches are). Cached
     decoding always uses the XLA path.
@@ -110,6 +114,11 @@ class DecoderConfig:
     mlp_dim: int = 11008
     max_len: int = 2048
     rope_theta: float = 10000.0
+    rope_scaling: str = "none"
+    rope_factor: float = 1.0
+    rope_low_freq_factor: float = 1.0
+    rope_high_freq_factor: float = 4.0
+    rope_original_max_len: int = 8192
     norm_eps: float = 1e-6
     tie_embeddings: bool = False
     dtype: str = "float32"
@@ -129,6 +138,10 @@ class DecoderConfig:
                              "set head_dim explicitly.")
         if self.resolved_head_dim % 2:
             raise ValueError(f"DecoderConfig: head_dim={self.resolved_head_dim} must be even (rotary embeddings).")
+        if self.rope_scaling not in ROPE_SCALINGS:
+            raise ValueError(f"DecoderConfig.rope_scaling={self.rope_scaling!r}; valid: {', '.join(ROPE_SCALINGS)}.")
+        if self.rope_scaling == "llama3" and not self.rope_high_freq_factor > self.rope_low_freq_factor:
+            raise ValueError("DecoderConfig: rope_high_freq_factor must exceed rope_low_freq_factor (llama3 RoPE).")
         _common("DecoderConfig", self.dtype, self.param_dtype, self.remat, self.attention_impl)
 
     @property

@@ -28,7 +28,7 @@ from emac_jax.lora import COLLECTION as _LORA
 from emac_jax.nn.config import DecoderConfig
 from emac_jax.nn.layers import dtypes, maybe_remat
 
-__all__ = ["DecoderLM", "KVCache", "init_cache", "RMSNorm", "rotary"]
+__all__ = ["DecoderLM", "KVCache", "init_cache", "RMSNorm", "rotary", "rope_inv_freq"]
 
 
 @struct.dataclass
@@ -92,10 +92,31 @@ class RMSNorm(nn.Module):
         return (x32 * weight.astype(jnp.float32)).astype(self.dtype)
 
 
-def rotary(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
-    """Rotary embedding, Hugging Face Llama's `rotate_half` layout. `x: [B, T, H, D]`, `positions: int[B, T]`."""
+def rope_inv_freq(cfg: DecoderConfig) -> jax.Array:
+    """float32[head_dim / 2]: the rotary frequencies, with `cfg.rope_scaling` applied (as Hugging Face does)."""
+    d = cfg.resolved_head_dim
+    inv_freq = 1.0 / (cfg.rope_theta ** (jnp.arange(0, d, 2, dtype=jnp.float32) / d))
+    if cfg.rope_scaling == "linear":
+        return inv_freq / cfg.rope_factor
+    if cfg.rope_scaling == "llama3":
+        factor, low, high, old = (cfg.rope_factor, cfg.rope_low_freq_factor, cfg.rope_high_freq_factor,
+                                  cfg.rope_original_max_len)
+        wavelen = 2 * jnp.pi / inv_freq
+        scaled = jnp.where(wavelen > old / low, inv_freq / factor, inv_freq)
+        smooth = (old / wavelen - low) / (high - low)
+        smoothed = (1 - smooth) * scaled / factor + smooth * scaled
+        medium = (wavelen >= old / high) & (wavelen <= old / low)
+        return jnp.where(medium, smoothed, scaled)
+    return inv_freq
+
+
+def rotary(x: jax.Array, positions: jax.Array, theta: float, inv_freq: jax.Array | None = None) -> jax.Array:
+    """Rotary embedding, Hugging Face Llama's `rotate_half` layout. `x: [B, T, H, D]`, `positions: int[B, T]`.
+
+    `inv_freq: float[D / 2]` overrides the frequencies `theta ** (-2i / D)` (see `rope_inv_freq`)."""
     d = x.shape[-1]
-    inv_freq = 1.0 / (theta ** (jnp.arange(0, d, 2, dtype=jnp.float32) / d))
+    if inv_freq is None:
+        inv_freq = 1.0 / (theta ** (jnp.arange(0, d, 2, dtype=jnp.float32) / d))
     angles = positions.astype(jnp.float32)[..., None] * inv_freq  # [B, T, D/2]
     angles = jnp.concatenate([angles, angles], axis=-1)[:, :, None, :]
     x32 = x.astype(jnp.float32)
@@ -117,8 +138,9 @@ class SelfAttention(nn.Module):
             y = nn.Dense(heads * hd, use_bias=False, dtype=dtype, param_dtype=pdtype, name=name)(x)
             return y.reshape(b, t, heads, hd)
 
-        q = rotary(proj("q_proj", cfg.num_heads), positions, cfg.rope_theta)
-        k = rotary(proj("k_proj", cfg.num_kv_heads), positions, cfg.rope_theta)
+        inv_freq = rope_inv_freq(cfg)
+        q = rotary(proj("q_proj", cfg.num_heads), positions, cfg.rope_theta, inv_freq)
+        k = rotary(proj("k_proj", cfg.num_kv_heads), positions, cfg.rope_theta, inv_freq)
         v = proj("v_proj", cfg.num_kv_heads)
         if layer_kv is not None:
             ck, cv = layer_kv

@@ -43,7 +43,6 @@ def physics_rate(domain: str, batch: int, iters: int):
     state = jax.jit(jax.vmap(env.reset))(keys)
     act = jnp.zeros((batch, 4))
     env_step = jax.jit(jax.vmap(env.step))
-    dt_env = _time(lambda s: env_step(s, act), state, iters)
     n = env.config.n_substeps
     model = env.mjx_model
 
@@ -51,7 +50,11 @@ def physics_rate(domain: str, batch: int, iters: int):
         return jax.lax.scan(lambda d, _: (mjx.step(model, d), None), d, None, length=n)[0]
 
     raw_step = jax.jit(jax.vmap(raw))
-    dt_raw = _time(raw_step, state.pipeline_state, iters)
+    # Alternate the two and keep the best of 3 rounds each (the machine may be shared).
+    dt_env = dt_raw = float("inf")
+    for _ in range(3):
+        dt_env = min(dt_env, _time(lambda s: env_step(s, act), state, iters))
+        dt_raw = min(dt_raw, _time(raw_step, state.pipeline_state, iters))
     env_rate, raw_rate = batch * n / dt_env, batch * n / dt_raw
     print(f"[{domain}] batch {batch}: env {env_rate:,.0f} physics steps/s, raw mjx.step {raw_rate:,.0f}/s, "
           f"overhead ratio {env_rate / raw_rate:.2f}", flush=True)
@@ -146,7 +149,7 @@ def main():
     args = p.parse_args()
     batch = args.batch or (64 if args.quick else 1024)
     sbatch = args.skill_batch or (16 if args.quick else 256)
-    rounds = args.rounds or (2 if args.quick else 4)
+    rounds = args.rounds or (1 if args.quick else 4)
     domains = (args.domains or ("tamp" if args.quick else "tamp,push,manipulation")).split(",")
     print(f"devices: {jax.devices()}", flush=True)
     env, state = physics_rate("tamp", batch, 5 if args.quick else 20)
