@@ -27,3 +27,8 @@ def test_readme_example_runs(index, capsys):
 def test_ci_runs_the_readme_test_command():
     command = re.search(r"^(python -m pytest[^\n#]*?)\s*(#|$)", README, flags=re.M).group(1).strip()
     assert command in (ROOT / ".ci" / "run").read_text()
+
+
+def test_ci_installs_what_the_readme_installs():
+    extras = re.search(r'^pip install -e "\.\[([a-z,]+)\]"', README, flags=re.M).group(1)
+    assert f'pip install -q -e ".[{extras}]"' in (ROOT / ".ci" / "run").read_text()
