@@ -140,3 +140,22 @@ def test_equal_pairs_are_masked(vlm):
     _, m = jax.jit(step)(init(params), batch)
     assert float(m["pairs/masked"]) == 1.0
     assert np.isfinite(float(m["loss"])) and float(m["loss/nll"]) > 0
+
+
+def test_valid_mask_drops_rows_and_an_empty_batch_changes_nothing(vlm):
+    model, params = vlm
+    init, step = make_dpo_step(model, optimizer=optim.adamw(1e-2, total_steps=4, weight_decay=0.1), nll_weight=0.5)
+    step = jax.jit(step)
+    batch = _toy_batch(jax.random.key(1), 4)
+    half = jax.tree.map(lambda x: x[:2], batch)
+    s_half, m_half = step(init(params), half)
+    # rows 2, 3 replaced by garbage and masked out: the same update as the 2-row batch
+    junk = batch.replace(chosen_tokens=batch.chosen_tokens.at[2:].set(1), rejected_tokens=batch.rejected_tokens.at[2:].set(2))
+    s_mask, m_mask = step(init(params), junk, jnp.array([True, True, False, False]))
+    np.testing.assert_allclose(float(m_mask["loss"]), float(m_half["loss"]), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(s_mask.trainable), jax.tree.leaves(s_half.trainable)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    s_none, m_none = step(init(params), batch, jnp.zeros(4, bool))
+    assert int(s_none.step) == 0 and float(m_none["pairs/valid"]) == 0.0
+    for a, b in zip(jax.tree.leaves(s_none.trainable), jax.tree.leaves(init(params).trainable)):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()

@@ -98,9 +98,16 @@ def make_dpo_step(
         return DPOState(step=jnp.zeros((), jnp.int32), trainable=train, frozen=frozen,
                         ref_trainable=jax.tree.map(jnp.copy, train), opt_state=optimizer.init(train))
 
-    def step(state: DPOState, batch: PreferenceBatch):
+    def step(state: DPOState, batch: PreferenceBatch, valid: jax.Array | None = None):
+        """`valid: bool[B]` (optional) drops rows from every term (the empty slots of a buffer's minibatch); a
+        minibatch with no valid row leaves the state unchanged (no weight decay either)."""
         batch.validate()
         b = batch.chosen_tokens.shape[0]
+        if valid is None:
+            valid = jnp.ones((b,), bool)
+        _checks.check_shape("dpo step", "valid", valid, (b,), "bool[B]", "the batch of `chosen_tokens`")
+        valid = valid.astype(bool)
+        n_valid = jnp.sum(valid).astype(jnp.float32)
         features = model.apply({"params": state.params}, batch.image, method=VLM.image_features)
         features = jax.lax.stop_gradient(jnp.concatenate([features, features], axis=0))
         tokens = jnp.concatenate([batch.chosen_tokens, batch.rejected_tokens], axis=0)
@@ -123,14 +130,19 @@ def make_dpo_step(
         def loss_fn(train):
             lp = logps(train)
             nll = -lp[:b] if average else -lp[:b] / chosen_len
+            nll = jnp.where(valid, nll, 0.0) * (b / jnp.maximum(n_valid, 1.0))  # its batch mean: over valid rows
             return dpo_loss(lp[:b], lp[b:], ref[:b], ref[b:], beta=beta, loss_type=loss_type,
                             label_smoothing=label_smoothing, chosen_nll=nll, nll_weight=nll_weight,
-                            pair_mask=~same)
+                            pair_mask=~same & valid)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
         train = optax.apply_updates(state.trainable, updates)
-        metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads)}
-        return state.replace(step=state.step + 1, trainable=train, opt_state=opt_state), metrics
+        any_valid = n_valid > 0
+        keep = lambda new, old: jax.tree.map(lambda a, c: jnp.where(any_valid, a, c), new, old)
+        train, opt_state = keep(train, state.trainable), keep(opt_state, state.opt_state)
+        metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads), "pairs/valid": n_valid}
+        return state.replace(step=state.step + any_valid.astype(jnp.int32), trainable=train,
+                             opt_state=opt_state), metrics
 
     return init, step
