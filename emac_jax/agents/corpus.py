@@ -1,0 +1,230 @@
+"""Text corpora for the expert's prior (stage A), generated in JAX from the scripted experts, deterministic by seed.
+
+Every row is a prompt in the expert's plan format (`expert.expert_prompt`) followed by the plan of the remaining
+actions, `step 1: CMD step 2: CMD ... <eos>`, with the loss mask on the plan only; failure rows use the replanning
+prompt (`expert.replan_prompt`: the failed step, the environment's feedback, `<no> <replan>`) and the replan
+`step k: ...` from the failing step. Some plan rows carry a memory entry from earlier in their episode, so the LM
+learns to read memory P.
+
+    corpus = tamp_corpus(senv, world, spec, jax.random.key(0), num_envs=32, num_steps=6)
+    batch = corpus.batch(np.arange(16))            # an agents.finetune.PlanBatch
+
+TAMP (`tamp_corpus`): vmapped physics rollouts of `envs.tabletop.experts.expert_action` in which, with probability
+`epsilon`, a random admissible skill is taken instead (so states off the expert's path appear, and the prior is good
+but imperfect); at every visited state the label is the expert's plan from that state for the episode's task and for
+`extra_tasks` other tasks valid in the scene. The plan is the privileged expert's decision rule rolled forward on the
+symbolic relations read from physics (`tamp_plan`; its first step equals `expert_action`). Failure rows: skills
+that failed physically in the rollouts, and, at every state, one impossible skill (the environment answers
+`nothing happens .`, the state is unchanged) followed by the replan.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from emac_jax.agents import expert as ex
+from emac_jax.agents import textworld as tw
+from emac_jax.agents.finetune import PlanBatch
+from emac_jax.agents.memory import MemoryEntries
+
+__all__ = ["Corpus", "tamp_plan", "tamp_corpus"]
+
+
+@struct.dataclass
+class Corpus:
+    """N rows: tokens int32[N, T] (unshifted, right-padded), attention bool[N, T], loss_mask bool[N, T] (the plan
+    tokens), kind int32[N] (0 plan, 1 plan with memory, 2 replan)."""
+
+    tokens: jax.Array
+    attention: jax.Array
+    loss_mask: jax.Array
+    kind: jax.Array
+
+    def __len__(self) -> int:
+        return int(self.tokens.shape[0])
+
+    def batch(self, idx) -> PlanBatch:
+        """The rows `idx` (int[B]) as a `PlanBatch` (weight 1)."""
+        idx = jnp.asarray(idx)
+        return PlanBatch(tokens=self.tokens[idx], attention=self.attention[idx], plan_mask=self.loss_mask[idx],
+                         weight=jnp.ones(idx.shape, jnp.float32))
+
+    def save(self, path) -> None:
+        np.savez_compressed(path, **{k: np.asarray(getattr(self, k)) for k in ("tokens", "attention", "loss_mask",
+                                                                               "kind")})
+
+    @staticmethod
+    def load(path) -> "Corpus":
+        with np.load(pathlib.Path(path)) as z:
+            return Corpus(**{k: z[k] for k in ("tokens", "attention", "loss_mask", "kind")})
+
+    @staticmethod
+    def concat(corpora) -> "Corpus":
+        t = max(c.tokens.shape[1] for c in corpora)
+        pad = lambda x: np.pad(np.asarray(x), ((0, 0), (0, t - x.shape[1])))  # noqa: E731
+        return Corpus(tokens=np.concatenate([pad(c.tokens) for c in corpora]),
+                      attention=np.concatenate([pad(c.attention) for c in corpora]),
+                      loss_mask=np.concatenate([pad(c.loss_mask) for c in corpora]),
+                      kind=np.concatenate([np.asarray(c.kind) for c in corpora]))
+
+
+def _finish(rows, valid, kind, multiple: int = 16) -> Corpus:
+    """Host: keeps the valid rows (in order) and trims padding columns to a multiple of `multiple`."""
+    toks, att, lm = (np.asarray(x).reshape(-1, np.shape(x)[-1]) for x in rows)
+    keep = np.asarray(valid).reshape(-1)
+    kind = np.asarray(kind).reshape(-1)[keep]
+    toks, att, lm = toks[keep], att[keep], lm[keep]
+    used = int(att.sum(1).max()) if len(toks) else 1
+    t = min(toks.shape[1], -(-used // multiple) * multiple)
+    return Corpus(tokens=toks[:, :t], attention=att[:, :t], loss_mask=lm[:, :t], kind=kind.astype(np.int32))
+
+
+# ---------------------------------------------------------------------------------------------------- TAMP
+def tamp_plan(senv, lut, data, row, num_steps: int):
+    """int32[S]: the privileged TAMP expert's plan from `data` for task row (family, x, y) (-1 after the task is
+    achieved), by its decision rule (`experts._tamp`) applied to symbolic relations read from physics: pick a
+    clears the hand and a's top, place a on b / on the table releases it."""
+    from emac_jax.envs.tabletop import physics, skills
+
+    info = senv.info
+    K = skills.K
+    n = info.num_objects
+    fam, x, y = row[0], row[1], row[2]
+    held0 = physics.held_object(data, info)
+    on0 = physics.on_top(data, info)
+    on0 = jnp.where((jnp.arange(n) == held0)[:, None], False, on0)
+    region = jnp.where(physics.object_pos(data, info)[x, 0] > 0, 0, 2)
+    table = jnp.asarray(senv.dictionary.table)
+
+    def achieved(held, on):
+        return jnp.where(fam == 0, held == x, on[x, y] & (held != x))
+
+    def body(carry, _):
+        held, on, done = carry
+        done = done | achieved(held, on)
+        has_above = jnp.any(on, 0)
+        above = jnp.where(has_above, jnp.argmax(on, 0), -1)
+        top = jnp.arange(n)
+        for _ in range(n):
+            top = jnp.where(above[top] >= 0, above[top], top)
+        clear = ~has_above
+        h = jnp.maximum(held, 0)
+        put_down = lut[K["place_table"], h, region]
+        pick_top_x, pick_top_y = lut[K["pick"], top[x], 0], lut[K["pick"], top[y], 0]
+        pick_x, place_xy = lut[K["pick"], x, 0], lut[K["place_on"], x, y]
+        p1 = jnp.select([(held >= 0) & (held != x), ~clear[x]], [put_down, pick_top_x], pick_x)
+        p2 = jnp.select([held == x, held >= 0, ~clear[x], ~clear[y]],
+                        [jnp.where(clear[y], place_xy, put_down), put_down, pick_top_x, pick_top_y], pick_x)
+        act = jnp.maximum(jnp.where(fam == 0, p1, p2), 0)
+        kind, a, b = table[act]
+        on_p = jnp.where(kind == K["pick"], on.at[a].set(False), on)
+        on_p = jnp.where(kind == K["place_on"], on_p.at[a, b].set(True), on_p)
+        held_p = jnp.where(kind == K["pick"], a, jnp.where((kind == K["place_on"]) | (kind == K["place_table"]), -1,
+                                                           held))
+        held, on = jnp.where(done, held, held_p), jnp.where(done, on, on_p)
+        return (held, on, done), jnp.where(done, -1, act).astype(jnp.int32)
+
+    _, acts = jax.lax.scan(body, (held0, on0, jnp.bool_(False)), None, length=num_steps)
+    return acts
+
+
+def _with_task(senv, obs, task):
+    return obs.replace(task=jnp.asarray(senv.tasks.tokens)[task], task_len=jnp.asarray(senv.tasks.lengths)[task])
+
+
+def _tamp_episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int, epsilon: float,
+                  extra_tasks: int, memory_prob: float, plan_steps: int):
+    from emac_jax.envs.tabletop import experts, tasks
+
+    lut = jnp.asarray(experts.id_lookup(senv))
+    rows_tab = jnp.asarray(senv.tasks.rows)
+    L = spec.row_len
+
+    def plan_row(obs, data, task, entries):
+        acts = tamp_plan(senv, lut, data, rows_tab[task], plan_steps)
+        target, tn, kept = tw.plan_tokens(world, acts, 1, spec.plan_len)
+        p, pn = ex.expert_prompt(spec, obs, entries)
+        return ex.make_row(p, pn, target, tn, L), kept > 0, acts
+
+    def replan_row(obs_after, data_after, task, failed, t):
+        acts = tamp_plan(senv, lut, data_after, rows_tab[task], plan_steps)
+        target, tn, kept = tw.plan_tokens(world, acts, t + 1, spec.plan_len)
+        ct, cl = world.commands()
+        p, pn = ex.replan_prompt(spec, obs_after, ct[failed], cl[failed], t, None)
+        return ex.make_row(p, pn, target, tn, L), kept > 0
+
+    def impossible(k, state):
+        """A random inadmissible skill and the observation it returns (state unchanged)."""
+        bad = ~state.obs.admissible
+        a = jax.random.categorical(k, jnp.where(bad, 0.0, -jnp.inf)).astype(jnp.int32)
+        fb, m = senv._feedback(a, False, False, False)
+        return a, senv._observe(state.pipeline_state, state.info["task"], fb, m), jnp.any(bad)
+
+    k_reset, k_mem, k_run = jax.random.split(key, 3)
+    s0 = senv.reset(k_reset)
+    # the memory entry every later row may show: an impossible skill at step 0 and the plan from s0
+    a0, obs_f0, _ = impossible(k_mem, s0)
+    acts0 = tamp_plan(senv, lut, s0.pipeline_state, rows_tab[s0.info["task"]], plan_steps)
+    mem_plan, _, _ = tw.plan_tokens(world, acts0, 1, spec.memory_plan_len, eos=False)
+    c = spec.capacity
+    entries = MemoryEntries(
+        fail_step=jnp.zeros((c,), jnp.int32),
+        feedback=jnp.zeros((c, spec.feedback_len), jnp.int32).at[0].set(
+            tw.feedback_tokens(world, obs_f0.text, obs_f0.text_len, spec.feedback_len)),
+        plan=jnp.zeros((c, spec.memory_plan_len), jnp.int32).at[0].set(mem_plan),
+        mask=jnp.arange(c) == 0)
+
+    def body(state, xs):
+        t, k = xs
+        ks = jax.random.split(k, 5 + extra_tasks)
+        live = state.done == 0
+        data, obs, task = state.pipeline_state, state.obs, state.info["task"]
+        use_mem = (t > 0) & (jax.random.uniform(ks[0]) < memory_prob)
+        mem = jax.tree.map(lambda m: jnp.where(use_mem, m, jnp.zeros_like(m)), entries)
+        out, ok = [], []
+        r, v, _ = plan_row(obs, data, task, mem)
+        out.append(r), ok.append(live & v)
+        kinds = [jnp.where(use_mem, 1, 0)]
+        for j in range(extra_tasks):
+            tj = tasks.sample_task(ks[5 + j], data, senv.info, senv.tasks, senv.domain, jnp.asarray(senv.dictionary.table))
+            r, v, _ = plan_row(_with_task(senv, obs, tj), data, tj, None)
+            out.append(r), ok.append(live & v), kinds.append(jnp.int32(0))
+        a_bad, obs_bad, any_bad = impossible(ks[1], state)
+        r, v = replan_row(obs_bad, data, task, a_bad, t)
+        out.append(r), ok.append(live & v & any_bad), kinds.append(jnp.int32(2))
+        # act: the expert, or with probability epsilon a random admissible skill
+        rand = jax.random.categorical(ks[2], jnp.where(obs.admissible, 0.0, -jnp.inf)).astype(jnp.int32)
+        act = jnp.where(jax.random.uniform(ks[3]) < epsilon, rand, experts.expert_action(senv, state))
+        nxt = senv.step(state, act)
+        failed = live & ~nxt.info["skill_success"]
+        r, v = replan_row(nxt.obs, nxt.pipeline_state, task, act, t)
+        out.append(r), ok.append(failed & v & (nxt.done == 0)), kinds.append(jnp.int32(2))
+        state = jax.tree.map(lambda a, b: jnp.where(live, a, b), nxt, state)
+        stack = lambda *xs: jnp.stack(xs)  # noqa: E731
+        return state, (jax.tree.map(stack, *out), jnp.stack(ok), jnp.stack(kinds))
+
+    _, (rows, ok, kinds) = jax.lax.scan(body, s0, (jnp.arange(num_steps), jax.random.split(k_run, num_steps)))
+    return rows, ok, kinds
+
+
+def tamp_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_envs: int = 32, num_steps: int = 6,
+                epsilon: float = 0.3, extra_tasks: int = 3, memory_prob: float = 0.3, plan_steps: int = 8) -> Corpus:
+    """A TAMP corpus from `num_envs` vmapped episodes of `num_steps` skills (see the module docstring).
+
+    senv: a tabletop `SkillEnv` of the "tamp" domain (`render=False` saves the camera's cost). Rows per visited
+    live state: 1 + extra_tasks plan rows, 1 impossible-skill replan, and 1 replan after a physically failed
+    skill. Deterministic in `key`.
+    """
+    if senv.domain != "tamp":
+        raise ValueError(f"tamp_corpus: senv is of domain {senv.domain!r}; build it with make_skill_env('tamp').")
+    if world.command_tokens is None or world.num_actions != senv.num_actions:
+        raise ValueError("tamp_corpus: `world` is not this env's TextWorld; use TextWorld.for_tabletop(senv).")
+    fn = jax.jit(jax.vmap(lambda k: _tamp_episode(senv, world, spec, k, num_steps, epsilon, extra_tasks,
+                                                  memory_prob, plan_steps)))
+    rows, ok, kinds = fn(jax.random.split(key, num_envs))
+    return _finish(rows, ok, kinds)

@@ -1,0 +1,397 @@
+"""The LLM expert M_l as pure, jittable functions over a `DecoderLM` with optional LoRA adapters.
+
+Every function is written for one environment (vmap over environments); the model, the `ExpertSpec` and the
+`TextWorld` are static. Prompts follow the paper's plan format in the LM's `TokenSpace`:
+
+    plan:    <bos> <task> TASK <mem> MEMORY <obs> OBSERVATION <plan>          -> step 1: CMD step 2: CMD ... <eos>
+    replan:  <bos> <task> TASK <mem> MEMORY <act> step k: CMD <feedback> OBSERVATION <no> <replan>
+                                                                                -> step k: CMD step k+1: ... <eos>
+    memory entry (oldest first, newest kept when the section is full): <fail> step k: FEEDBACK <replan> PLAN
+
+(`<no>` answers the appendix's "Was the planned action executed successfully?"; the observation after the failed
+step carries the environment's feedback line and the state.) Functions:
+
+    expert_prompt(spec, obs, memory_entries) -> (int32[P], int32[])
+    plan(model, params, adapters, spec, obs, memory_entries, key, beam_size=1) -> int32[plan_len]
+    next_action(model, params, adapters, spec, world, obs, memory_entries, key) -> (int32[], int32[K])
+    run_expert(...) -> Trajectory                     # the expert acting in its text world (lax.scan)
+    retrospect(...) -> Retrospection                  # first failing step, replan, verify it by execution
+    push_retrospection(memory, task_ids, retro); retro_batch(retro) -> PlanBatch   # P and Eq. 3's batch
+
+Decisions: `next_action` decodes only the first step (K + 2 tokens), matches it exactly against the command
+table, and when that text names no admissible command it takes the admissible command the LM scores highest
+(`sum log p(cmd | prompt, step 1:)` plus the probability that the step ends there), over the first
+`max_candidates` admissible ids, so the expert's action is always admissible. A trajectory's first failing step
+is the first live step whose action did not execute (`world.ok_key`); a failed episode without one (it ran out of
+steps) is replanned from its last state. A replan is executed open loop from the state after the failing step
+(`replan_steps` steps at most) and verified when the task succeeds with every executed step matching a command.
+The Eq. 3 row of a verified replan is the plan prompt at that state (state s_t and goal g) with the executed
+steps, renumbered from 1, as the target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from emac_jax.agents import textworld as tw
+from emac_jax.agents.finetune import PlanBatch
+from emac_jax.agents.memory import Memory, MemoryEntries, push
+from emac_jax.agents.tokens import TokenSpace, pack
+from emac_jax.envs.core import Observation
+from emac_jax.lora import with_lora
+from emac_jax.nn.decoder import DecoderLM
+from emac_jax.nn.generate import beam_search, lm_prefill, sample
+
+__all__ = ["ExpertSpec", "expert_prompt", "replan_prompt", "memory_section", "make_row", "plan", "next_action",
+           "score_commands", "Trajectory", "run_expert", "Retrospection", "retrospect", "push_retrospection",
+           "retro_batch", "empty_entries", "plan_text"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertSpec:
+    """Static shapes of the expert's prompts and plans (hashable).
+
+    Attributes:
+      space: the LM's TokenSpace. prompt_len: P, prompt tokens. plan_len: tokens a plan may take.
+      memory_len: tokens of the prompt's memory section. feedback_len / memory_plan_len: Lf / Lp of `Memory`.
+      capacity: memory entries per task. max_candidates: admissible commands scored when a step matches none.
+      replan_steps: most steps of a replan executed to verify it.
+    """
+
+    space: TokenSpace
+    prompt_len: int = 192
+    plan_len: int = 64
+    memory_len: int = 64
+    feedback_len: int = 16
+    memory_plan_len: int = 48
+    capacity: int = 3
+    max_candidates: int = 32
+    replan_steps: int = 8
+
+    @property
+    def row_len(self) -> int:
+        """Tokens of one training row (prompt + plan)."""
+        return self.prompt_len + self.plan_len
+
+    def check(self, model: DecoderLM) -> None:
+        """Raises a ValueError when the model cannot read this spec's prompts (context or vocabulary)."""
+        cfg = model.config
+        if cfg.vocab_size != self.space.vocab_size:
+            raise ValueError(f"ExpertSpec: the LM's vocab_size={cfg.vocab_size} differs from the TokenSpace's "
+                             f"{self.space.vocab_size}; build the DecoderConfig with vocab_size=space.vocab_size.")
+        if self.row_len > cfg.max_len:
+            raise ValueError(f"ExpertSpec: prompt_len + plan_len = {self.row_len} exceeds the LM's context "
+                             f"max_len={cfg.max_len}; shorten the prompt or raise DecoderConfig.max_len.")
+
+    def memory(self, num_tasks: int) -> Memory:
+        return Memory.create(num_tasks, self.capacity, self.feedback_len, self.memory_plan_len)
+
+
+def empty_entries(spec: ExpertSpec) -> MemoryEntries:
+    """One task's empty memory (fields [C, ...])."""
+    c = spec.capacity
+    return MemoryEntries(fail_step=jnp.zeros((c,), jnp.int32), feedback=jnp.zeros((c, spec.feedback_len), jnp.int32),
+                         plan=jnp.zeros((c, spec.memory_plan_len), jnp.int32), mask=jnp.zeros((c,), bool))
+
+
+def _nonzero_len(x):
+    return jnp.sum(x != 0, -1).astype(jnp.int32)
+
+
+# --------------------------------------------------------------------------------------------------- prompts
+def memory_section(spec: ExpertSpec, entries: MemoryEntries | None):
+    """(int32[memory_len], int32[]): `<fail> step k: FEEDBACK <replan> PLAN` per entry, oldest first; when they
+    do not all fit, the oldest are dropped."""
+    s = spec.space
+    if entries is None:
+        return jnp.zeros((spec.memory_len,), jnp.int32), jnp.int32(0)
+    fb_n, pl_n = _nonzero_len(entries.feedback), _nonzero_len(entries.plan)
+    size = jnp.where(entries.mask, 4 + fb_n + pl_n, 0)
+    suffix = jnp.cumsum(size[::-1])[::-1]  # tokens of this entry and every newer one
+    keep = entries.mask & (suffix <= spec.memory_len)
+    pieces = []
+    for c in range(entries.mask.shape[0]):
+        on = keep[c].astype(jnp.int32)
+        pieces += [(s.ids("<fail>"), on), (s.step(entries.fail_step[c] + 1)[None], on), (entries.feedback[c], fb_n[c] * on),
+                   (s.ids("<replan>"), on), (entries.plan[c], pl_n[c] * on)]
+    toks, n, _ = pack(pieces, spec.memory_len)
+    return toks, n
+
+
+def _fit(spec: ExpertSpec, head, tail, body, body_len):
+    """Packs head pieces, then `body` cut to the room left, then tail pieces, into prompt_len tokens."""
+    fixed = sum(int(np.shape(t)[0]) if n is None else 0 for t, n in head + tail)
+    dyn = sum(jnp.asarray(n, jnp.int32) for t, n in head + tail if n is not None)
+    room = jnp.maximum(spec.prompt_len - fixed - dyn, 0)
+    toks, n, _ = pack(head + [(body, jnp.minimum(body_len, room))] + tail, spec.prompt_len)
+    return toks, n
+
+
+def expert_prompt(spec: ExpertSpec, obs: Observation, memory_entries: MemoryEntries | None = None):
+    """(tokens int32[P], length int32[]) of the plan prompt; the observation text is cut to fit P (use
+    `plan_text` on the host for an error instead)."""
+    s = spec.space
+    mem, mem_n = memory_section(spec, memory_entries)
+    head = [(s.ids("<bos>", "<task>"), None), (obs.task, obs.task_len), (s.ids("<mem>"), None), (mem, mem_n),
+            (s.ids("<obs>"), None)]
+    return _fit(spec, head, [(s.ids("<plan>"), None)], obs.text, obs.text_len)
+
+
+def replan_prompt(spec: ExpertSpec, obs_after: Observation, failed_tokens, failed_len, fail_step,
+                  memory_entries: MemoryEntries | None = None):
+    """(tokens int32[P], length int32[]) of the replanning prompt after step `fail_step` (0-based) failed:
+    failed_tokens int32[K] / failed_len int32[] are the failed command's text; `obs_after` the observation the
+    environment returned for it (its feedback and the state)."""
+    s = spec.space
+    mem, mem_n = memory_section(spec, memory_entries)
+    head = [(s.ids("<bos>", "<task>"), None), (obs_after.task, obs_after.task_len), (s.ids("<mem>"), None),
+            (mem, mem_n), (s.ids("<act>"), None), (s.step(jnp.asarray(fail_step) + 1)[None], None),
+            (failed_tokens, failed_len), (s.ids("<feedback>"), None)]
+    return _fit(spec, head, [(s.ids("<no>", "<replan>"), None)], obs_after.text, obs_after.text_len)
+
+
+def make_row(prompt, prompt_n, target, target_n, length: int):
+    """(tokens int32[length], attention bool[length], loss_mask bool[length]): prompt then target, right-padded;
+    the loss mask is True on the target's tokens only."""
+    toks, n, _ = pack([(prompt, prompt_n), (target, target_n)], length)
+    pos = jnp.arange(length)
+    return toks, pos < n, (pos >= prompt_n) & (pos < n)
+
+
+# -------------------------------------------------------------------------------------------------- decoding
+def _left(tokens, n):
+    p = tokens.shape[0]
+    return jnp.roll(tokens, p - n)[None], (jnp.arange(p) >= p - n)[None]
+
+
+def _generate(model, params, adapters, spec, prompt, n, key, *, beam_size, temperature, max_new):
+    tok, mask = _left(prompt, n)
+    first, cache, decode_fn = lm_prefill(model, params, tok, mask, cache_len=spec.prompt_len + max_new,
+                                         adapters=adapters)
+    eos = spec.space.id("<eos>")
+    if beam_size > 1:
+        seqs, _ = beam_search(first, cache, decode_fn, beam_size=beam_size, max_new_tokens=max_new, eos_id=eos)
+        return seqs[0, 0]
+    out, _ = sample(first, cache, decode_fn, max_new_tokens=max_new, key=key, temperature=temperature, eos_id=eos)
+    return out[0]
+
+
+def plan(model: DecoderLM, params, adapters, spec: ExpertSpec, obs: Observation, memory_entries, key, *,
+         beam_size: int = 1, temperature: float = 0.0):
+    """int32[plan_len]: plan tokens (`step 1: ... <eos>`, 0 after the EOS), greedy, sampled or beam search."""
+    prompt, n = expert_prompt(spec, obs, memory_entries)
+    return _generate(model, params, adapters, spec, prompt, n, key, beam_size=beam_size, temperature=temperature,
+                     max_new=spec.plan_len)
+
+
+def score_commands(model: DecoderLM, params, adapters, spec: ExpertSpec, prompt, n, cand_tokens, cand_len):
+    """float32[M]: log p(`step 1: CMD` ending there | prompt) of M candidate command texts int32[M, K]."""
+    s = spec.space
+    m, k = cand_tokens.shape
+    tok, mask = _left(prompt, n)
+    first, cache, _ = lm_prefill(model, params, tok, mask, cache_len=spec.prompt_len + k + 1, adapters=adapters)
+    lp_step = jax.nn.log_softmax(first[0])[s.step(1)]
+    seq = jnp.concatenate([jnp.full((m, 1), s.step(1), jnp.int32), cand_tokens], 1)  # [M, 1 + K]
+    logits, _ = with_lora(model.apply)(params, adapters, seq, jnp.ones_like(seq, bool), cache=cache.repeat(m))
+    logp = jax.nn.log_softmax(logits, -1)  # [M, 1 + K, V]: position j predicts token j + 1
+    tok_lp = jnp.take_along_axis(logp[:, :k], cand_tokens[..., None], -1)[..., 0]
+    body = jnp.sum(jnp.where(jnp.arange(k)[None] < cand_len[:, None], tok_lp, 0.0), -1)
+    end = logp[jnp.arange(m), cand_len]  # [M, V], the distribution after the command's last token
+    stop = jnp.logaddexp(end[:, s.step(2)], end[:, s.id("<eos>")])
+    return lp_step + body + stop
+
+
+def _act(model, params, adapters, spec, world, obs, memory_entries, key, commands, temperature):
+    ct, cl = world.commands() if commands is None else commands
+    k = ct.shape[-1]
+    prompt, n = expert_prompt(spec, obs, memory_entries)
+    gen = _generate(model, params, adapters, spec, prompt, n, key, beam_size=1, temperature=temperature,
+                    max_new=k + 2)
+    st, sl = tw.first_step(spec.space, gen, k)
+    a, matched = tw.match_command(st, sl, ct, cl)
+    adm = obs.admissible & (cl > 0)
+    matched &= adm[a]
+    mc = min(spec.max_candidates, ct.shape[0])
+    cand = jnp.argsort(~adm, stable=True)[:mc]
+    scores = score_commands(model, params, adapters, spec, prompt, n, ct[cand], cl[cand])
+    scores = jnp.where(adm[cand], scores, -jnp.inf)
+    best = cand[jnp.argmax(scores)]
+    action = jnp.where(matched, a, best).astype(jnp.int32)
+    return action, ct[action], matched
+
+
+def next_action(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, obs: Observation,
+                memory_entries, key, *, commands=None, temperature: float = 0.0):
+    """(action int32[], action_tokens int32[K]): the plan's first step as an admissible action id.
+
+    commands: (int32[A, K], int32[A]) for state-dependent tables (ALFWorld); default `world.commands()`."""
+    action, toks, _ = _act(model, params, adapters, spec, world, obs, memory_entries, key, commands, temperature)
+    return action, toks
+
+
+# ------------------------------------------------------------------------------------------ acting, retrospect
+@struct.dataclass
+class Trajectory:
+    """One episode of T steps. states: the env `State`s s_0..s_T ([T + 1] leading axis; frozen once done);
+    actions: int32[T]; ok: bool[T] (the action executed, `world.ok_key`); live: bool[T] (taken before the episode
+    ended); success: bool[]; matched: bool[T] (the expert's plan step named an admissible command exactly)."""
+
+    states: object
+    actions: jax.Array
+    ok: jax.Array
+    live: jax.Array
+    success: jax.Array
+    matched: jax.Array
+
+
+def _select(pred, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+def run_expert(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env_step: Callable,
+               state0, memory_entries, key, num_steps: int, *, commands_fn: Callable | None = None,
+               temperature: float = 0.0) -> Trajectory:
+    """The expert acting closed loop (replanning every step) for `num_steps` steps from `state0` (lax.scan)."""
+    def body(carry, k):
+        state, won = carry
+        cmds = None if commands_fn is None else commands_fn(state)
+        a, _, matched = _act(model, params, adapters, spec, world, state.obs, memory_entries, k, cmds, temperature)
+        nxt = env_step(state, a)
+        live = (state.done == 0) & ~won
+        won = won | (live & nxt.metrics[world.success_key].astype(bool))
+        ok = nxt.info[world.ok_key].astype(bool)
+        state = _select(live, nxt, state)
+        return (state, won), (state, a, ok, live, matched)
+
+    (_, won), (states, acts, ok, live, matched) = jax.lax.scan(
+        body, (state0, jnp.bool_(False)), jax.random.split(key, num_steps))
+    states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state0, states)
+    return Trajectory(states=states, actions=acts, ok=ok, live=live, success=won, matched=matched)
+
+
+@struct.dataclass
+class Retrospection:
+    """A failed episode's retrospective feedback (one environment).
+
+    Attributes:
+      failed: bool[], the episode failed (so a replan was made). verified: bool[], the replan succeeded when executed.
+      fail_step: int32[] (0-based). feedback: int32[Lf], the environment's feedback line at the failing step.
+      plan: int32[Lp], the executed replan (`step k: ...`, numbered from the failing step) for the memory.
+      replan: int32[plan_len], the LM's raw replan. steps: int32[], replan steps executed.
+      tokens, attention, plan_mask: int32/bool[prompt_len + plan_len], the Eq. 3 row (plan prompt at the failing
+      state -> the executed replan numbered from 1).
+    """
+
+    failed: jax.Array
+    verified: jax.Array
+    fail_step: jax.Array
+    feedback: jax.Array
+    plan: jax.Array
+    replan: jax.Array
+    steps: jax.Array
+    tokens: jax.Array
+    attention: jax.Array
+    plan_mask: jax.Array
+
+
+def _renumber(space: TokenSpace, plan_toks, n_steps, start, length: int, eos: bool):
+    """The first `n_steps` steps of plan tokens with markers renumbered from `start`, optionally + `<eos>`."""
+    plan_toks = jnp.asarray(plan_toks, jnp.int32)
+    is_marker = space.is_step(plan_toks)
+    stop = jnp.cumsum((plan_toks >= space.env_vocab) & ~is_marker) > 0
+    seg = jnp.cumsum(is_marker & ~stop) - 1
+    keep = (seg >= 0) & (seg < n_steps) & ~stop & (plan_toks != 0)
+    flat = jnp.where(is_marker, space.step(start + seg), plan_toks)
+    if eos:
+        flat = jnp.concatenate([flat, space.ids("<eos>")])
+        keep = jnp.concatenate([keep, jnp.ones((1,), bool)])
+    pos = jnp.where(keep, jnp.cumsum(keep) - 1, length)
+    out = jnp.zeros((length,), jnp.int32).at[pos].set(flat, mode="drop")
+    return out, jnp.minimum(jnp.sum(keep), length).astype(jnp.int32)
+
+
+def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env_step: Callable,
+               traj: Trajectory, memory_entries, key, *, commands_fn: Callable | None = None,
+               beam_size: int = 1) -> Retrospection:
+    """Finds the first failing step of `traj`, replans from there with the environment's feedback in the prompt,
+    executes the replan from the state after the failing step (`env_step`, lax.scan) and verifies it."""
+    space = spec.space
+    t_max = traj.actions.shape[0]
+    bad = traj.live & ~traj.ok
+    n_live = jnp.sum(traj.live).astype(jnp.int32)
+    t = jnp.where(jnp.any(bad), jnp.argmax(bad), jnp.maximum(n_live - 1, 0)).astype(jnp.int32)
+    at = lambda i: jax.tree.map(lambda x: x[i], traj.states)  # noqa: E731
+    s_before, s_after = at(t), at(jnp.minimum(t + 1, t_max))
+    ct, cl = world.commands() if commands_fn is None else commands_fn(s_before)
+    a = traj.actions[t]
+    prompt, n = replan_prompt(spec, s_after.obs, ct[a], cl[a], t, memory_entries)
+    replan = _generate(model, params, adapters, spec, prompt, n, key, beam_size=beam_size, temperature=0.0,
+                       max_new=spec.plan_len)
+    S = spec.replan_steps
+    k = ct.shape[-1]
+    seg_t, seg_n, present = tw.segments(space, replan, S, k)
+
+    def body(carry, i):
+        state, won, broken, used = carry
+        ct_i, cl_i = world.commands() if commands_fn is None else commands_fn(state)
+        act, ok = tw.match_command(seg_t[i], seg_n[i], ct_i, cl_i)
+        go = ~won & ~broken & present[i] & ok
+        nxt = env_step(state, act)
+        state = _select(go, nxt, state)
+        won = won | (go & nxt.metrics[world.success_key].astype(bool))
+        broken = broken | (~won & ~go)
+        return (state, won, broken, used + go.astype(jnp.int32)), None
+
+    (_, won, _, used), _ = jax.lax.scan(body, (s_after, jnp.bool_(False), jnp.bool_(False), jnp.int32(0)),
+                                        jnp.arange(S))
+    failed = ~traj.success
+    verified = failed & won
+    feedback = tw.feedback_tokens(world, s_after.obs.text, s_after.obs.text_len, spec.feedback_len)
+    mem_plan, _ = _renumber(space, replan, used, t + 1, spec.memory_plan_len, eos=False)
+    target, tn = _renumber(space, replan, used, 1, spec.plan_len, eos=True)
+    p_toks, p_n = expert_prompt(spec, s_after.obs, memory_entries)
+    toks, att, lm = make_row(p_toks, p_n, target, tn, spec.row_len)
+    return Retrospection(failed=failed, verified=verified, fail_step=t, feedback=feedback, plan=mem_plan,
+                         replan=replan, steps=used, tokens=toks, attention=att, plan_mask=lm)
+
+
+def push_retrospection(memory: Memory, task_ids, retro: Retrospection) -> Memory:
+    """Pushes the verified replans of a batch (retro fields [B, ...]; task_ids int32[B]) into memory P."""
+    return push(memory, task_ids, retro.fail_step, retro.feedback, retro.plan, retro.verified)
+
+
+def retro_batch(retro: Retrospection) -> PlanBatch:
+    """The Eq. 3 batch of a batch of retrospections: verified rows weigh 1, the others 0."""
+    return PlanBatch(tokens=retro.tokens, attention=retro.attention, plan_mask=retro.plan_mask,
+                     weight=retro.verified.astype(jnp.float32))
+
+
+# -------------------------------------------------------------------------------------------------- host API
+def plan_text(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, task: str,
+              observation: str, *, key=None, beam_size: int = 1) -> str:
+    """Host: the expert's plan for a task and a text observation, as text. Raises a ValueError on a word outside
+    the environment's vocabulary, or a prompt longer than `spec.prompt_len`."""
+    spec.check(model)
+    task_t, obs_t = world._encode_env(task), world._encode_env(observation)
+    need = len(task_t) + len(obs_t) + 5
+    if need > spec.prompt_len:
+        raise ValueError(f"plan_text: the prompt needs {need} tokens (task {len(task_t)}, observation "
+                         f"{len(obs_t)}, 5 specials) but ExpertSpec.prompt_len={spec.prompt_len}; shorten the "
+                         "observation or raise prompt_len (and the LM's max_len).")
+    pad = lambda x: np.pad(x, (0, spec.prompt_len - len(x)))  # noqa: E731
+    obs = Observation(image=jnp.zeros((1, 1, 3), jnp.uint8), text=jnp.asarray(pad(obs_t)),
+                      text_len=jnp.int32(len(obs_t)), task=jnp.asarray(pad(task_t)), task_len=jnp.int32(len(task_t)),
+                      admissible=jnp.zeros((1,), bool))
+    fn = _PLAN_JIT.setdefault((id(model), spec, beam_size), jax.jit(
+        lambda p, a, o, k: plan(model, p, a, spec, o, None, k, beam_size=beam_size)))
+    out = fn(params, adapters, obs, jax.random.key(0) if key is None else key)
+    return world.decode(np.asarray(out))
+
+
+_PLAN_JIT: dict = {}

@@ -1,0 +1,190 @@
+"""Stage A: the expert's prior. The DecoderLM trained as a causal LM on a text-world `Corpus` (token CE on the
+plan tokens), with a jitted step on donated state, a tqdm bar, orbax checkpoints with the config beside them, resume,
+and a build-once cache keyed by the config and the corpus.
+
+    cfg = PretrainConfig(lm=expert_lm_config(world.space, "expert"), steps=400)
+    params = pretrain_lm(cfg, corpus, workdir="runs")      # trains, or loads when runs/lm-<key> is complete
+
+`expert_lm_config(space, size)`: `size="small"` is the `small` preset's LM (3.4M parameters at its vocabulary);
+`"expert"` a narrower LM for this CPU (dim 128, 4 layers, about 0.8M parameters), `"tiny"` the tests' one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import pathlib
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from emac_jax import optim
+from emac_jax.agents.corpus import Corpus
+from emac_jax.agents.finetune import PlanBatch
+from emac_jax.agents.tokens import TokenSpace
+from emac_jax.losses import token_cross_entropy
+from emac_jax.nn.config import DecoderConfig
+from emac_jax.nn.decoder import DecoderLM
+from emac_jax.nn.presets import get_preset
+from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict
+
+__all__ = ["PretrainConfig", "LMState", "expert_lm_config", "make_lm_step", "pretrain_lm", "corpus_digest",
+           "run_dir"]
+
+
+def expert_lm_config(space: TokenSpace, size: str = "expert", **overrides) -> DecoderConfig:
+    """The expert's DecoderConfig at the TokenSpace's vocabulary: "tiny", "expert" (this CPU) or "small"."""
+    if size in ("tiny", "small"):
+        cfg = dataclasses.replace(get_preset(size).lm, vocab_size=space.vocab_size)
+        if size == "tiny":
+            cfg = dataclasses.replace(cfg, max_len=512)
+    elif size == "expert":
+        cfg = DecoderConfig(vocab_size=space.vocab_size, dim=128, num_layers=4, num_heads=4, num_kv_heads=2,
+                            mlp_dim=352, max_len=512)
+    else:
+        raise ValueError(f"expert_lm_config: unknown size {size!r}; valid: tiny, expert, small.")
+    return dataclasses.replace(cfg, **overrides)
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    """Stage A's hyperparameters (AdamW with linear warm-up and linear decay to 0)."""
+
+    lm: DecoderConfig
+    steps: int = 400
+    batch_size: int = 16
+    learning_rate: float = 2e-3
+    warmup_steps: int = 20
+    weight_decay: float = 0.01
+    clip_norm: float = 1.0
+    seed: int = 0
+    checkpoint_every: int = 100
+
+    def __post_init__(self):
+        for k in ("steps", "batch_size", "checkpoint_every"):
+            if getattr(self, k) <= 0:
+                raise ValueError(f"PretrainConfig.{k} must be > 0 (got {getattr(self, k)}).")
+
+
+@struct.dataclass
+class LMState:
+    params: dict
+    opt_state: optax.OptState
+    step: jax.Array
+
+
+def make_optimizer(config: PretrainConfig) -> optax.GradientTransformation:
+    return optim.adamw(config.learning_rate, config.steps, min(config.warmup_steps, config.steps),
+                       weight_decay=config.weight_decay, clip_norm=config.clip_norm)
+
+
+def make_lm_step(model: DecoderLM, optimizer: optax.GradientTransformation) -> Callable:
+    """`step(state: LMState, batch: PlanBatch) -> (state, metrics)`: one AdamW step of token CE on the plan tokens
+    (`batch.plan_mask & batch.attention`, next-token targets). Jit it with `donate_argnums=0`."""
+
+    def loss_fn(params, batch: PlanBatch):
+        logits, _ = model.apply({"params": params}, batch.tokens, batch.attention)
+        mask = batch.plan_mask & batch.attention & (batch.weight[:, None] > 0)
+        loss = token_cross_entropy(logits, batch.tokens, mask, shift=True)
+        pred = jnp.argmax(logits[:, :-1], -1) == batch.tokens[:, 1:]
+        m = mask[:, 1:]
+        acc = jnp.sum(pred & m) / jnp.maximum(jnp.sum(m), 1)
+        return loss, acc
+
+    def step(state: LMState, batch: PlanBatch):
+        (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {"lm/loss": loss, "lm/token_accuracy": acc, "lm/grad_norm": optax.tree.norm(grads)}
+        return LMState(params=params, opt_state=opt_state, step=state.step + 1), metrics
+
+    return step
+
+
+def corpus_digest(corpus: Corpus) -> str:
+    """A short hash of a corpus's arrays (part of the cache key: another corpus trains another LM)."""
+    h = hashlib.sha256()
+    for x in (corpus.tokens, corpus.attention, corpus.loss_mask):
+        x = np.ascontiguousarray(np.asarray(x))
+        h.update(str(x.shape).encode())
+        h.update(x.tobytes())
+    return h.hexdigest()[:16]
+
+
+def _full_config(config: PretrainConfig, corpus: Corpus) -> dict:
+    return {"pretrain": config_to_dict(config), "corpus": corpus_digest(corpus)}
+
+
+def run_dir(config: PretrainConfig, corpus: Corpus, workdir) -> pathlib.Path:
+    """The cache directory of this (config, corpus): `workdir/lm-<cache_key>`."""
+    return pathlib.Path(workdir) / f"lm-{cache_key(_full_config(config, corpus))}"
+
+
+def _init_state(model, config: PretrainConfig, optimizer, width: int) -> LMState:
+    params = jax.jit(model.init)(jax.random.key(config.seed), jnp.ones((1, min(width, 8)), jnp.int32))["params"]
+    return LMState(params=params, opt_state=optimizer.init(params), step=jnp.int32(0))
+
+
+def pretrain_lm(config: PretrainConfig, corpus: Corpus, *, workdir, progress: bool = True,
+                log_every: int = 25) -> dict:
+    """Trains (or resumes, or loads) stage A and returns the LM's params.
+
+    The run lives in `run_dir(config, corpus, workdir)`: a complete run (`config.steps` saved) is loaded without
+    training; a partial one resumes from its last checkpoint. Raises `CheckpointMismatchError` (from the
+    Checkpointer) when the directory holds a checkpoint of another config or model.
+    """
+    if corpus.tokens.shape[1] > config.lm.max_len:
+        raise ValueError(f"pretrain_lm: corpus rows have {corpus.tokens.shape[1]} tokens but the LM's max_len is "
+                         f"{config.lm.max_len}; raise DecoderConfig.max_len or shorten the prompts.")
+    vmax = int(np.max(np.asarray(corpus.tokens)))
+    if vmax >= config.lm.vocab_size:
+        raise ValueError(f"pretrain_lm: the corpus holds token id {vmax}, outside the LM's vocab_size="
+                         f"{config.lm.vocab_size}; build the DecoderConfig with the corpus's TokenSpace.vocab_size.")
+    model = DecoderLM(config.lm)
+    optimizer = make_optimizer(config)
+    directory = run_dir(config, corpus, workdir)
+    ckpt = Checkpointer(directory / "checkpoints", config=_full_config(config, corpus), max_to_keep=2)
+    abstract = jax.eval_shape(lambda: _init_state(model, config, optimizer, corpus.tokens.shape[1]))
+    state = ckpt.restore(abstract)
+    if state is not None and int(state.step) >= config.steps:
+        ckpt.close()
+        return state.params
+    if state is None:
+        state = _init_state(model, config, optimizer, corpus.tokens.shape[1])
+    step_fn = _STEPS.get((config.lm, config))
+    if step_fn is None:
+        step_fn = _STEPS[(config.lm, config)] = jax.jit(make_lm_step(model, optimizer), donate_argnums=0)
+    n = len(corpus)
+    data = jax.tree.map(jnp.asarray, corpus)
+    bs = config.batch_size
+    per_epoch = max(n // bs, 1)
+    start = int(state.step)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=config.steps, initial=start, desc="stage A (LM)", dynamic_ncols=True)
+    metrics = {}
+    for i in range(start, config.steps):
+        epoch, j = divmod(i, per_epoch)
+        perm = np.random.default_rng((config.seed, epoch)).permutation(n)
+        idx = perm[(j * bs) % n: (j * bs) % n + bs]
+        if len(idx) < bs:
+            idx = np.concatenate([idx, perm[: bs - len(idx)]])
+        state, metrics = step_fn(state, data.batch(idx))
+        if bar is not None:
+            bar.update(1)
+            if (i + 1) % log_every == 0 or i + 1 == config.steps:
+                bar.set_postfix({k.split("/")[-1]: f"{float(v):.3f}" for k, v in metrics.items()})
+        if (i + 1) % config.checkpoint_every == 0 or i + 1 == config.steps:
+            ckpt.save(i + 1, state)
+    if bar is not None:
+        bar.close()
+    ckpt.close()
+    return state.params
+
+
+_STEPS: dict = {}
