@@ -28,11 +28,9 @@ the held object; exactly the strings ALFWorld lists, as `Vocab` pieces).
 from __future__ import annotations
 
 import dataclasses
-import re
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from emac_jax.agents.tokens import TokenSpace, pack
@@ -312,83 +310,22 @@ def _is_alfworld(env) -> bool:
     return hasattr(env, "layout") and hasattr(env, "games")
 
 
-def _tabletop_table(env):
-    from emac_jax.envs.tabletop import text
+def _world(env):
+    """The `agents.textworld.TextWorld` of `env` (built once, kept on the env): the expert's command tables, so the
+    VLM's LM (stage A's) reads and writes actions exactly as the expert's corpus spelled them."""
+    from emac_jax.agents import textworld
 
-    rows = [text.encode(t) for t in env.dictionary.texts]
-    k = max(len(r) for r in rows)
-    table = np.stack([np.pad(r, (0, k - len(r))) for r in rows]).astype(np.int32)
-    return table, np.array([len(r) for r in rows], np.int32)
-
-
-# ALFWorld: each command kind's template as literal Vocab ids (> 0) and slot codes (< 0), static per game set.
-_SLOT = {"{r}": (-1, -2), "{o}": (-3, -4), "{k}": (-5, -6)}
-
-
-def _alfworld_templates(env):
-    from emac_jax.envs.alfworld.commands import KINDS
-
-    cache = env.__dict__.get("_policy_templates")
-    if cache is not None:
-        return cache
-    vocab = env.vocab
-    fmts = dict(env.games.infos[0].phrases.commands)
-    temps = []
-    for kind in KINDS:
-        parts = []
-        for piece in re.split(r"(\{[rok]\})", fmts.get(kind, "")):
-            if piece in _SLOT:
-                parts += list(_SLOT[piece])
-            elif piece:
-                parts += [int(t) for t in vocab.encode(piece)]
-        temps.append(parts)
-    k = max(len(t) for t in temps)
-    table = np.stack([np.pad(np.array(t, np.int32), (0, k - len(t))) for t in temps])
-    env.__dict__["_policy_templates"] = table
-    return table
-
-
-def _alfworld_table(env, state):
-    from emac_jax.envs.alfworld.commands import KINDS
-
-    temps = jnp.asarray(_alfworld_templates(env))  # int32[kinds, K]
-    scene, gs = state.pipeline_state.scene, state.pipeline_state.game
-    layout = env.layout
-    lim = layout.limits
-    p = lim.max_per_location
-    ids = jnp.arange(layout.num_actions)
-    kind, arg = jax.vmap(layout.split)(ids)
-    kd = {k: i for i, k in enumerate(KINDS)}
-    is_take = kind == kd["take"]
-    r_take = scene.loc_slots[gs.loc, jnp.where(is_take, arg % p, 0)]
-    r = jnp.where(is_take, r_take, jnp.clip(arg, 0, lim.max_receptacles - 1))
-    o = jnp.clip(jnp.where(is_take, arg // p, arg), 0, lim.max_objects - 1)
-    held = jnp.maximum(gs.held, 0)
-    uses_held = jnp.isin(kind, jnp.array([kd[k] for k in ("put", "heat", "cool", "clean")]))
-    o = jnp.where(uses_held, held, o)
-    rr, oo = jnp.maximum(r, 0), o
-    fill = jnp.stack([scene.recep_name[rr], scene.recep_num[rr], scene.obj_name[oo], scene.obj_num[oo],
-                      jnp.broadcast_to(scene.obj_name[held], rr.shape), jnp.broadcast_to(scene.obj_num[held], rr.shape)],
-                     -1).astype(jnp.int32)  # [A, 6]
-    t = temps[kind]  # [A, K]
-    slot = jnp.clip(-t - 1, 0, 5)
-    toks = jnp.where(t < 0, jnp.take_along_axis(fill, slot, axis=1), t)
-    r_kinds = jnp.array([kd[k] for k in ("goto", "open", "close", "examine_r", "put", "heat", "cool", "clean")])
-    ok = jnp.ones_like(ids, bool)
-    ok &= ~jnp.isin(kind, r_kinds) | ((arg < lim.max_receptacles) & scene.recep_valid[jnp.clip(arg, 0, lim.max_receptacles - 1)])
-    ok &= ~is_take | ((r_take >= 0) & scene.obj_valid[o])
-    ok &= ~jnp.isin(kind, jnp.array([kd[k] for k in ("use", "slice", "examine_o")])) | scene.obj_valid[o]
-    ok &= ~(uses_held | (kind == kd["slice"])) | (gs.held >= 0)
-    ok &= kind != kd["noop"]
-    n = jnp.where(ok, tokens_length(toks), 0)
-    return jnp.where(ok[:, None], toks, 0), n.astype(jnp.int32)
+    world = env.__dict__.get("_policy_world")
+    if world is None:
+        world = (textworld.TextWorld.for_alfworld(env.games) if _is_alfworld(env)
+                 else textworld.TextWorld.for_tabletop(env))
+        env.__dict__["_policy_world"] = world
+    return world
 
 
 def action_len(env) -> int:
     """K: the width of `env`'s command table (static)."""
-    if _is_alfworld(env):
-        return int(_alfworld_templates(env).shape[1])
-    return int(_tabletop_table(env)[0].shape[1])
+    return int(_world(env).max_command_len)
 
 
 def command_table(env, state=None) -> tuple[jax.Array, jax.Array]:
@@ -396,11 +333,15 @@ def command_table(env, state=None) -> tuple[jax.Array, jax.Array]:
 
     Tabletop skill envs: the action dictionary (constant; `state` unused). ALFWorld twin: the commands of `state`
     (receptacle and object names, the held object, the receptacles at the agent's location), jittable; ids that
-    name nothing have length 0. Environment tokens, so they go into prompts unchanged.
+    name nothing have length 0. Environment tokens, so they go into prompts unchanged. The tables are
+    `agents.textworld`'s (the expert's), so both LMs spell commands alike.
     """
+    world = _world(env)
     if _is_alfworld(env):
+        from emac_jax.agents.textworld import alfworld_command_tokens
+
         if state is None:
             raise ValueError("command_table: the ALFWorld twin's commands depend on the state; pass `state`.")
-        return _alfworld_table(env, state)
-    table, lens = _tabletop_table(env)
-    return jnp.asarray(table), jnp.asarray(lens)
+        ps = state.pipeline_state
+        return alfworld_command_tokens(world, ps.scene, ps.game, env.layout)
+    return world.commands()
