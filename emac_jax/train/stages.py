@@ -230,7 +230,7 @@ def collect_captions(env, model, spec, params, key, *, num_envs: int, num_steps:
     """Stage B's data: (image uint8[N, S, S, 3], text int32[N, L], text_len int32[N]) of resets and random
     admissible steps, N = num_envs * num_steps (frozen episodes' repeated frames included)."""
     traj = rollout(env, model, spec, params, key, jnp.int32(MODES["random"]), num_envs=num_envs,
-                   num_steps=num_steps).flat()
+                   num_steps=num_steps, greedy=True, fallback="invalid").flat()
     return traj.obs.image, traj.obs.text, traj.obs.text_len
 
 
@@ -239,7 +239,7 @@ def collect_demos(env, model, spec, params, key, *, num_envs: int, num_steps: in
     `expert_tokens` label each step. `mode="expert"`: the expert acts (behaviour cloning); `"policy"`: pi_theta
     acts and the expert labels (DAgger)."""
     return rollout(env, model, spec, params, key, jnp.int32(MODES[mode]), num_envs=num_envs,
-                   num_steps=num_steps).flat()
+                   num_steps=num_steps, greedy=True, fallback="invalid").flat()
 
 
 def evaluate_policy(env, model, spec, params, key, *, num_envs: int, num_steps: int, greedy: bool = True,
