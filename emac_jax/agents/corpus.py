@@ -199,32 +199,46 @@ def _tamp_episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps
         out.append(r), ok.append(live & v & any_bad), kinds.append(jnp.int32(2))
         # act: the expert, or with probability epsilon a random admissible skill
         rand = jax.random.categorical(ks[2], jnp.where(obs.admissible, 0.0, -jnp.inf)).astype(jnp.int32)
-        act = jnp.where(jax.random.uniform(ks[3]) < epsilon, rand, experts.expert_action(senv, state))
+        e_act = experts.expert_action(senv, state)
+        own = tamp_plan(senv, lut, data, rows_tab[task], 1)[0]
+        agree = ~live | (own == e_act) | (own < 0)
+        act = jnp.where(jax.random.uniform(ks[3]) < epsilon, rand, e_act)
         nxt = senv.step(state, act)
         failed = live & ~nxt.info["skill_success"]
         r, v = replan_row(nxt.obs, nxt.pipeline_state, task, act, t)
         out.append(r), ok.append(failed & v & (nxt.done == 0)), kinds.append(jnp.int32(2))
         state = jax.tree.map(lambda a, b: jnp.where(live, a, b), nxt, state)
         stack = lambda *xs: jnp.stack(xs)  # noqa: E731
-        return state, (jax.tree.map(stack, *out), jnp.stack(ok), jnp.stack(kinds))
+        return state, (jax.tree.map(stack, *out), jnp.stack(ok), jnp.stack(kinds), agree)
 
-    _, (rows, ok, kinds) = jax.lax.scan(body, s0, (jnp.arange(num_steps), jax.random.split(k_run, num_steps)))
-    return rows, ok, kinds
+    _, (rows, ok, kinds, agree) = jax.lax.scan(body, s0, (jnp.arange(num_steps), jax.random.split(k_run, num_steps)))
+    return rows, ok, kinds, agree
 
 
 def tamp_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_envs: int = 32, num_steps: int = 6,
-                epsilon: float = 0.3, extra_tasks: int = 3, memory_prob: float = 0.3, plan_steps: int = 8) -> Corpus:
+                epsilon: float = 0.3, extra_tasks: int = 3, memory_prob: float = 0.3, plan_steps: int = 8,
+                return_stats: bool = False):
     """A TAMP corpus from `num_envs` vmapped episodes of `num_steps` skills (see the module docstring).
 
     senv: a tabletop `SkillEnv` of the "tamp" domain (`render=False` saves the camera's cost). Rows per visited
     live state: 1 + extra_tasks plan rows, 1 impossible-skill replan, and 1 replan after a physically failed
-    skill. Deterministic in `key`.
+    skill. Deterministic in `key`. With `return_stats`, returns `(corpus, stats)`; `stats["expert_agreement"]`
+    is the fraction of visited live states where `tamp_plan`'s first step equals `expert_action`.
     """
     if senv.domain != "tamp":
         raise ValueError(f"tamp_corpus: senv is of domain {senv.domain!r}; build it with make_skill_env('tamp').")
     if world.command_tokens is None or world.num_actions != senv.num_actions:
         raise ValueError("tamp_corpus: `world` is not this env's TextWorld; use TextWorld.for_tabletop(senv).")
-    fn = jax.jit(jax.vmap(lambda k: _tamp_episode(senv, world, spec, k, num_steps, epsilon, extra_tasks,
-                                                  memory_prob, plan_steps)))
-    rows, ok, kinds = fn(jax.random.split(key, num_envs))
-    return _finish(rows, ok, kinds)
+    ck = (id(senv), world, spec, num_steps, epsilon, extra_tasks, memory_prob, plan_steps)
+    fn = _JIT.get(ck)
+    if fn is None:
+        fn = _JIT[ck] = jax.jit(jax.vmap(lambda k: _tamp_episode(senv, world, spec, k, num_steps, epsilon,
+                                                                 extra_tasks, memory_prob, plan_steps)))
+    rows, ok, kinds, agree = fn(jax.random.split(key, num_envs))
+    corpus = _finish(rows, ok, kinds)
+    if return_stats:
+        return corpus, {"expert_agreement": float(np.mean(np.asarray(agree)))}
+    return corpus
+
+
+_JIT: dict = {}

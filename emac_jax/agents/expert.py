@@ -301,12 +301,18 @@ class Retrospection:
 
 
 def _renumber(space: TokenSpace, plan_toks, n_steps, start, length: int, eos: bool):
-    """The first `n_steps` steps of plan tokens with markers renumbered from `start`, optionally + `<eos>`."""
+    """The first `n_steps` steps of plan tokens with markers renumbered from `start`, optionally + `<eos>`; steps
+    that do not fit whole in `length` are dropped. Returns (int32[length], int32[])."""
     plan_toks = jnp.asarray(plan_toks, jnp.int32)
     is_marker = space.is_step(plan_toks)
     stop = jnp.cumsum((plan_toks >= space.env_vocab) & ~is_marker) > 0
     seg = jnp.cumsum(is_marker & ~stop) - 1
     keep = (seg >= 0) & (seg < n_steps) & ~stop & (plan_toks != 0)
+    # whole steps only: a step whose end would pass `length` (with the EOS) is dropped with the ones after it
+    n = plan_toks.shape[0]
+    seg_c = jnp.clip(seg, 0, n - 1)
+    seg_len = jnp.zeros((n,), jnp.int32).at[seg_c].add(keep.astype(jnp.int32))
+    keep &= jnp.cumsum(seg_len)[seg_c] + int(eos) <= length
     flat = jnp.where(is_marker, space.step(start + seg), plan_toks)
     if eos:
         flat = jnp.concatenate([flat, space.ids("<eos>")])
