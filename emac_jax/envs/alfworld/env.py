@@ -66,12 +66,13 @@ class AlfworldEnv:
         return render_image(scene, gs, size=s)
 
     def reset(self, rng: jax.Array) -> State:
-        """A random game of the set, at its start."""
+        """A random game of the set, at its start; `info["game"]` is its index in the set."""
         i = jax.random.randint(rng, (), 0, len(self.games))
-        return self.reset_to(self.scene(i))
+        state = self.reset_to(self.scene(i))
+        return state.replace(info={**state.info, "game": i.astype(jnp.int32)})
 
     def reset_to(self, scene: Scene) -> State:
-        """The given game at its start."""
+        """The given game at its start (`info["game"]` is -1: the scene's index in the set is unknown here)."""
         from .commands import admissible_mask
         gs = init_game(scene)
         text, n = intro_text(scene, gs, self.text_spec, self.layout)
@@ -81,7 +82,8 @@ class AlfworldEnv:
         zero = jnp.float32(0.0)
         return State(pipeline_state=AlfState(scene=scene, game=gs, steps=jnp.int32(0)), obs=obs, reward=zero,
                      done=zero, metrics={"won": zero},
-                     info={"valid": jnp.bool_(True), "text_overflow": n > self.limits.max_text})
+                     info={"valid": jnp.bool_(True), "text_overflow": n > self.limits.max_text,
+                           "game": jnp.int32(-1)})
 
     def step(self, state: State, action: jax.Array) -> State:
         """One command id. reward 1 on the step that wins; done once won (stays 1)."""

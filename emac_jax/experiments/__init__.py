@@ -1,0 +1,9 @@
+"""The paper's experiments as one-command modules (`python -m emac_jax.experiments.<name>`).
+
+    rt1_tamp          Table 2: embodied VQA q1-q4 and planning p1, p2 in the MJX TAMP domain (the main job)
+
+Each module reads an `ml_collections` config from `emac_jax/experiments/configs/` (also reachable as
+`experiments/configs/` at the repository's top level), overridable on the command line (`--config.key=value`),
+validated before anything compiles, and writes a run directory (config, metrics JSONL, tables as markdown and JSON,
+plots, a GIF per planning task, checkpoints; `--resume` continues it).
+"""

@@ -1,0 +1,256 @@
+"""The pipeline the tabletop experiments share: scenes, models, stages A-C (cached), EMAC+ rows, evaluation.
+
+    envs = make_envs(config)                                   # in-distribution and out-of-distribution SkillEnvs
+    models = build_models(config, envs.world)
+    lm_params = build_stage_a(config, envs, models, workdir)   # the expert's prior (cached by config)
+    pi_ref = build_vision(config, envs, models, lm_params, workdir)   # stages B (+ VQA) and C (cached)
+    states, history = run_rows(config, envs, models, lm_params, pi_ref, workdir)   # rows x seeds, one program
+
+Rows (the paper's Table 2): `emac` (EMAC+), `abla` (M_l without stage A: a randomly initialised LM, LoRA still
+on), `frozen_llm` (M_l never fine-tuned: no step 6). They and the seeds are one vmapped EMAC+ program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from emac_jax import optim
+from emac_jax.agents import expert as ex
+from emac_jax.agents import policy as pol
+from emac_jax.agents import vqa
+from emac_jax.agents.corpus import Corpus, tamp_corpus
+from emac_jax.agents.textworld import TextWorld
+from emac_jax.envs.tabletop import make_skill_env
+from emac_jax.losses import token_cross_entropy
+from emac_jax.nn import DecoderLM, get_preset, init_vlm
+from emac_jax.nn.config import VLMConfig
+from emac_jax.nn.vlm import VLM
+from emac_jax.train import stages
+from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict
+from emac_jax.train.emac import emac_config, make_emac
+from emac_jax.train.loop import run
+from emac_jax.train.pretrain_lm import PretrainConfig, expert_lm_config, pretrain_lm
+
+ROWS = {
+    "emac": dict(pretrained=True, replan=True, expert_finetune=True),
+    "abla": dict(pretrained=False, replan=True, expert_finetune=True),
+    "frozen_llm": dict(pretrained=True, replan=True, expert_finetune=False),
+}
+
+
+@dataclasses.dataclass
+class Envs:
+    train: Any  # SkillEnv, in-distribution scenes (EMAC+ trains here)
+    ood: Any  # SkillEnv, out-of-distribution scenes (evaluation only)
+    world: TextWorld
+    spec: pol.PolicySpec
+    espec: ex.ExpertSpec
+
+
+@dataclasses.dataclass
+class Models:
+    vlm: VLM
+    vlm_config: VLMConfig
+    lm: DecoderLM
+
+
+def _env(config, objects, render: bool = True):
+    e = config.env
+    return make_skill_env(
+        "tamp", num_objects=e.num_objects, min_objects=objects[0], max_objects=objects[1], stack_prob=e.stack_prob,
+        image_size=e.image_size, max_skill_steps=e.max_skill_steps, render=render,
+        skill=dict(travel=e.travel, descend=e.descend, grip=e.grip, lift=e.lift, settle=e.settle))
+
+
+def make_envs(config) -> Envs:
+    train, ood = _env(config, tuple(config.env.id_objects)), _env(config, tuple(config.env.ood_objects))
+    world = TextWorld.for_tabletop(train)
+    spec = pol.PolicySpec.for_env(train, world.space, history_len=config.emac.history_len)
+    espec = ex.ExpertSpec(world.space)
+    return Envs(train=train, ood=ood, world=world, spec=spec, espec=espec)
+
+
+def build_models(config, envs: Envs) -> Models:
+    lm_cfg = expert_lm_config(envs.world.space, config.model.lm)
+    base = get_preset(config.model.vision, vit={"image_size": config.env.image_size})
+    vlm_cfg = dataclasses.replace(base, lm=lm_cfg)
+    return Models(vlm=VLM(vlm_cfg), vlm_config=vlm_cfg, lm=DecoderLM(lm_cfg))
+
+
+# ------------------------------------------------------------------------------------------------- stage A
+def build_stage_a(config, envs: Envs, models: Models, workdir) -> tuple[Any, dict]:
+    """The expert's prior: a corpus of the scripted TAMP expert (with random detours), then causal-LM training."""
+    a = config.stage_a
+    t0 = time.perf_counter()
+    key = cache_key({"env": config_to_dict(config.env), "stage_a": config_to_dict(a), "seed": config.seed,
+                     "espec": config_to_dict(envs.espec)})
+    path = pathlib.Path(workdir) / "stages" / f"corpus-{key}.npz"
+    if path.exists():  # the corpus is a function of the config: built once
+        corpus = Corpus.load(path)
+    else:
+        text_only = _env(config, tuple(config.env.id_objects), render=False)  # the corpus needs no camera
+        corpus = tamp_corpus(text_only, envs.world, envs.espec, jax.random.key(config.seed + 11),
+                             num_envs=a.num_envs, num_steps=a.num_steps, epsilon=a.epsilon)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        corpus.save(path)
+    pcfg = PretrainConfig(lm=models.lm.config, steps=a.steps, batch_size=a.batch_size,
+                          learning_rate=a.learning_rate, warmup_steps=a.warmup_steps, seed=config.seed)
+    params = pretrain_lm(pcfg, corpus, workdir=pathlib.Path(workdir) / "stages")
+    return params, {"corpus_rows": len(corpus), "stage_a_s": round(time.perf_counter() - t0, 1)}
+
+
+# -------------------------------------------------------------------------------------- stages B (+VQA), C
+def _vqa_tuning(config, envs: Envs, models: Models, params, workdir):
+    """Embodied-VQA question-answer pairs (labels from physics) through the frozen LM, vision side trainable."""
+    b = config.stage_b
+    data = vqa.vqa_dataset(envs.train, jax.random.key(config.seed + 21), b.vqa_scenes, b.vqa_per_scene)
+    examples, valid = vqa.vqa_examples(envs.world.space, data)
+    n = examples.tokens.shape[0]
+    tx = optim.adamw(b.learning_rate, b.vqa_steps, b.vqa_steps // 10, weight_decay=0.0, clip_norm=1.0)
+    model = models.vlm
+
+    def example_fn(d, key):
+        ex_, ok = d
+        w = ok.astype(jnp.float32)
+        idx = jax.random.choice(key, n, (b.batch_size,), p=w / jnp.maximum(w.sum(), 1.0))
+        return jax.tree.map(lambda x: x[idx], ex_), ok[idx]
+
+    init_fn, step_fn = stages._make_step(model, tx, example_fn)
+    cfg = stages.stage_b_config(steps=b.vqa_steps, batch_size=b.batch_size, learning_rate=b.learning_rate,
+                                warmup_steps=b.vqa_steps // 10, seed=config.seed)
+    parts = {"model": config_to_dict(models.vlm_config), "vqa": [b.vqa_scenes, b.vqa_per_scene],
+             "params": stages.params_fingerprint(params)}
+    out, metrics, loaded, _ = stages._run("stage_b_vqa", cfg, parts, init_fn, step_fn, params, (examples, valid),
+                                          pathlib.Path(workdir) / "stages", True)
+    return out, metrics
+
+
+def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tuple[Any, dict]:
+    """Stage B (captions, then VQA pairs) and stage C (behaviour cloning): pi_ref, with the stage-A LM inside."""
+    _, params = init_vlm(models.vlm_config, jax.random.key(config.seed + 3))
+    params = stages.with_lm_params(params, lm_params)
+    b, c = config.stage_b, config.stage_c
+    root = pathlib.Path(workdir) / "stages"
+    sb = stages.build_stage_b(envs.train, models.vlm, params, envs.spec,
+                              stages.stage_b_config(steps=b.steps, batch_size=b.batch_size, num_envs=b.num_envs,
+                                                    num_steps=b.num_steps, learning_rate=b.learning_rate,
+                                                    warmup_steps=b.steps // 10, seed=config.seed), root)
+    params, vqa_metrics = _vqa_tuning(config, envs, models, sb.params, workdir)
+    sc = stages.build_stage_c(envs.train, models.vlm, params, envs.spec,
+                              stages.stage_c_config(steps=c.steps, batch_size=c.batch_size, num_envs=c.num_envs,
+                                                    num_steps=c.num_steps, learning_rate=c.learning_rate,
+                                                    trainable=c.trainable, warmup_steps=c.steps // 10,
+                                                    seed=config.seed), root)
+    metrics = {"caption_loss": sb.metrics.get("caption_loss"), "vqa_loss": vqa_metrics.get("loss"),
+               "demo_logprob_start": sc.metrics.get("demo_logprob_start"),
+               "demo_logprob": sc.metrics.get("demo_logprob")}
+    return sc.params, metrics
+
+
+# ------------------------------------------------------------------------------------------------ EMAC+
+def emac_cfg(config):
+    e = config.emac
+    return emac_config(num_envs=e.num_envs, iterations=e.iterations, epochs=e.epochs, batch_size=e.batch_size,
+                       num_batches=e.num_batches, buffer_capacity=e.buffer_capacity, beta=e.beta,
+                       learning_rate=e.learning_rate, warmup_steps=e.warmup_steps, history_len=e.history_len,
+                       lora_steps=e.lora_steps, lora_lr=e.lora_lr)
+
+
+def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, resume: bool = False):
+    """EMAC+ for every row x seed as one vmapped program; returns (stacked EmacState [R * S], history, labels)."""
+    rows = tuple(config.rows)
+    for r in rows:
+        if r not in ROWS:
+            raise ValueError(f"config.rows: unknown row {r!r}; valid: {', '.join(ROWS)}.")
+    init, step = make_emac(emac_cfg(config), envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
+                           world=envs.world, expert_spec=envs.espec)
+    random_lm = models.lm.init(jax.random.key(config.seed + 99), jnp.ones((1, 8), jnp.int32))["params"]
+    states, labels = [], []
+    for r in rows:
+        spec = ROWS[r]
+        for s in range(config.seeds):
+            st = init(jax.random.key(1000 * s + config.seed), lm_params if spec["pretrained"] else random_lm)
+            states.append(st.with_switches(replan=spec["replan"], expert_finetune=spec["expert_finetune"]))
+            labels.append((r, s))
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *states)
+    n = len(labels)
+    vstep = jax.vmap(step)
+
+    def batched(state, key):
+        return vstep(state, jax.random.split(key, n))
+
+    def summary(it, m):
+        parts = []
+        for r in rows:
+            idx = [i for i, (rr, _) in enumerate(labels) if rr == r]
+            parts.append(f"{r} {np.mean([m['success'][i] for i in idx]):.2f}")
+        extra = f"dpo acc {np.mean(m['dpo/accuracies']):.2f}, verified replans {np.sum(m['replans/verified']):.0f}"
+        return f"iteration {it + 1}: train success " + ", ".join(parts) + f" | {extra} | {m['time_s']:.1f}s"
+
+    state, history = run(batched, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
+                         workdir=pathlib.Path(workdir) / "emac", config=config_to_dict(config), resume=resume,
+                         desc="EMAC+", summary=summary)
+    return state, history, labels
+
+
+# ------------------------------------------------------------------------------------------------ evaluation
+def task_families(senv, obs_task: jax.Array) -> np.ndarray:
+    """int[...]: the task family (0 p1, 1 p2) of each task token row `int32[..., TASK_LEN]`."""
+    table = np.asarray(senv.tasks.tokens)
+    flat = np.asarray(obs_task).reshape(-1, table.shape[1])
+    ids = np.array([int(np.flatnonzero((table == row).all(1))[0]) for row in flat])
+    return np.asarray(senv.tasks.rows)[ids, 0].reshape(np.asarray(obs_task).shape[:-1])
+
+
+def params_of(state, i):
+    """The full VLM params of row-seed `i` of a stacked EmacState."""
+    vs = jax.tree.map(lambda x: x[i], state.vlm)
+    return optim.combine(vs.trainable, vs.frozen)
+
+
+def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bool = False) -> list[dict]:
+    """Per params: p1, p2 success (%) and q1-q4 accuracy (%) on in- and out-of-distribution scenes."""
+    ev = config.eval
+    out = [dict() for _ in params_list]
+    frames = {}
+    fams = vqa.DOMAIN_FAMILIES["tamp"]
+    acc_fn = jax.jit(lambda p, b: vqa.batch_accuracy(models.vlm, p, envs.world.space, b, fams))
+    for split, senv in (("id", envs.train), ("ood", envs.ood)):
+        vbatch = vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
+        for i, p in enumerate(params_list):
+            fam, won = [], []
+            for r in range(ev.rounds):  # one compiled rollout (shared with stages B, C), several fresh batches
+                t = stages.rollout(senv, models.vlm, envs.spec, p, jax.random.key(config.seed + 41 + r),
+                                   jnp.int32(stages.MODES["policy"]), num_envs=ev.num_envs,
+                                   num_steps=config.env.max_skill_steps)
+                fam.append(task_families(senv, np.asarray(t.obs.task[:, 0])))
+                won.append(np.asarray(t.won))
+                if r == 0:
+                    first, fam0, won0 = t, fam[0], won[0]
+            fam, won = np.concatenate(fam), np.concatenate(won)
+            for f, name in ((0, "p1"), (1, "p2")):
+                m = fam == f
+                out[i][f"{split}/{name}"] = float(100 * won[m].mean()) if m.any() else float("nan")
+            acc = acc_fn(p, vbatch)
+            for k, v in acc.items():
+                out[i][f"{split}/{k}"] = float(100 * v)
+            if keep_frames and i == 0 and split == "id":
+                for f in (0, 1):
+                    idx = np.flatnonzero(fam0 == f)
+                    if idx.size:
+                        j = int(idx[0])
+                        frames[f] = (np.asarray(first.obs.image[j]), np.asarray(first.live[j]), bool(won0[j]))
+    return (out, frames) if keep_frames else out
+
+
+def cache_dir(workdir, config, name) -> pathlib.Path:
+    return pathlib.Path(workdir) / "stages" / f"{name}-{cache_key(config_to_dict(config))}"

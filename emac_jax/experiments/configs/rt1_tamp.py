@@ -1,0 +1,58 @@
+"""Config of `python -m emac_jax.experiments.rt1_tamp` (the paper's Table 2, RT-1 TAMP).
+
+    python -m emac_jax.experiments.rt1_tamp                              # preset "cpu": this 2-core CPU
+    python -m emac_jax.experiments.rt1_tamp --config.preset=gpu          # larger models and batches, one GPU
+    python -m emac_jax.experiments.rt1_tamp --config.emac.iterations=8 --config.seeds=3
+
+`--config.preset` picks the scale first; every other `--config.*` flag then overrides single values.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+PRESETS = ("cpu", "gpu", "paper")
+
+
+def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
+    if preset not in PRESETS:
+        raise ValueError(f"rt1_tamp: unknown preset {preset!r}; valid: {', '.join(PRESETS)}.")
+    big = preset != "cpu"
+    c = ml_collections.ConfigDict()
+    c.preset = preset
+    c.seed = 0
+    c.seeds = 3 if big else 1  # EMAC+ runs per row, vmapped in one program
+
+    # The scenes: one MJX model of 8 blocks; an episode places 3-5 (in distribution) or 6-8 (out of distribution).
+    c.env = ml_collections.ConfigDict(dict(
+        num_objects=8, id_objects=(3, 5), ood_objects=(6, 8), stack_prob=0.4, image_size=64 if big else 32,
+        max_skill_steps=6, travel=16 if not big else 24, descend=8 if not big else 12, grip=3 if not big else 4,
+        lift=8 if not big else 12, settle=6 if not big else 10,
+    ))
+    # The models: the VLM's vision side by preset; the LM (the expert M_l and the VLM's frozen LM) from stage A.
+    c.model = ml_collections.ConfigDict(dict(vision="small" if big else "tiny", lm="small" if big else "expert"))
+    # Stage A: the expert's prior from scripted-expert corpora (agents.corpus.tamp_corpus).
+    c.stage_a = ml_collections.ConfigDict(dict(num_envs=256 if big else 48, num_steps=6, epsilon=0.3,
+                                               steps=2000 if big else 300, batch_size=64 if big else 16,
+                                               learning_rate=2e-3, warmup_steps=20))
+    # Stage B: alignment (captions) + embodied-VQA question-answer pairs, the vision side trains.
+    # (stages B, C and the in-distribution evaluation share one compiled rollout: keep num_envs and num_steps equal)
+    c.stage_b = ml_collections.ConfigDict(dict(steps=1000 if big else 150, batch_size=64 if big else 16,
+                                               num_envs=64 if big else 16, num_steps=6, learning_rate=1e-3,
+                                               vqa_scenes=512 if big else 64, vqa_per_scene=4,
+                                               vqa_steps=1000 if big else 150))
+    # Stage C: behaviour cloning on expert demonstrations (pi_ref).
+    c.stage_c = ml_collections.ConfigDict(dict(steps=1000 if big else 150, batch_size=64 if big else 16,
+                                               num_envs=64 if big else 16, num_steps=6, learning_rate=1e-3,
+                                               trainable="projection"))
+    # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys.
+    c.emac = ml_collections.ConfigDict(dict(
+        iterations=10 if big else 3, num_envs=64 if big else 8, epochs=2, batch_size=64 if big else 16,
+        num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, learning_rate=1e-3, warmup_steps=2,
+        history_len=2, lora_steps=4, lora_lr=1e-3,
+    ))
+    # Evaluation: fresh scenes per planning family (p1, p2) and distribution; VQA questions per family.
+    c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 16, rounds=4, vqa_scenes=256 if big else 32,
+                                            vqa_per_scene=4, gif=True))
+    c.rows = ("emac", "abla", "frozen_llm")
+    return c

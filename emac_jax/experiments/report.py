@@ -1,0 +1,107 @@
+"""What experiments write and print: tables (markdown, JSON, the terminal), learning curves, episode GIFs.
+
+Numbers are means over seeds with a 95% confidence interval (Student's t over the seeds; none for one seed).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["mean_ci", "table_rows", "markdown_table", "write_table", "plot_curves", "write_gif"]
+
+# two-sided 97.5% quantiles of Student's t for 1..30 degrees of freedom
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+         2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+
+def mean_ci(values: Sequence[float]) -> tuple[float, float]:
+    """(mean, half-width of the 95% confidence interval; 0 for fewer than two finite values)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], np.float64)
+    if v.size == 0:
+        return float("nan"), 0.0
+    if v.size == 1:
+        return float(v[0]), 0.0
+    t = _T975[min(v.size - 1, len(_T975)) - 1]
+    return float(v.mean()), float(t * v.std(ddof=1) / math.sqrt(v.size))
+
+
+def table_rows(results: dict[str, list[dict]], columns: Sequence[str]) -> dict[str, dict[str, tuple[float, float]]]:
+    """{row: {column: (mean, ci)}} from {row: [one dict per seed]}."""
+    return {row: {c: mean_ci([r.get(c, float("nan")) for r in runs]) for c in columns}
+            for row, runs in results.items()}
+
+
+def _cell(m: float, ci: float) -> str:
+    if not math.isfinite(m):
+        return "-"
+    return f"{m:.1f}" if ci == 0 else f"{m:.1f} ± {ci:.1f}"
+
+
+def markdown_table(ours: dict[str, dict[str, tuple[float, float]]], columns: Sequence[str], headers: Sequence[str],
+                   *, paper: dict[str, Sequence[float]] | None = None, title: str = "") -> str:
+    """A markdown table of our rows (mean ± 95% CI) with the paper's rows beside them, labelled as the paper's."""
+    lines = []
+    if title:
+        lines += [f"**{title}**", ""]
+    lines.append("| agent | " + " | ".join(headers) + " |")
+    lines.append("|---|" + "---|" * len(headers))
+    for row, vals in ours.items():
+        lines.append(f"| {row} (ours) | " + " | ".join(_cell(*vals[c]) for c in columns) + " |")
+    for row, vals in (paper or {}).items():
+        lines.append(f"| {row} (paper) | " + " | ".join("-" if v is None else f"{v:.1f}" for v in vals) + " |")
+    return "\n".join(lines)
+
+
+def write_table(path_stem, markdown: str, data: dict) -> None:
+    """`<stem>.md` and `<stem>.json`."""
+    p = pathlib.Path(path_stem)
+    p.with_suffix(".md").write_text(markdown + "\n")
+    p.with_suffix(".json").write_text(json.dumps(data, indent=1, default=float) + "\n")
+
+
+def plot_curves(path, history: list[dict], labels: Sequence[tuple[str, int]], keys: Sequence[str], *,
+                title: str = "") -> None:
+    """One panel per metric key: its value per iteration, mean over seeds per row (shaded: min-max)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(dict.fromkeys(r for r, _ in labels))
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.2), squeeze=False)
+    its = [h["iteration"] + 1 for h in history]
+    for ax, key in zip(axes[0], keys):
+        for row in rows:
+            idx = [i for i, (r, _) in enumerate(labels) if r == row]
+            vals = np.array([[np.asarray(h[key])[i] for i in idx] for h in history], np.float64)
+            if vals.size == 0:
+                continue
+            ax.plot(its, vals.mean(1), marker="o", label=row)
+            if vals.shape[1] > 1:
+                ax.fill_between(its, vals.min(1), vals.max(1), alpha=0.2)
+        ax.set_xlabel("EMAC+ iteration")
+        ax.set_title(key)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_gif(path, frames: np.ndarray, *, scale: int = 4, ms: int = 500) -> None:
+    """An animated GIF of uint8[T, H, W, 3] frames, nearest-neighbour upscaled `scale` times."""
+    from PIL import Image
+
+    frames = np.asarray(frames, np.uint8)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] == 0:
+        raise ValueError(f"write_gif: frames of shape {frames.shape}; expected uint8[T >= 1, H, W, 3].")
+    big = frames.repeat(scale, axis=1).repeat(scale, axis=2)
+    imgs = [Image.fromarray(f) for f in big]
+    imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=ms, loop=0)

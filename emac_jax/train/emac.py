@@ -1,0 +1,375 @@
+"""EMAC+'s Algorithm 1, one trial = one jitted function: `step(state, key) -> (state, metrics)`.
+
+    init, step = make_emac(config, env, vlm=(vlm_model, pi_ref_params), expert=(lm_model, lm_params),
+                           world=TextWorld.for_tabletop(env))
+    state = init(jax.random.key(0))
+    state, metrics = jax.jit(step, donate_argnums=0)(state, key)          # or train.loop.run(step, state, ...)
+
+One call of `step` does the six steps of DESIGN section 1, with no host round trip:
+  1. rollout of pi_theta (the VLM, `agents.policy.act`) in the visual world for `horizon` skills over `num_envs`
+     vmapped environments (`lax.scan`); visual noise, if any, is applied to what the agent sees;
+  2. the parallel text trajectory is the same states' text (the twin keeps one state; text and pixels are two views);
+  3. feedback: for each failed episode the expert M_l (`agents.expert.retrospect`) finds the first failing step,
+     replans with the environment's feedback in its prompt, executes the replan in the text world and keeps it only
+     if it succeeds; verified replans go into memory P (3 per task, FIFO);
+  4. aggregation (DAgger): at every live step the expert's action x*_a given the agent's own state and memory
+     (`agents.expert.next_action`) and the agent's action x_a form a preference pair (chosen x*_a, rejected x_a)
+     that goes into the device-resident buffer D;
+  5. `epochs` epochs of minibatches of D: DPO (Eq. 2) on the projection only (`train.dpo`), or token CE on x*_a
+     (`loss="ce"`, the paper's ablation);
+  6. LoRA fine-tune of M_l (Eq. 3, `agents.finetune`) on the verified replans.
+
+Ablation switches: `loss` in {"dpo", "ce"} (config, static); `expert_finetune` False = the "frozen LLM" row (no
+step 6) and `replan` False = "w/o LLM re-planning" (no memory, no step 6) are *values* in the state (set from the
+config by `init`, changed by `EmacState.with_switches`), so those rows share one compiled step and vmap together;
+the "abla" row (no LM pretraining) is another `lm_params` value (`init(key, lm_params=...)`); `visual_noise` /
+`text_noise` rates (the robustness figure).
+
+Seeds in parallel: `init` and `step` are pure, so `jax.vmap(init)(keys)` and `jax.vmap(step)(states, keys)` run one
+EMAC+ run per seed in one program (see `experiments/`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import optax
+from flax import struct
+
+from emac_jax import optim
+from emac_jax.agents import expert as ex
+from emac_jax.agents import policy as pol
+from emac_jax.agents.finetune import make_finetune_step
+from emac_jax.agents.memory import Memory, gather
+from emac_jax.agents.textworld import TextWorld
+from emac_jax.envs.alfworld import noise as noise_fns
+from emac_jax.lora import LoraAdapters, lora_init
+from emac_jax.losses import token_cross_entropy
+from emac_jax.nn.decoder import DecoderLM
+from emac_jax.nn.vlm import PROJECTION, VLM
+from emac_jax.train import buffer as buf
+from emac_jax.train.dpo import DPOState, PreferenceBatch, make_dpo_step
+
+__all__ = ["EmacState", "emac_config", "validate_config", "make_emac", "LOSSES"]
+
+LOSSES = ("dpo", "ce")
+
+
+def emac_config(**overrides) -> ml_collections.ConfigDict:
+    """The EMAC+ step's configuration (locked: unknown keys raise). The paper's hyperparameter tables set the
+    optimizer rows (AdamW, linear warm-up then linear decay to 0; DPO beta 0.1; LoRA rank 8 on q_proj/v_proj).
+
+    Keys:
+      num_envs: B environments per rollout. horizon: T skills per episode (None: the env's own limit).
+      iterations: I, trials of the run (sets the learning-rate schedules' length).
+      epochs: I_e passes over D per iteration; batch_size, num_batches: minibatches per epoch.
+      buffer_capacity: |D| (oldest overwritten first).
+      loss: "dpo" or "ce"; beta, dpo_loss_type, label_smoothing, nll_weight, average: DPO options (`train.dpo`).
+      learning_rate, warmup_steps, weight_decay: the projection's AdamW.
+      history_len: past actions in the agent's prompt.
+      replan, expert_finetune: the ablation switches above. lora_rank, lora_alpha, lora_targets, lora_lr,
+      lora_warmup_steps, lora_steps (fine-tune steps per iteration on the iteration's verified replans).
+      greedy: the agent decodes greedily (else samples at `temperature`). expert_temperature: M_l's decoding.
+      visual_noise: rate of each image noise (crop, enlarge, random patch) on what the agent sees;
+      text_noise: rate of token replacement in the text the expert reads.
+    """
+    cfg = ml_collections.ConfigDict(dict(
+        num_envs=8, horizon=ml_collections.FieldReference(None, field_type=int), iterations=4,
+        epochs=2, batch_size=16, num_batches=4, buffer_capacity=1024,
+        loss="dpo", beta=0.1, dpo_loss_type="sigmoid", label_smoothing=0.0, nll_weight=0.0, average=True,
+        learning_rate=1e-3, warmup_steps=2, weight_decay=0.0,
+        history_len=2,
+        replan=True, expert_finetune=True, lora_rank=8, lora_alpha=16.0, lora_targets="(q_proj|v_proj)",
+        lora_lr=1e-3, lora_warmup_steps=1, lora_steps=4,
+        greedy=True, temperature=1.0, expert_temperature=0.0,
+        visual_noise=0.0, text_noise=0.0,
+    ))
+    cfg.update(overrides)
+    cfg.lock()
+    return cfg
+
+
+def validate_config(cfg) -> None:
+    """Raises a ValueError naming the key when a value has the wrong type or an impossible size (before any
+    compilation)."""
+    def need(key, ok, what):
+        if not ok:
+            raise ValueError(f"emac config: {key}={cfg[key]!r} {what}.")
+
+    pos = lambda k: need(k, isinstance(cfg[k], int) and not isinstance(cfg[k], bool) and cfg[k] >= 1,  # noqa: E731
+                         "must be a positive int")
+    for k in ("num_envs", "iterations", "epochs", "batch_size", "num_batches", "buffer_capacity", "lora_rank",
+              "lora_steps"):
+        pos(k)
+    if cfg.horizon is not None:
+        pos("horizon")
+    need("history_len", isinstance(cfg.history_len, int) and cfg.history_len >= 0, "must be an int >= 0")
+    need("loss", cfg.loss in LOSSES, f"must be one of {LOSSES}")
+    for k in ("beta", "learning_rate", "lora_lr", "lora_alpha", "temperature"):
+        need(k, isinstance(cfg[k], (int, float)) and not isinstance(cfg[k], bool) and cfg[k] > 0,
+             "must be a positive number")
+    for k in ("visual_noise", "text_noise", "label_smoothing"):
+        need(k, isinstance(cfg[k], (int, float)) and 0.0 <= cfg[k] <= 1.0, "must be a rate in [0, 1]")
+    for k in ("replan", "expert_finetune", "greedy", "average"):
+        need(k, isinstance(cfg[k], bool), "must be True or False")
+    total = cfg.iterations * cfg.epochs * cfg.num_batches
+    need("warmup_steps", isinstance(cfg.warmup_steps, int) and 0 <= cfg.warmup_steps <= total,
+         f"must be an int in [0, iterations * epochs * num_batches = {total}]")
+    need("lora_warmup_steps", isinstance(cfg.lora_warmup_steps, int)
+         and 0 <= cfg.lora_warmup_steps <= cfg.iterations * cfg.lora_steps,
+         f"must be an int in [0, iterations * lora_steps = {cfg.iterations * cfg.lora_steps}]")
+
+
+@struct.dataclass
+class EmacState:
+    """The whole run's state (checkpointed as one pytree).
+
+    Attributes:
+      vlm: `DPOState` of pi_theta (projection trainable, pi_ref's projection beside it).
+      lm_params: M_l's frozen base weights. adapters / lora_opt: its LoRA adapters and their AdamW state.
+      memory: P. buffer: D (preference pairs). iteration: int32[] trials done.
+      replan, expert_finetune: bool[], the ablation switches as values (so the paper's rows share one compiled
+        step and can be vmapped together with seeds; `init` sets them from the config, `with_switches` changes them).
+    """
+
+    vlm: DPOState
+    lm_params: Any
+    adapters: LoraAdapters
+    lora_opt: Any
+    memory: Memory
+    buffer: buf.Buffer
+    iteration: jax.Array
+    replan: jax.Array
+    expert_finetune: jax.Array
+
+    def with_switches(self, *, replan: bool | None = None, expert_finetune: bool | None = None) -> "EmacState":
+        """The state with other ablation switches (e.g. the "frozen LLM" row: `expert_finetune=False`)."""
+        out = self
+        if replan is not None:
+            out = out.replace(replan=jnp.asarray(replan, bool))
+        if expert_finetune is not None:
+            out = out.replace(expert_finetune=jnp.asarray(expert_finetune, bool))
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class _Env:
+    """What the step needs to know about an environment of either family."""
+
+    env: Any
+    alfworld: bool
+
+    def task_id(self, state) -> jax.Array:
+        if self.alfworld:
+            return jnp.maximum(state.info["game"], 0).astype(jnp.int32)
+        return state.info["task"].astype(jnp.int32)
+
+    def num_tasks(self) -> int:
+        return len(self.env.games) if self.alfworld else int(self.env.tasks.rows.shape[0])
+
+    def won(self, state) -> jax.Array:
+        return state.pipeline_state.game.won if self.alfworld else state.info["task_success"]
+
+    def horizon(self) -> int:
+        return 30 if self.alfworld else int(self.env.config.max_skill_steps)
+
+
+def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any], world: TextWorld,
+              expert_spec: ex.ExpertSpec | None = None):
+    """`(init(key) -> EmacState, step(state, key) -> (state, metrics))` for `env` (a tabletop `SkillEnv` or the
+    ALFWorld twin `AlfworldEnv`).
+
+    Args:
+      config: `emac_config()` (validated here, before anything compiles).
+      vlm: (the `VLM` module, pi_ref's full params: stage C's result; its LM is frozen).
+      expert: (the `DecoderLM` of M_l, its pretrained params: stage A's result, or random ones for "abla").
+      world: the domain's `TextWorld` (its TokenSpace must be the VLM's and the expert's).
+      expert_spec: M_l's prompt shapes (default `ExpertSpec(world.space)`).
+    """
+    validate_config(config)
+    cfg = config
+    vlm_model, ref_params = vlm
+    lm_model, lm_params0 = expert
+    espec = expert_spec or ex.ExpertSpec(world.space)
+    espec.check(lm_model)
+    if vlm_model.config.lm.vocab_size != world.space.vocab_size:
+        raise ValueError(f"make_emac: the VLM's LM has vocab_size={vlm_model.config.lm.vocab_size}, the TextWorld's "
+                         f"TokenSpace {world.space.vocab_size}: build both models over world.space.")
+    e = _Env(env, alfworld=pol._is_alfworld(env))
+    spec = pol.PolicySpec.for_env(env, world.space, history_len=cfg.history_len)
+    horizon = cfg.horizon or e.horizon()
+    b, k = cfg.num_envs, spec.action_len
+    n_updates = cfg.iterations * cfg.epochs * cfg.num_batches
+    vlm_tx = optim.adamw(cfg.learning_rate, n_updates, cfg.warmup_steps, weight_decay=cfg.weight_decay)
+    dpo_init, dpo_step = make_dpo_step(vlm_model, optimizer=vlm_tx, beta=cfg.beta, loss_type=cfg.dpo_loss_type,
+                                       label_smoothing=cfg.label_smoothing, nll_weight=cfg.nll_weight,
+                                       average=cfg.average, trainable=PROJECTION)
+    lora_tx = optim.adamw(cfg.lora_lr, cfg.iterations * cfg.lora_steps, cfg.lora_warmup_steps, weight_decay=0.0)
+    ft_step = make_finetune_step(lm_model, lora_tx)
+    commands_fn = (lambda s: pol.command_table(env, s))  # noqa: E731
+    vocab = world.space.env_vocab
+    example = _example_shapes(spec, env)
+
+    def init(key, lm_params=None, vlm_params=None) -> EmacState:
+        """The start of a run: pi_theta = pi_ref = `vlm_params` (default: the given pi_ref), M_l = `lm_params`
+        (default: the given expert's) with fresh LoRA adapters (B = 0: M_l starts exactly as given)."""
+        lm_p = lm_params0 if lm_params is None else lm_params
+        adapters = lora_init(key, lm_p, rank=cfg.lora_rank, alpha=cfg.lora_alpha, targets=cfg.lora_targets)
+        return EmacState(vlm=dpo_init(ref_params if vlm_params is None else vlm_params), lm_params=lm_p,
+                         adapters=adapters,
+                         lora_opt=lora_tx.init(adapters), memory=espec.memory(e.num_tasks()),
+                         buffer=buf.Buffer.create(example, cfg.buffer_capacity), iteration=jnp.zeros((), jnp.int32),
+                         replan=jnp.asarray(cfg.replan, bool), expert_finetune=jnp.asarray(cfg.expert_finetune, bool))
+
+    # ------------------------------------------------------------------------------ 1, 2, 4: rollout + labels
+    def rollout(state: EmacState, key):
+        vlm_params = state.vlm.params
+        k_reset, k_run = jax.random.split(key)
+        s0 = jax.vmap(env.reset)(jax.random.split(k_reset, b))
+        tasks = jax.vmap(e.task_id)(s0)
+        entries = gather(state.memory, tasks)  # the memory of each env's task, fixed during the rollout
+
+        def one(s, hist, hlen, won, mem, key):
+            k_noise, k_act, k_exp, k_txt = jax.random.split(key, 4)
+            ct, cl = commands_fn(s)
+            seen = s.obs
+            if cfg.visual_noise > 0:
+                seen = noise_fns.noisy_observation(k_noise, seen, vocab_size=vocab, crop_rate=cfg.visual_noise,
+                                                   enlarge_rate=cfg.visual_noise, patch_rate=cfg.visual_noise)
+            a, said = pol.act(vlm_model, vlm_params, spec, seen, hist, hlen, ct, cl, k_act, greedy=cfg.greedy,
+                              temperature=cfg.temperature)
+            text_obs = s.obs
+            if cfg.text_noise > 0:
+                text_obs = text_obs.replace(text=noise_fns.replace_tokens(k_txt, s.obs.text, s.obs.text_len,
+                                                                          cfg.text_noise, vocab))
+            a_star, star = ex.next_action(lm_model, state.lm_params, state.adapters, espec, world, text_obs, mem,
+                                          k_exp, commands=(ct, cl), temperature=cfg.expert_temperature)
+            live = (s.done == 0) & ~won
+            nxt = env.step(s, pol.env_action(a, s.obs.admissible))
+            ok = nxt.info[world.ok_key].astype(bool) & (a >= 0)
+            pair = pol.preference_example(spec, seen, hist, hlen, star, pol.tokens_length(star), said,
+                                          pol.tokens_length(said))
+            new_hist, new_hlen = pol.push_history(hist, hlen, said)
+            keep = lambda n, o: jax.tree.map(lambda x, y: jnp.where(live, x, y), n, o)  # noqa: E731
+            won = won | (live & e.won(nxt).astype(bool))
+            rec = dict(pair=pair, live=live, action=pol.env_action(a, s.obs.admissible), ok=ok,
+                       invalid=live & (a < 0), agree=live & (a == a_star), state=keep(nxt, s))
+            return keep(nxt, s), keep(new_hist, hist), keep(new_hlen, hlen), won, rec
+
+        def body(carry, key):
+            s, hist, hlen, won = carry
+            s, hist, hlen, won, rec = jax.vmap(one)(s, hist, hlen, won, entries, jax.random.split(key, b))
+            return (s, hist, hlen, won), rec
+
+        init_c = (s0, jnp.zeros((b, spec.history_len, k), jnp.int32), jnp.zeros((b,), jnp.int32),
+                  jnp.zeros((b,), bool))
+        (_, _, _, won), rec = jax.lax.scan(body, init_c, jax.random.split(k_run, horizon))
+        rec = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rec)  # [B, T, ...]
+        states = jax.tree.map(lambda a, c: jnp.concatenate([a[:, None], c], axis=1), s0, rec.pop("state"))
+        return s0, tasks, entries, states, won, rec
+
+    # ------------------------------------------------------------------------------ 3: feedback, verified replans
+    def feedback(state: EmacState, tasks, entries, states, won, rec, key):
+        traj = ex.Trajectory(states=states, actions=rec["action"], ok=rec["ok"], live=rec["live"], success=won,
+                             matched=jnp.ones_like(rec["ok"]))
+        retro = jax.vmap(lambda t, m, kk: ex.retrospect(lm_model, state.lm_params, state.adapters, espec, world,
+                                                        env.step, t, m, kk, commands_fn=commands_fn))(
+            traj, entries, jax.random.split(key, b))
+        retro = retro.replace(verified=retro.verified & state.replan, failed=retro.failed & state.replan)
+        return retro, ex.push_retrospection(state.memory, tasks, retro)
+
+    # ------------------------------------------------------------------------------ 5: DPO / CE epochs on D
+    def ce_update(vstate: DPOState, batch: PreferenceBatch, valid):
+        def loss_fn(train):
+            params = optim.combine(train, vstate.frozen)
+            logits = vlm_model.apply({"params": params}, batch.image, batch.chosen_tokens, batch.chosen_attention)
+            mask = batch.chosen_response & batch.chosen_attention & valid[:, None]
+            return token_cross_entropy(logits, batch.chosen_tokens, mask, shift=True)
+
+        loss, grads = jax.value_and_grad(loss_fn)(vstate.trainable)
+        updates, opt = vlm_tx.update(grads, vstate.opt_state, vstate.trainable)
+        train = optax.apply_updates(vstate.trainable, updates)
+        anyv = jnp.any(valid)
+        pick = lambda n, o: jax.tree.map(lambda x, y: jnp.where(anyv, x, y), n, o)  # noqa: E731
+        new = vstate.replace(step=vstate.step + anyv.astype(jnp.int32), trainable=pick(train, vstate.trainable),
+                             opt_state=pick(opt, vstate.opt_state))
+        zero = jnp.zeros((), jnp.float32)
+        return new, {"loss": loss, "rewards/accuracies": zero, "rewards/margins": zero,
+                     "pairs/valid": jnp.sum(valid).astype(jnp.float32)}
+
+    def update_policy(vstate: DPOState, buffer, key):
+        def epoch(vs, k):
+            batches, mask = buf.minibatches(buffer, k, batch_size=cfg.batch_size, num_batches=cfg.num_batches)
+
+            def mb(vs, xs):
+                batch, valid = xs
+                if cfg.loss == "dpo":
+                    vs, m = dpo_step(vs, batch, valid)
+                else:
+                    vs, m = ce_update(vs, batch, valid)
+                return vs, {kk: m[kk] for kk in ("loss", "rewards/accuracies", "rewards/margins", "pairs/valid")}
+
+            return jax.lax.scan(mb, vs, (batches, mask))
+
+        vstate, ms = jax.lax.scan(epoch, vstate, jax.random.split(key, cfg.epochs))
+        w = ms["pairs/valid"]
+        mean = lambda x: jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)  # noqa: E731
+        return vstate, {"policy/loss": mean(ms["loss"]), "dpo/accuracies": mean(ms["rewards/accuracies"]),
+                        "dpo/margins": mean(ms["rewards/margins"])}
+
+    # ------------------------------------------------------------------------------ 6: LoRA on verified replans
+    def update_expert(state: EmacState, retro):
+        batch = ex.retro_batch(retro)
+        batch = batch.replace(weight=batch.weight * state.expert_finetune.astype(jnp.float32))
+
+        def body(carry, _):
+            adapters, opt = carry
+            adapters2, opt2, m = ft_step(adapters, opt, batch, state.lm_params)
+            anyv = jnp.sum(batch.weight) > 0
+            pick = lambda n, o: jax.tree.map(lambda x, y: jnp.where(anyv, x, y), n, o)  # noqa: E731
+            return (pick(adapters2, adapters), pick(opt2, opt)), m["lora/loss"]
+
+        (adapters, opt), losses = jax.lax.scan(body, (state.adapters, state.lora_opt), None, length=cfg.lora_steps)
+        return adapters, opt, losses
+
+    def step(state: EmacState, key) -> tuple[EmacState, dict]:
+        k_roll, k_fb, k_pol = jax.random.split(key, 3)
+        s0, tasks, entries, states, won, rec = rollout(state, k_roll)
+        live = rec["live"]
+        n_live = jnp.maximum(jnp.sum(live), 1)
+        metrics = {
+            "success": jnp.mean(won.astype(jnp.float32)),
+            "steps": jnp.mean(jnp.sum(live, axis=1).astype(jnp.float32)),
+            "invalid": jnp.sum(rec["invalid"]) / n_live,
+            "expert_agreement": jnp.sum(rec["agree"]) / n_live,
+        }
+        retro, memory = feedback(state, tasks, entries, states, won, rec, k_fb)
+        metrics["replans/failed"] = jnp.sum(retro.failed).astype(jnp.float32)
+        metrics["replans/verified"] = jnp.sum(retro.verified).astype(jnp.float32)
+        adapters, lora_opt, losses = update_expert(state, retro)
+        metrics["expert/plan_nll"] = losses[-1]
+        pairs = jax.tree.map(lambda x: x.reshape((b * horizon,) + x.shape[2:]), rec["pair"])
+        buffer = buf.add(state.buffer, pairs, live.reshape(-1))
+        vstate, pm = update_policy(state.vlm, buffer, k_pol)
+        metrics.update(pm)
+        metrics["buffer/size"] = buffer.size.astype(jnp.float32)
+        new = state.replace(vlm=vstate, adapters=adapters, lora_opt=lora_opt, memory=memory, buffer=buffer,
+                            iteration=state.iteration + 1)
+        return new, metrics
+
+    return init, step
+
+
+def _example_shapes(spec: pol.PolicySpec, env) -> PreferenceBatch:
+    """One preference pair of zeros (the buffer's item template)."""
+    obs = jax.eval_shape(env.reset, jax.random.key(0)).obs
+    t = spec.seq_len
+    z = lambda shape, dt: jnp.zeros(shape, dt)  # noqa: E731
+    return PreferenceBatch(image=z(obs.image.shape, obs.image.dtype), chosen_tokens=z((t,), jnp.int32),
+                           chosen_attention=z((t,), bool), chosen_response=z((t,), bool),
+                           rejected_tokens=z((t,), jnp.int32), rejected_attention=z((t,), bool),
+                           rejected_response=z((t,), bool))

@@ -1,0 +1,100 @@
+"""EMAC+'s compiled iteration (train.emac) on a tiny TAMP scene: one jit, values checked, resume, switches, no retrace.
+
+One compilation of the step serves every test here (module fixture); the scene and the models are the smallest
+that still exercise every part: 2 blocks, 16 px camera, 3 skills per episode, the tiny VLM and a tiny expert LM.
+"""
+
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from emac_jax.agents import expert as ex
+from emac_jax.agents.textworld import TextWorld
+from emac_jax.envs.tabletop import make_skill_env
+from emac_jax.nn import DecoderLM, get_preset, init_vlm
+from emac_jax.train.emac import emac_config, make_emac, validate_config
+from emac_jax.train.loop import run
+
+CFG = dict(num_envs=2, horizon=2, iterations=4, epochs=1, batch_size=4, num_batches=2, buffer_capacity=32,
+           learning_rate=1e-2, warmup_steps=0, history_len=1, lora_steps=1)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    senv = make_skill_env("tamp", num_objects=2, min_objects=2, max_objects=2, stack_prob=0.0, image_size=16,
+                          max_skill_steps=2, skill=dict(travel=4, descend=2, grip=1, lift=2, settle=1))
+    world = TextWorld.for_tabletop(senv)
+    espec = ex.ExpertSpec(world.space, prompt_len=96, plan_len=16, memory_len=16, feedback_len=8,
+                          memory_plan_len=16, max_candidates=8, replan_steps=2)
+    vcfg = get_preset("tiny", lm={"vocab_size": world.space.vocab_size, "max_len": 160})
+    model, params = init_vlm(vcfg, jax.random.key(0))
+    lm = DecoderLM(vcfg.lm)
+    lm_params = params["lm"]
+    init, step = make_emac(emac_config(**CFG), senv, vlm=(model, params), expert=(lm, lm_params), world=world,
+                           expert_spec=espec)
+    traces = []
+
+    def counted(state, key):
+        traces.append(1)
+        return step(state, key)
+
+    jstep = jax.jit(counted)
+    state0 = jax.jit(init)(jax.random.key(1))
+    return dict(init=init, step=jstep, state0=state0, traces=traces, params=params)
+
+
+def _leaves_equal(a, b):
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_step_updates_what_trains_and_nothing_else(setup):
+    s0 = setup["state0"]
+    s1, m = setup["step"](s0, jax.random.key(2))
+    m = jax.device_get(m)
+    assert all(np.isfinite(v) for v in m.values()), m
+    assert 0 <= m["success"] <= 1 and 0 <= m["invalid"] <= 1
+    # D holds exactly the live steps of the rollout (2 envs x 2 skills at most)
+    assert 1 <= m["buffer/size"] <= CFG["num_envs"] * CFG["horizon"]
+    assert int(s1.buffer.size) == int(m["buffer/size"]) and int(s1.iteration) == 1
+    # the projection moved; every frozen VLM leaf and M_l's base weights are bit-identical
+    assert not _leaves_equal(s1.vlm.trainable, s0.vlm.trainable)
+    assert _leaves_equal(s1.vlm.frozen, s0.vlm.frozen)
+    assert _leaves_equal(s1.vlm.ref_trainable, s0.vlm.ref_trainable)
+    assert _leaves_equal(s1.lm_params, s0.lm_params)
+    # verified replans are a subset of the failed episodes
+    assert m["replans/verified"] <= m["replans/failed"] <= CFG["num_envs"]
+
+
+def test_switches_are_values_frozen_llm_keeps_adapters(setup):
+    frozen = setup["state0"].with_switches(expert_finetune=False, replan=False)
+    s1, m = setup["step"](frozen, jax.random.key(3))
+    assert _leaves_equal(s1.adapters, frozen.adapters)
+    assert float(m["replans/verified"]) == 0.0 and int(jnp.sum(s1.memory.count)) == 0
+    assert len(setup["traces"]) == 1  # the same compiled step served both settings
+
+
+def test_resume_is_bit_identical_and_no_retrace(setup, tmp_path):
+    key = jax.random.key(7)
+    full, hist = run(setup["step"], setup["state0"], key=key, iterations=4, progress=False, jit=False)
+    run(setup["step"], setup["state0"], key=key, iterations=2, workdir=tmp_path, progress=False, jit=False)
+    resumed, rest = run(setup["step"], setup["state0"], key=key, iterations=4, workdir=tmp_path, resume=True,
+                        progress=False, jit=False)
+    assert _leaves_equal(full, resumed)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "time_s"} for r in rows]  # noqa: E731
+    assert strip(hist[2:]) == strip(rest)
+    assert len(setup["traces"]) == 1
+
+
+def test_bad_config_fails_before_compiling():
+    with pytest.raises(ValueError, match=r"num_envs=0 must be a positive int"):
+        validate_config(emac_config(num_envs=0))
+    with pytest.raises(ValueError, match=r"loss='kl' must be one of"):
+        validate_config(emac_config(loss="kl"))
+    with pytest.raises(ValueError, match=r"visual_noise=1.5 must be a rate"):
+        validate_config(emac_config(visual_noise=1.5))
+    with pytest.raises(ValueError, match=r"warmup_steps=99 must be an int in \[0, iterations"):
+        validate_config(emac_config(warmup_steps=99))
+    with pytest.raises(TypeError):  # ml_collections' own type lock names the key
+        emac_config(num_envs="eight")
