@@ -99,7 +99,7 @@ def test_next_action_admissible_deterministic_jit(setup, starts):
     loop = [int(g(jax.tree.map(lambda x: x[i], starts.obs), keys[i])[0]) for i in range(4)]
     assert n_traces == 1  # later calls with new values do not retrace
     greedy = jax.jit(jax.vmap(lambda o, k: ex.next_action(model, params, None, spec, world, o, None, k)))
-    assert np.asarray(greedy(starts.obs, keys)).tolist() == loop  # vmap == a loop of single calls
+    assert np.asarray(greedy(starts.obs, keys)[0]).tolist() == loop  # vmap == a loop of single calls
 
 
 def test_plan_sampling_is_seeded(setup, starts):
