@@ -121,7 +121,8 @@ def cli(argv=None) -> None:
     argv = list(sys.argv if argv is None else argv)
     preset = _preset_from_argv(argv[1:])
     flags_ = flags.FlagValues()
-    config_flags.DEFINE_config_dict("config", configs.get_config(preset), "experiment config", flag_values=flags_)
+    config_flags.DEFINE_config_dict("config", configs.get_config(preset), "experiment config", flag_values=flags_,
+                                    sys_argv=argv)
     flags.DEFINE_string("workdir", "runs/rt1_tamp", "run directory", flag_values=flags_)
     flags.DEFINE_bool("resume", False, "continue the run in --workdir", flag_values=flags_)
     try:

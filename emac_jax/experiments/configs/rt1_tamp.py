@@ -25,34 +25,38 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
 
     # The scenes: one MJX model of 8 blocks; an episode places 3-5 (in distribution) or 6-8 (out of distribution).
     c.env = ml_collections.ConfigDict(dict(
-        num_objects=8, id_objects=(3, 5), ood_objects=(6, 8), stack_prob=0.4, image_size=64 if big else 32,
+        num_objects=8, id_objects=(3, 5), ood_objects=(6, 8), stack_prob=0.4,
+        image_size={"cpu": 32, "gpu": 64, "paper": 224}[preset],
         max_skill_steps=6, travel=16 if not big else 24, descend=8 if not big else 12, grip=3 if not big else 4,
         lift=8 if not big else 12, settle=6 if not big else 10,
     ))
     # The models: the VLM's vision side by preset; the LM (the expert M_l and the VLM's frozen LM) from stage A.
-    c.model = ml_collections.ConfigDict(dict(vision="small" if big else "tiny", lm="small" if big else "expert"))
+    # ("paper": the paper's ViT-L/14 at 224 px and BERT-base Q-Former; the LM stays a small one trained here, since no
+    # 7B weights can be downloaded: load real ones with emac_jax.hub for the paper's LLM.)
+    c.model = ml_collections.ConfigDict(dict(vision={"cpu": "tiny", "gpu": "small", "paper": "paper"}[preset],
+                                             lm="small" if big else "expert"))
     # Stage A: the expert's prior from scripted-expert corpora (agents.corpus.tamp_corpus).
-    c.stage_a = ml_collections.ConfigDict(dict(num_envs=256 if big else 48, num_steps=6, epsilon=0.3,
-                                               steps=2000 if big else 300, batch_size=64 if big else 16,
+    c.stage_a = ml_collections.ConfigDict(dict(num_envs=256 if big else 32, num_steps=6, epsilon=0.3,
+                                               steps=2000 if big else 200, batch_size=64 if big else 16,
                                                learning_rate=2e-3, warmup_steps=20))
     # Stage B: alignment (captions) + embodied-VQA question-answer pairs, the vision side trains.
     # (stages B, C and the in-distribution evaluation share one compiled rollout: keep num_envs and num_steps equal)
-    c.stage_b = ml_collections.ConfigDict(dict(steps=1000 if big else 150, batch_size=64 if big else 16,
-                                               num_envs=64 if big else 16, num_steps=6, learning_rate=1e-3,
-                                               vqa_scenes=512 if big else 64, vqa_per_scene=4,
-                                               vqa_steps=1000 if big else 150))
+    c.stage_b = ml_collections.ConfigDict(dict(steps=1000 if big else 60, batch_size=64 if big else 16,
+                                               num_envs=64 if big else 8, num_steps=6, learning_rate=1e-3,
+                                               vqa_scenes=512 if big else 32, vqa_per_scene=4,
+                                               vqa_steps=1000 if big else 60))
     # Stage C: behaviour cloning on expert demonstrations (pi_ref).
-    c.stage_c = ml_collections.ConfigDict(dict(steps=1000 if big else 150, batch_size=64 if big else 16,
-                                               num_envs=64 if big else 16, num_steps=6, learning_rate=1e-3,
+    c.stage_c = ml_collections.ConfigDict(dict(steps=1000 if big else 100, batch_size=64 if big else 16,
+                                               num_envs=64 if big else 8, num_steps=6, learning_rate=1e-3,
                                                trainable="projection"))
     # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys.
     c.emac = ml_collections.ConfigDict(dict(
-        iterations=10 if big else 3, num_envs=64 if big else 8, epochs=2, batch_size=64 if big else 16,
+        iterations=10 if big else 3, num_envs=64 if big else 4, epochs=2, batch_size=64 if big else 16,
         num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, learning_rate=1e-3, warmup_steps=2,
         history_len=2, lora_steps=4, lora_lr=1e-3,
     ))
     # Evaluation: fresh scenes per planning family (p1, p2) and distribution; VQA questions per family.
-    c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 16, rounds=4, vqa_scenes=256 if big else 32,
+    c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 8, rounds=4 if big else 2, vqa_scenes=256 if big else 16,
                                             vqa_per_scene=4, gif=True))
     c.rows = ("emac", "abla", "frozen_llm")
     return c
