@@ -30,6 +30,7 @@ _WORDS = (
     "happens", "you", "stack", "what", "was", "executed", "successfully", "policy", "do", "here", "this",
     "sequence", "be", "zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "counter",
     "does", "control", "robot", "by", "then", "task", "object", "relation", "plan", "feasible", "skills",
+    "where",  # agents.vqa: q1 "where is the X on the table ?"
 )
 VOCAB: tuple[str, ...] = tuple(dict.fromkeys(_WORDS))  # de-duplicated, order kept
 _INDEX = {w: i for i, w in enumerate(VOCAB)}
