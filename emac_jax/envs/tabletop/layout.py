@@ -83,7 +83,8 @@ def sample_layout(rng: jax.Array, model_qpos0: jax.Array, info: SceneInfo, cfg: 
         pos = pos.at[i].set(p)
         top = top.at[i].set(p[2] + h[i])
         level = level.at[i].set(jnp.where(do_stack, level[j] + 1, 0))
-        clear = clear.at[i].set(active & ~in_b).at[j].set(jnp.where(do_stack, False, clear[j]))
+        # j first: with no candidate j falls back to 0, and writing it after i would undo i == 0's own entry
+        clear = clear.at[j].set(jnp.where(do_stack, False, clear[j])).at[i].set(active & ~in_b)
     active = jnp.zeros((n,), bool).at[perm].set(jnp.arange(n) < n_active)
     yaw = jax.random.uniform(k_yaw, (n,), minval=-0.3, maxval=0.3) * (cfg.domain == "push")
     q_yaw = jnp.stack([jnp.cos(yaw / 2), jnp.zeros(n), jnp.zeros(n), jnp.sin(yaw / 2)], -1)
