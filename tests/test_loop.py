@@ -1,7 +1,6 @@
 """The host loop: resume is bit-identical (also after a save cut short), NaN stops without overwriting, no retrace."""
 
 import json
-import pathlib
 
 import jax
 import jax.numpy as jnp

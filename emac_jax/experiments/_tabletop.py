@@ -13,7 +13,6 @@ on), `frozen_llm` (M_l never fine-tuned: no step 6). They and the seeds are one 
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 import time
 from typing import Any
@@ -21,8 +20,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-
 from emac_jax import optim
 from emac_jax.agents import expert as ex
 from emac_jax.agents import policy as pol
@@ -30,12 +27,11 @@ from emac_jax.agents import vqa
 from emac_jax.agents.corpus import Corpus, tamp_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
-from emac_jax.losses import token_cross_entropy
 from emac_jax.nn import DecoderLM, get_preset, init_vlm
 from emac_jax.nn.config import VLMConfig
 from emac_jax.nn.vlm import VLM
 from emac_jax.train import stages
-from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict
+from emac_jax.train.checkpoint import cache_key, config_to_dict
 from emac_jax.train.emac import emac_config, make_emac
 from emac_jax.train.loop import run
 from emac_jax.train.pretrain_lm import PretrainConfig, expert_lm_config, pretrain_lm
@@ -251,6 +247,3 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
                         frames[f] = (np.asarray(first.obs.image[j]), np.asarray(first.live[j]), bool(won0[j]))
     return (out, frames) if keep_frames else out
 
-
-def cache_dir(workdir, config, name) -> pathlib.Path:
-    return pathlib.Path(workdir) / "stages" / f"{name}-{cache_key(config_to_dict(config))}"

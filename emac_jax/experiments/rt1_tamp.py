@@ -52,7 +52,6 @@ def _compilation_cache() -> None:
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     import jax
-    import numpy as np
 
     from emac_jax.experiments import _tabletop as tt
     from emac_jax.experiments import report
@@ -113,7 +112,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
 
 
 def cli(argv=None) -> None:
-    from absl import app, flags
+    from absl import flags
     from ml_collections import config_flags
 
     from emac_jax.experiments.configs import rt1_tamp as configs

@@ -59,6 +59,11 @@ __all__ = ["EmacState", "emac_config", "validate_config", "make_emac", "LOSSES"]
 LOSSES = ("dpo", "ce")
 
 
+def _where(pred, new, old):
+    """`new` where `pred` (a bool[] or a per-env bool), else `old`, leaf by leaf over two pytrees of one structure."""
+    return jax.tree.map(lambda x, y: jnp.where(pred, x, y), new, old)
+
+
 def emac_config(**overrides) -> ml_collections.ConfigDict:
     """The EMAC+ step's configuration (locked: unknown keys raise). The paper's hyperparameter tables set the
     optimizer rows (AdamW, linear warm-up then linear decay to 0; DPO beta 0.1; LoRA rank 8 on q_proj/v_proj).
@@ -254,7 +259,7 @@ def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any
             pair = pol.preference_example(spec, seen, hist, hlen, star, pol.tokens_length(star), said,
                                           pol.tokens_length(said))
             new_hist, new_hlen = pol.push_history(hist, hlen, said)
-            keep = lambda n, o: jax.tree.map(lambda x, y: jnp.where(live, x, y), n, o)  # noqa: E731
+            keep = lambda n, o: _where(live, n, o)  # noqa: E731
             won = won | (live & e.won(nxt).astype(bool))
             rec = dict(pair=pair, live=live, action=pol.env_action(a, s.obs.admissible), ok=ok,
                        invalid=live & (a < 0), agree=live & (a == a_star), state=keep(nxt, s))
@@ -294,9 +299,8 @@ def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any
         updates, opt = vlm_tx.update(grads, vstate.opt_state, vstate.trainable)
         train = optax.apply_updates(vstate.trainable, updates)
         anyv = jnp.any(valid)
-        pick = lambda n, o: jax.tree.map(lambda x, y: jnp.where(anyv, x, y), n, o)  # noqa: E731
-        new = vstate.replace(step=vstate.step + anyv.astype(jnp.int32), trainable=pick(train, vstate.trainable),
-                             opt_state=pick(opt, vstate.opt_state))
+        new = vstate.replace(step=vstate.step + anyv.astype(jnp.int32), trainable=_where(anyv, train, vstate.trainable),
+                             opt_state=_where(anyv, opt, vstate.opt_state))
         zero = jnp.zeros((), jnp.float32)
         return new, {"loss": loss, "rewards/accuracies": zero, "rewards/margins": zero,
                      "pairs/valid": jnp.sum(valid).astype(jnp.float32)}
@@ -330,8 +334,7 @@ def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any
             adapters, opt = carry
             adapters2, opt2, m = ft_step(adapters, opt, batch, state.lm_params)
             anyv = jnp.sum(batch.weight) > 0
-            pick = lambda n, o: jax.tree.map(lambda x, y: jnp.where(anyv, x, y), n, o)  # noqa: E731
-            return (pick(adapters2, adapters), pick(opt2, opt)), m["lora/loss"]
+            return (_where(anyv, adapters2, adapters), _where(anyv, opt2, opt)), m["lora/loss"]
 
         (adapters, opt), losses = jax.lax.scan(body, (state.adapters, state.lora_opt), None, length=cfg.lora_steps)
         return adapters, opt, losses
