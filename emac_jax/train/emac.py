@@ -54,7 +54,7 @@ from emac_jax.nn.vlm import PROJECTION, VLM
 from emac_jax.train import buffer as buf
 from emac_jax.train.dpo import DPOState, PreferenceBatch, make_dpo_step
 
-__all__ = ["EmacState", "emac_config", "validate_config", "make_emac", "LOSSES"]
+__all__ = ["EmacState", "emac_config", "validate_config", "make_emac", "make_emac_host_loop", "LOSSES"]
 
 LOSSES = ("dpo", "ce")
 
@@ -183,18 +183,8 @@ class _Env:
         return 30 if self.alfworld else int(self.env.config.max_skill_steps)
 
 
-def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any], world: TextWorld,
-              expert_spec: ex.ExpertSpec | None = None):
-    """`(init(key) -> EmacState, step(state, key) -> (state, metrics))` for `env` (a tabletop `SkillEnv` or the
-    ALFWorld twin `AlfworldEnv`).
-
-    Args:
-      config: `emac_config()` (validated here, before anything compiles).
-      vlm: (the `VLM` module, pi_ref's full params: stage C's result; its LM is frozen).
-      expert: (the `DecoderLM` of M_l, its pretrained params: stage A's result, or random ones for "abla").
-      world: the domain's `TextWorld` (its TokenSpace must be the VLM's and the expert's).
-      expert_spec: M_l's prompt shapes (default `ExpertSpec(world.space)`).
-    """
+def _build(config, env, *, vlm, expert, world, expert_spec):
+    """`(init, step, pieces)`: see `make_emac`."""
     validate_config(config)
     cfg = config
     vlm_model, ref_params = vlm
@@ -231,61 +221,91 @@ def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any
                          replan=jnp.asarray(cfg.replan, bool), expert_finetune=jnp.asarray(cfg.expert_finetune, bool))
 
     # ------------------------------------------------------------------------------ 1, 2, 4: rollout + labels
-    def rollout(state: EmacState, key):
-        vlm_params = state.vlm.params
-        k_reset, k_run = jax.random.split(key)
-        s0 = jax.vmap(env.reset)(jax.random.split(k_reset, b))
+    def start(state: EmacState, key):
+        """The B environments at their start, their task ids and the memory entries of those tasks (fixed for the
+        rollout)."""
+        s0 = jax.vmap(env.reset)(jax.random.split(key, b))
         tasks = jax.vmap(e.task_id)(s0)
-        entries = gather(state.memory, tasks)  # the memory of each env's task, fixed during the rollout
+        return s0, tasks, gather(state.memory, tasks)
 
-        def one(s, hist, hlen, won, mem, key):
-            k_noise, k_act, k_exp, k_txt = jax.random.split(key, 4)
-            ct, cl = commands_fn(s)
-            seen = s.obs
-            if cfg.visual_noise > 0:
-                seen = noise_fns.noisy_observation(k_noise, seen, vocab_size=vocab, crop_rate=cfg.visual_noise,
-                                                   enlarge_rate=cfg.visual_noise, patch_rate=cfg.visual_noise)
-            a, said = pol.act(vlm_model, vlm_params, spec, seen, hist, hlen, ct, cl, k_act, greedy=cfg.greedy,
-                              temperature=cfg.temperature)
-            text_obs = s.obs
-            if cfg.text_noise > 0:
-                text_obs = text_obs.replace(text=noise_fns.replace_tokens(k_txt, s.obs.text, s.obs.text_len,
-                                                                          cfg.text_noise, vocab))
-            a_star, star = ex.next_action(lm_model, state.lm_params, state.adapters, espec, world, text_obs, mem,
-                                          k_exp, commands=(ct, cl), temperature=cfg.expert_temperature)
-            live = (s.done == 0) & ~won
-            nxt = env.step(s, pol.env_action(a, s.obs.admissible))
-            ok = nxt.info[world.ok_key].astype(bool) & (a >= 0)
-            pair = pol.preference_example(spec, seen, hist, hlen, star, pol.tokens_length(star), said,
-                                          pol.tokens_length(said))
-            new_hist, new_hlen = pol.push_history(hist, hlen, said)
-            keep = lambda n, o: _where(live, n, o)  # noqa: E731
-            won = won | (live & e.won(nxt).astype(bool))
-            rec = dict(pair=pair, live=live, action=pol.env_action(a, s.obs.admissible), ok=ok,
-                       invalid=live & (a < 0), agree=live & (a == a_star), state=keep(nxt, s))
-            return keep(nxt, s), keep(new_hist, hist), keep(new_hlen, hlen), won, rec
+    def one(state: EmacState, s, hist, hlen, won, mem, key):
+        """One skill of one environment: the agent acts, the expert labels, the env steps (a live-masked update)."""
+        k_noise, k_act, k_exp, k_txt = jax.random.split(key, 4)
+        ct, cl = commands_fn(s)
+        seen = s.obs
+        if cfg.visual_noise > 0:
+            seen = noise_fns.noisy_observation(k_noise, seen, vocab_size=vocab, crop_rate=cfg.visual_noise,
+                                               enlarge_rate=cfg.visual_noise, patch_rate=cfg.visual_noise)
+        a, said = pol.act(vlm_model, state.vlm.params, spec, seen, hist, hlen, ct, cl, k_act, greedy=cfg.greedy,
+                          temperature=cfg.temperature)
+        text_obs = s.obs
+        if cfg.text_noise > 0:
+            text_obs = text_obs.replace(text=noise_fns.replace_tokens(k_txt, s.obs.text, s.obs.text_len,
+                                                                      cfg.text_noise, vocab))
+        a_star, star = ex.next_action(lm_model, state.lm_params, state.adapters, espec, world, text_obs, mem,
+                                      k_exp, commands=(ct, cl), temperature=cfg.expert_temperature)
+        live = (s.done == 0) & ~won
+        nxt = env.step(s, pol.env_action(a, s.obs.admissible))
+        ok = nxt.info[world.ok_key].astype(bool) & (a >= 0)
+        pair = pol.preference_example(spec, seen, hist, hlen, star, pol.tokens_length(star), said,
+                                      pol.tokens_length(said))
+        new_hist, new_hlen = pol.push_history(hist, hlen, said)
+        keep = lambda n, o: _where(live, n, o)  # noqa: E731
+        won = won | (live & e.won(nxt).astype(bool))
+        rec = dict(pair=pair, live=live, action=pol.env_action(a, s.obs.admissible), ok=ok,
+                   invalid=live & (a < 0), agree=live & (a == a_star), state=keep(nxt, s))
+        return keep(nxt, s), keep(new_hist, hist), keep(new_hlen, hlen), won, rec
+
+    def first_carry(s0):
+        return (s0, jnp.zeros((b, spec.history_len, k), jnp.int32), jnp.zeros((b,), jnp.int32),
+                jnp.zeros((b,), bool))
+
+    def finish_rollout(s0, rec):
+        """rec's leaves [B, T, ...] -> (states [B, T+1, ...], rec without the states)."""
+        rec = dict(rec)
+        states = jax.tree.map(lambda a, c: jnp.concatenate([a[:, None], c], axis=1), s0, rec.pop("state"))
+        return states, rec
+
+    def rollout(state: EmacState, key):
+        k_reset, k_run = jax.random.split(key)
+        s0, tasks, entries = start(state, k_reset)
+        one_b = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0))
 
         def body(carry, key):
             s, hist, hlen, won = carry
-            s, hist, hlen, won, rec = jax.vmap(one)(s, hist, hlen, won, entries, jax.random.split(key, b))
+            s, hist, hlen, won, rec = one_b(state, s, hist, hlen, won, entries, jax.random.split(key, b))
             return (s, hist, hlen, won), rec
 
-        init_c = (s0, jnp.zeros((b, spec.history_len, k), jnp.int32), jnp.zeros((b,), jnp.int32),
-                  jnp.zeros((b,), bool))
-        (_, _, _, won), rec = jax.lax.scan(body, init_c, jax.random.split(k_run, horizon))
+        (_, _, _, won), rec = jax.lax.scan(body, first_carry(s0), jax.random.split(k_run, horizon))
         rec = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rec)  # [B, T, ...]
-        states = jax.tree.map(lambda a, c: jnp.concatenate([a[:, None], c], axis=1), s0, rec.pop("state"))
+        states, rec = finish_rollout(s0, rec)
         return s0, tasks, entries, states, won, rec
 
+    def rollout_metrics(won, rec):
+        live = rec["live"]
+        n_live = jnp.maximum(jnp.sum(live), 1)
+        return {"success": jnp.mean(won.astype(jnp.float32)),
+                "steps": jnp.mean(jnp.sum(live, axis=1).astype(jnp.float32)),
+                "invalid": jnp.sum(rec["invalid"]) / n_live,
+                "expert_agreement": jnp.sum(rec["agree"]) / n_live}
+
     # ------------------------------------------------------------------------------ 3: feedback, verified replans
-    def feedback(state: EmacState, tasks, entries, states, won, rec, key):
-        traj = ex.Trajectory(states=states, actions=rec["action"], ok=rec["ok"], live=rec["live"], success=won,
+    def trajectory(states, won, rec):
+        return ex.Trajectory(states=states, actions=rec["action"], ok=rec["ok"], live=rec["live"], success=won,
                              matched=jnp.ones_like(rec["ok"]))
-        retro = jax.vmap(lambda t, m, kk: ex.retrospect(lm_model, state.lm_params, state.adapters, espec, world,
-                                                        env.step, t, m, kk, commands_fn=commands_fn))(
-            traj, entries, jax.random.split(key, b))
+
+    def retrospect_one(state: EmacState, traj, entry, key):
+        return ex.retrospect(lm_model, state.lm_params, state.adapters, espec, world, env.step, traj, entry, key,
+                             commands_fn=commands_fn)
+
+    def remember(state: EmacState, tasks, retro):
         retro = retro.replace(verified=retro.verified & state.replan, failed=retro.failed & state.replan)
         return retro, ex.push_retrospection(state.memory, tasks, retro)
+
+    def feedback(state: EmacState, tasks, entries, states, won, rec, key):
+        retro = jax.vmap(retrospect_one, in_axes=(None, 0, 0, 0))(state, trajectory(states, won, rec), entries,
+                                                                   jax.random.split(key, b))
+        return remember(state, tasks, retro)
 
     # ------------------------------------------------------------------------------ 5: DPO / CE epochs on D
     def ce_update(vstate: DPOState, batch: PreferenceBatch, valid):
@@ -305,66 +325,181 @@ def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any
         return new, {"loss": loss, "rewards/accuracies": zero, "rewards/margins": zero,
                      "pairs/valid": jnp.sum(valid).astype(jnp.float32)}
 
-    def update_policy(vstate: DPOState, buffer, key):
-        def epoch(vs, k):
-            batches, mask = buf.minibatches(buffer, k, batch_size=cfg.batch_size, num_batches=cfg.num_batches)
+    def minibatches(buffer, key):
+        return buf.minibatches(buffer, key, batch_size=cfg.batch_size, num_batches=cfg.num_batches)
 
-            def mb(vs, xs):
-                batch, valid = xs
-                if cfg.loss == "dpo":
-                    vs, m = dpo_step(vs, batch, valid)
-                else:
-                    vs, m = ce_update(vs, batch, valid)
-                return vs, {kk: m[kk] for kk in ("loss", "rewards/accuracies", "rewards/margins", "pairs/valid")}
+    def minibatch_update(vs: DPOState, batch, valid):
+        vs, m = dpo_step(vs, batch, valid) if cfg.loss == "dpo" else ce_update(vs, batch, valid)
+        return vs, {kk: m[kk] for kk in ("loss", "rewards/accuracies", "rewards/margins", "pairs/valid")}
 
-            return jax.lax.scan(mb, vs, (batches, mask))
-
-        vstate, ms = jax.lax.scan(epoch, vstate, jax.random.split(key, cfg.epochs))
+    def policy_metrics(ms):
         w = ms["pairs/valid"]
         mean = lambda x: jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)  # noqa: E731
-        return vstate, {"policy/loss": mean(ms["loss"]), "dpo/accuracies": mean(ms["rewards/accuracies"]),
-                        "dpo/margins": mean(ms["rewards/margins"])}
+        return {"policy/loss": mean(ms["loss"]), "dpo/accuracies": mean(ms["rewards/accuracies"]),
+                "dpo/margins": mean(ms["rewards/margins"])}
+
+    def update_policy(vstate: DPOState, buffer, key):
+        def epoch(vs, k):
+            batches, mask = minibatches(buffer, k)
+            return jax.lax.scan(lambda v, xs: minibatch_update(v, *xs), vs, (batches, mask))
+
+        vstate, ms = jax.lax.scan(epoch, vstate, jax.random.split(key, cfg.epochs))
+        return vstate, policy_metrics(ms)
 
     # ------------------------------------------------------------------------------ 6: LoRA on verified replans
-    def update_expert(state: EmacState, retro):
+    def expert_batch(state: EmacState, retro):
         batch = ex.retro_batch(retro)
-        batch = batch.replace(weight=batch.weight * state.expert_finetune.astype(jnp.float32))
+        return batch.replace(weight=batch.weight * state.expert_finetune.astype(jnp.float32))
+
+    def lora_update(state: EmacState, adapters, opt, batch):
+        adapters2, opt2, m = ft_step(adapters, opt, batch, state.lm_params)
+        anyv = jnp.sum(batch.weight) > 0
+        return _where(anyv, adapters2, adapters), _where(anyv, opt2, opt), m["lora/loss"]
+
+    def update_expert(state: EmacState, retro):
+        batch = expert_batch(state, retro)
 
         def body(carry, _):
-            adapters, opt = carry
-            adapters2, opt2, m = ft_step(adapters, opt, batch, state.lm_params)
-            anyv = jnp.sum(batch.weight) > 0
-            return (_where(anyv, adapters2, adapters), _where(anyv, opt2, opt)), m["lora/loss"]
+            adapters, opt, loss = lora_update(state, *carry, batch)
+            return (adapters, opt), loss
 
         (adapters, opt), losses = jax.lax.scan(body, (state.adapters, state.lora_opt), None, length=cfg.lora_steps)
         return adapters, opt, losses
 
-    def step(state: EmacState, key) -> tuple[EmacState, dict]:
-        k_roll, k_fb, k_pol = jax.random.split(key, 3)
-        s0, tasks, entries, states, won, rec = rollout(state, k_roll)
-        live = rec["live"]
-        n_live = jnp.maximum(jnp.sum(live), 1)
-        metrics = {
-            "success": jnp.mean(won.astype(jnp.float32)),
-            "steps": jnp.mean(jnp.sum(live, axis=1).astype(jnp.float32)),
-            "invalid": jnp.sum(rec["invalid"]) / n_live,
-            "expert_agreement": jnp.sum(rec["agree"]) / n_live,
-        }
-        retro, memory = feedback(state, tasks, entries, states, won, rec, k_fb)
+    def aggregate(buffer, rec):
+        pairs = jax.tree.map(lambda x: x.reshape((b * horizon,) + x.shape[2:]), rec["pair"])
+        return buf.add(buffer, pairs, rec["live"].reshape(-1))
+
+    def finish(state: EmacState, metrics, retro, memory, adapters, lora_opt, last_lora_loss, buffer, vstate, pm):
+        metrics = dict(metrics)
         metrics["replans/failed"] = jnp.sum(retro.failed).astype(jnp.float32)
         metrics["replans/verified"] = jnp.sum(retro.verified).astype(jnp.float32)
-        adapters, lora_opt, losses = update_expert(state, retro)
-        metrics["expert/plan_nll"] = losses[-1]
-        pairs = jax.tree.map(lambda x: x.reshape((b * horizon,) + x.shape[2:]), rec["pair"])
-        buffer = buf.add(state.buffer, pairs, live.reshape(-1))
-        vstate, pm = update_policy(state.vlm, buffer, k_pol)
+        metrics["expert/plan_nll"] = last_lora_loss
         metrics.update(pm)
         metrics["buffer/size"] = buffer.size.astype(jnp.float32)
         new = state.replace(vlm=vstate, adapters=adapters, lora_opt=lora_opt, memory=memory, buffer=buffer,
                             iteration=state.iteration + 1)
         return new, metrics
 
+    def step(state: EmacState, key) -> tuple[EmacState, dict]:
+        k_roll, k_fb, k_pol = jax.random.split(key, 3)
+        s0, tasks, entries, states, won, rec = rollout(state, k_roll)
+        metrics = rollout_metrics(won, rec)
+        retro, memory = feedback(state, tasks, entries, states, won, rec, k_fb)
+        adapters, lora_opt, losses = update_expert(state, retro)
+        buffer = aggregate(state.buffer, rec)
+        vstate, pm = update_policy(state.vlm, buffer, k_pol)
+        return finish(state, metrics, retro, memory, adapters, lora_opt, losses[-1], buffer, vstate, pm)
+
+    pieces = _Pieces(start=start, one=one, first_carry=first_carry, finish_rollout=finish_rollout,
+                     rollout_metrics=rollout_metrics, trajectory=trajectory, retrospect_one=retrospect_one,
+                     remember=remember, expert_batch=expert_batch, lora_update=lora_update, aggregate=aggregate,
+                     minibatches=minibatches, minibatch_update=minibatch_update, policy_metrics=policy_metrics,
+                     finish=finish, num_envs=b, horizon=horizon, epochs=cfg.epochs, num_batches=cfg.num_batches,
+                     lora_steps=cfg.lora_steps)
+    return init, step, pieces
+
+
+@dataclasses.dataclass(frozen=True)
+class _Pieces:
+    """The step's parts as pure functions (what `make_emac_host_loop` jits one by one)."""
+
+    start: Any
+    one: Any
+    first_carry: Any
+    finish_rollout: Any
+    rollout_metrics: Any
+    trajectory: Any
+    retrospect_one: Any
+    remember: Any
+    expert_batch: Any
+    lora_update: Any
+    aggregate: Any
+    minibatches: Any
+    minibatch_update: Any
+    policy_metrics: Any
+    finish: Any
+    num_envs: int
+    horizon: int
+    epochs: int
+    num_batches: int
+    lora_steps: int
+
+
+def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any], world: TextWorld,
+              expert_spec: ex.ExpertSpec | None = None):
+    """`(init(key) -> EmacState, step(state, key) -> (state, metrics))` for `env` (a tabletop `SkillEnv` or the
+    ALFWorld twin `AlfworldEnv`).
+
+    Args:
+      config: `emac_config()` (validated here, before anything compiles).
+      vlm: (the `VLM` module, pi_ref's full params: stage C's result; its LM is frozen).
+      expert: (the `DecoderLM` of M_l, its pretrained params: stage A's result, or random ones for "abla").
+      world: the domain's `TextWorld` (its TokenSpace must be the VLM's and the expert's).
+      expert_spec: M_l's prompt shapes (default `ExpertSpec(world.space)`).
+    """
+    init, step, _ = _build(config, env, vlm=vlm, expert=expert, world=world, expert_spec=expert_spec)
     return init, step
+
+
+def make_emac_host_loop(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any], world: TextWorld,
+                        expert_spec: ex.ExpertSpec | None = None):
+    """The same iteration as `make_emac`'s step, driven from the host: `(init, host_step)`.
+
+    `host_step(state, key) -> (state, metrics)` runs the very functions the fused step is made of, each jitted on
+    its own, the way agent loops that talk to their environments one at a time run (EMMA's public code drives its
+    environments from an HTTP server): every environment's every skill is one call (act, label, step), every
+    episode's retrospection is one call, every minibatch and every LoRA step is one call, and the results travel
+    through the host between calls. It uses the same random keys as the fused step, so both give the same run (up
+    to floating-point reassociation between batched and per-environment kernels). It exists as the baseline of
+    `experiments/benchmarks/emac_step.py`; train with `make_emac`.
+    """
+    init, _, p = _build(config, env, vlm=vlm, expert=expert, world=world, expert_spec=expert_spec)
+    b, horizon = p.num_envs, p.horizon
+    j = {name: jax.jit(getattr(p, name)) for name in (
+        "start", "one", "first_carry", "finish_rollout", "rollout_metrics", "trajectory", "retrospect_one",
+        "remember", "expert_batch", "lora_update", "aggregate", "minibatches", "minibatch_update", "policy_metrics",
+        "finish")}
+    row = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+    stack = lambda trees: jax.tree.map(lambda *xs: jnp.stack(xs), *trees)  # noqa: E731
+
+    def host_step(state: EmacState, key):
+        k_roll, k_fb, k_pol = jax.random.split(key, 3)
+        k_reset, k_run = jax.random.split(k_roll)
+        s0, tasks, entries = j["start"](state, k_reset)
+        carry0 = j["first_carry"](s0)
+        carries = [row(carry0, i) for i in range(b)]
+        mems = [row(entries, i) for i in range(b)]
+        recs = [[] for _ in range(b)]
+        for kt in jax.random.split(k_run, horizon):
+            keys = jax.random.split(kt, b)
+            for i in range(b):
+                *c, rec = j["one"](state, *carries[i], mems[i], keys[i])
+                carries[i] = tuple(c)
+                recs[i].append(rec)
+        rec = stack([stack(r) for r in recs])  # [B, T, ...]
+        won = jnp.stack([c[3] for c in carries])
+        states, rec = j["finish_rollout"](s0, rec)
+        metrics = j["rollout_metrics"](won, rec)
+        traj = j["trajectory"](states, won, rec)
+        keys = jax.random.split(k_fb, b)
+        retro = stack([j["retrospect_one"](state, row(traj, i), mems[i], keys[i]) for i in range(b)])
+        retro, memory = j["remember"](state, tasks, retro)
+        batch = j["expert_batch"](state, retro)
+        adapters, lora_opt = state.adapters, state.lora_opt
+        for _ in range(p.lora_steps):
+            adapters, lora_opt, lora_loss = j["lora_update"](state, adapters, lora_opt, batch)
+        buffer = j["aggregate"](state.buffer, rec)
+        vstate, ms = state.vlm, []
+        for ke in jax.random.split(k_pol, p.epochs):
+            batches, mask = j["minibatches"](buffer, ke)
+            for n in range(p.num_batches):
+                vstate, m = j["minibatch_update"](vstate, row(batches, n), mask[n])
+                ms.append(m)
+        pm = j["policy_metrics"](stack(ms))
+        return j["finish"](state, metrics, retro, memory, adapters, lora_opt, lora_loss, buffer, vstate, pm)
+
+    return init, host_step
 
 
 def _example_shapes(spec: pol.PolicySpec, env) -> PreferenceBatch:

@@ -1,0 +1,148 @@
+"""EMAC+'s iteration fused into one jit (`train.emac.make_emac`) against the same pieces driven from the host.
+
+    python experiments/benchmarks/emac_step.py --quick      # this CPU, under 10 minutes
+    python experiments/benchmarks/emac_step.py              # the `small` VLM preset and a larger scene
+    python experiments/benchmarks/emac_step.py --json out.json
+
+The host-driven loop (`train.emac.make_emac_host_loop`) calls the very functions the fused step is built from,
+each jitted on its own, one environment and one skill at a time, the way agent loops that talk to their
+environments one by one run (EMMA's public code drives its ALFWorld environments from an HTTP server). Both start
+from the same state with the same key, and the script checks that they reach the same run (success, buffer size,
+replans, the projection) before timing them.
+
+Prints compile times, seconds per iteration (median of `--iters` after one warm-up iteration), iterations/s,
+skills/s (environment steps of the skill-level world) and physics steps/s, for both; the last line is
+`fused_vs_host_loop: <host seconds per iteration / fused seconds per iteration>`. Models are randomly initialised:
+this measures speed, not learning. Prints figures; not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+
+from emac_jax.agents import expert as ex
+from emac_jax.agents.textworld import TextWorld
+from emac_jax.envs.tabletop import make_skill_env
+from emac_jax.nn import DecoderLM, get_preset, init_vlm
+from emac_jax.train.emac import emac_config, make_emac, make_emac_host_loop
+
+SETTINGS = {
+    # quick: the tiny VLM, 2 blocks at 16 px, 4 environments x 3 skills
+    "quick": dict(vision="tiny", blocks=2, image_size=16, num_envs=4, horizon=3, batch_size=8, num_batches=2,
+                  skill=dict(travel=4, descend=2, grip=1, lift=2, settle=1), max_skill_steps=3),
+    # small: the small VLM, 3 blocks at 32 px, 8 environments x 4 skills
+    "small": dict(vision="small", blocks=3, image_size=32, num_envs=8, horizon=4, batch_size=16, num_batches=4,
+                  skill=dict(travel=6, descend=3, grip=2, lift=3, settle=2), max_skill_steps=4),
+}
+
+
+def build(setting: dict):
+    s = setting
+    senv = make_skill_env("tamp", num_objects=s["blocks"], min_objects=s["blocks"], max_objects=s["blocks"],
+                          stack_prob=0.0, image_size=s["image_size"], max_skill_steps=s["max_skill_steps"],
+                          skill=s["skill"])
+    world = TextWorld.for_tabletop(senv)
+    espec = ex.ExpertSpec(world.space, prompt_len=96, plan_len=16, memory_len=16, feedback_len=8,
+                          memory_plan_len=16, max_candidates=8, replan_steps=2)
+    vcfg = get_preset(s["vision"], lm={"vocab_size": world.space.vocab_size, "max_len": 160},
+                      vit={"image_size": s["image_size"]})
+    model, params = init_vlm(vcfg, jax.random.key(0))
+    lm = DecoderLM(vcfg.lm)
+    cfg = emac_config(num_envs=s["num_envs"], horizon=s["horizon"], iterations=8, epochs=1,
+                      batch_size=s["batch_size"], num_batches=s["num_batches"], buffer_capacity=256,
+                      warmup_steps=0, history_len=1, lora_steps=1)
+    kw = dict(vlm=(model, params), expert=(lm, params["lm"]), world=world, expert_spec=espec)
+    physics_per_skill = sum(s["skill"].values())
+    return cfg, senv, kw, physics_per_skill
+
+
+def _block(tree):
+    return jax.block_until_ready(tree)
+
+
+def time_iterations(step, state, key, iters: int):
+    """(first call seconds (compile + run), median seconds per later iteration, final state, metrics)."""
+    t = time.perf_counter()
+    state, m = _block(step(state, jax.random.fold_in(key, 0)))
+    first = time.perf_counter() - t
+    times = []
+    for i in range(1, iters + 1):
+        t = time.perf_counter()
+        state, m = _block(step(state, jax.random.fold_in(key, i)))
+        times.append(time.perf_counter() - t)
+    return first, float(np.median(times)), state, jax.device_get(m)
+
+
+def check_same_run(fused, host, state, key):
+    """Both drivers from one state and key: the discrete outcomes match and the projections agree closely."""
+    sf, mf = fused(state, key)
+    sh, mh = host(state, key)
+    mf, mh = jax.device_get(mf), jax.device_get(mh)
+    for k in ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified"):
+        if not np.isclose(mf[k], mh[k], atol=1e-6):
+            raise SystemExit(f"the fused step and the host loop disagree on {k}: {mf[k]} vs {mh[k]}")
+    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+               for a, b in zip(jax.tree.leaves(sf.vlm.trainable), jax.tree.leaves(sh.vlm.trainable)))
+    return diff
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="the tiny setting (this CPU, under 10 minutes)")
+    ap.add_argument("--iters", type=int, default=3, help="timed iterations per driver (after one warm-up)")
+    ap.add_argument("--json", default="", help="also write the figures to this JSON file")
+    args = ap.parse_args(argv)
+    name = "quick" if args.quick else "small"
+    setting = SETTINGS[name]
+    cfg, senv, kw, physics_per_skill = build(setting)
+    init, fused = make_emac(cfg, senv, **kw)
+    _, host = make_emac_host_loop(cfg, senv, **kw)
+    fused = jax.jit(fused)
+    state0 = jax.jit(init)(jax.random.key(1))
+    key = jax.random.key(2)
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), setting: {name} "
+          f"(VLM {setting['vision']}, {setting['num_envs']} envs x {setting['horizon']} skills, "
+          f"{setting['blocks']} blocks at {setting['image_size']} px)", flush=True)
+
+    t = time.perf_counter()
+    _block(fused(state0, key))
+    fused_compile = time.perf_counter() - t
+    t = time.perf_counter()
+    _block(host(state0, key))
+    host_compile = time.perf_counter() - t
+    print(f"first call (compile + one iteration): fused {fused_compile:.1f} s, host loop {host_compile:.1f} s",
+          flush=True)
+    diff = check_same_run(fused, host, state0, key)
+    print(f"same run: discrete metrics equal; projection max |fused - host| after one iteration: {diff:.2e}",
+          flush=True)
+
+    rows = {}
+    for label, step in (("fused", fused), ("host loop", host)):
+        _, sec, _, m = time_iterations(step, state0, key, args.iters)
+        skills = setting["num_envs"] * setting["horizon"]
+        rows[label] = dict(seconds_per_iteration=sec, iterations_per_s=1.0 / sec, skills_per_s=skills / sec,
+                           physics_steps_per_s=skills * physics_per_skill / sec)
+        print(f"{label:9s}: {sec * 1e3:9.1f} ms/iteration, {1.0 / sec:8.2f} iterations/s, "
+              f"{skills / sec:9.1f} skills/s, {skills * physics_per_skill / sec:10.1f} physics steps/s", flush=True)
+    ratio = rows["host loop"]["seconds_per_iteration"] / rows["fused"]["seconds_per_iteration"]
+    out = dict(device=jax.devices()[0].device_kind, backend=jax.default_backend(), setting=name, **setting,
+               fused_compile_s=fused_compile, host_compile_s=host_compile, projection_max_diff=diff, rows=rows,
+               fused_vs_host_loop=ratio)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    print("| driver | ms/iteration | iterations/s | skills/s |")
+    print("|---|---:|---:|---:|")
+    for label, r in rows.items():
+        print(f"| {label} | {r['seconds_per_iteration'] * 1e3:.1f} | {r['iterations_per_s']:.2f} | "
+              f"{r['skills_per_s']:.1f} |")
+    print(f"fused_vs_host_loop: {ratio:.1f}")
+
+
+if __name__ == "__main__":
+    main()
