@@ -11,8 +11,6 @@ every command. Needs the `conformance` extra. Prints the divergence count (last 
 from __future__ import annotations
 
 import argparse
-import glob
-import json
 import os
 import sys
 import tempfile
@@ -20,17 +18,6 @@ import time
 
 import jax
 
-
-def filtered_games(root, splits):
-    out = []
-    for split in splits:
-        for p in sorted(glob.glob(os.path.join(root, "json_2.1.1", split, "*", "*", "game.tw-pddl"))):
-            if "movable" in p or "Sliced" in p:
-                continue
-            with open(p) as f:
-                if json.load(f).get("solvable"):
-                    out.append(p)
-    return out
 
 
 def main(argv=None):
@@ -43,7 +30,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if not args.data:
         sys.exit("set ALFWORLD_DATA (the folder holding json_2.1.1/) or pass --data")
-    from emac_jax.envs.alfworld import AlfworldEnv, load_games
+    from emac_jax.envs.alfworld import AlfworldEnv, filtered_games, load_games
     from emac_jax.envs.alfworld.conformance import compare_game, divergence_summary, real_engine_available
     from emac_jax.envs.alfworld.expert import expert_walkthrough
     from emac_jax.envs.alfworld.generator import TASK_TYPES, write_game

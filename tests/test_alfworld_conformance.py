@@ -10,13 +10,12 @@ every step. About 3 minutes on an idle 2-core CPU.
 
 from __future__ import annotations
 
-import glob
-import json
 import os
 
 import jax
 import pytest
 
+from emac_jax.envs.alfworld import filtered_games, task_type_of
 from emac_jax.envs.alfworld.conformance import real_engine_available
 
 DATA = os.environ.get("ALFWORLD_DATA")
@@ -28,16 +27,10 @@ pytestmark = [pytest.mark.slow,
 def _sample():
     out = []
     for split in ("valid_seen", "valid_train"):
-        paths = []
-        for p in sorted(glob.glob(os.path.join(DATA, "json_2.1.1", split, "*", "*", "game.tw-pddl"))):
-            if "movable" in p or "Sliced" in p:
-                continue
-            with open(p) as f:
-                if json.load(f).get("solvable"):
-                    paths.append(p)
+        paths = filtered_games(DATA, split)
         seen_types = set()
         for p in paths:  # the first game of each task type
-            t = os.path.basename(os.path.dirname(os.path.dirname(p))).split("-")[0]
+            t = task_type_of(p)
             if t not in seen_types:
                 seen_types.add(t)
                 out.append(p)

@@ -3,28 +3,20 @@
 from __future__ import annotations
 
 import collections
-import glob
-import json
 import os
 
 import jax
 import numpy as np
 import pytest
 
+from emac_jax.envs.alfworld import filtered_games
+
 DATA = os.environ.get("ALFWORLD_DATA")
 pytestmark = pytest.mark.skipif(not DATA, reason="ALFWORLD_DATA is not set")
 
 
 def _filtered():
-    out = []
-    for split in ("valid_seen", "valid_train"):
-        for p in sorted(glob.glob(os.path.join(DATA, "json_2.1.1", split, "*", "*", "game.tw-pddl"))):
-            if "movable" in p or "Sliced" in p:
-                continue
-            with open(p) as f:
-                if json.load(f).get("solvable"):
-                    out.append(p)
-    return out
+    return filtered_games(DATA, ("valid_seen", "valid_train"))
 
 
 @pytest.fixture(scope="module")

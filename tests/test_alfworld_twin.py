@@ -3,7 +3,6 @@ against the Python reference on fresh random command sequences, jit vs no-jit, v
 
 from __future__ import annotations
 
-import glob
 import json
 import os
 import random
@@ -13,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from emac_jax.envs.alfworld import GameFormatError, Limits, SceneLimitError, Vocab, load_games
+from emac_jax.envs.alfworld import GameFormatError, Limits, SceneLimitError, Vocab, filtered_games, load_games
 from emac_jax.envs.alfworld.names import demangle_names
 from emac_jax.envs.alfworld.pddl import parse_sexpr, split_grammar
 
@@ -22,14 +21,7 @@ needs_data = pytest.mark.skipif(not DATA, reason="ALFWORLD_DATA is not set")
 
 
 def _filtered_games(split):
-    out = []
-    for p in sorted(glob.glob(os.path.join(DATA, "json_2.1.1", split, "*", "*", "game.tw-pddl"))):
-        if "movable" in p or "Sliced" in p:
-            continue
-        with open(p) as f:
-            if json.load(f).get("solvable"):
-                out.append(p)
-    return out
+    return filtered_games(DATA, split)
 
 
 # ---- no data needed -------------------------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """EMAC+'s compiled iteration (train.emac) on a tiny TAMP scene: one jit, values checked, resume, switches, no retrace.
 
 One compilation of the step serves every test here (module fixture); the scene and the models are the smallest
-that still exercise every part: 2 blocks, 16 px camera, 3 skills per episode, the tiny VLM and a tiny expert LM.
+that still exercise every part: 2 blocks, 16 px camera, 2 skills per episode, the tiny VLM and a tiny expert LM
+(`emac_jax.testing.tiny_emac`).
 """
 
 
@@ -10,30 +11,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from emac_jax.agents import expert as ex
-from emac_jax.agents.textworld import TextWorld
-from emac_jax.envs.tabletop import make_skill_env
-from emac_jax.nn import DecoderLM, get_preset, init_vlm
+from emac_jax.testing import tiny_emac
 from emac_jax.train.emac import emac_config, make_emac, validate_config
 from emac_jax.train.loop import run
-
-CFG = dict(num_envs=2, horizon=2, iterations=4, epochs=1, batch_size=4, num_batches=2, buffer_capacity=32,
-           learning_rate=1e-2, warmup_steps=0, history_len=1, lora_steps=1)
 
 
 @pytest.fixture(scope="module")
 def setup():
-    senv = make_skill_env("tamp", num_objects=2, min_objects=2, max_objects=2, stack_prob=0.0, image_size=16,
-                          max_skill_steps=2, skill=dict(travel=4, descend=2, grip=1, lift=2, settle=1))
-    world = TextWorld.for_tabletop(senv)
-    espec = ex.ExpertSpec(world.space, prompt_len=96, plan_len=16, memory_len=16, feedback_len=8,
-                          memory_plan_len=16, max_candidates=8, replan_steps=2)
-    vcfg = get_preset("tiny", lm={"vocab_size": world.space.vocab_size, "max_len": 160})
-    model, params = init_vlm(vcfg, jax.random.key(0))
-    lm = DecoderLM(vcfg.lm)
-    lm_params = params["lm"]
-    init, step = make_emac(emac_config(**CFG), senv, vlm=(model, params), expert=(lm, lm_params), world=world,
-                           expert_spec=espec)
+    config, senv, kw = tiny_emac("tiny")
+    init, step = make_emac(config, senv, **kw)
     traces = []
 
     def counted(state, key):
@@ -42,7 +28,7 @@ def setup():
 
     jstep = jax.jit(counted)
     state0 = jax.jit(init)(jax.random.key(1))
-    return dict(init=init, step=jstep, state0=state0, traces=traces, params=params)
+    return dict(init=init, step=jstep, state0=state0, traces=traces, config=config)
 
 
 def _leaves_equal(a, b):
@@ -56,7 +42,7 @@ def test_step_updates_what_trains_and_nothing_else(setup):
     assert all(np.isfinite(v) for v in m.values()), m
     assert 0 <= m["success"] <= 1 and 0 <= m["invalid"] <= 1
     # D holds exactly the live steps of the rollout (2 envs x 2 skills at most)
-    assert 1 <= m["buffer/size"] <= CFG["num_envs"] * CFG["horizon"]
+    assert 1 <= m["buffer/size"] <= setup["config"].num_envs * setup["config"].horizon
     assert int(s1.buffer.size) == int(m["buffer/size"]) and int(s1.iteration) == 1
     # the projection moved; every frozen VLM leaf and M_l's base weights are bit-identical
     assert not _leaves_equal(s1.vlm.trainable, s0.vlm.trainable)
@@ -64,7 +50,7 @@ def test_step_updates_what_trains_and_nothing_else(setup):
     assert _leaves_equal(s1.vlm.ref_trainable, s0.vlm.ref_trainable)
     assert _leaves_equal(s1.lm_params, s0.lm_params)
     # verified replans are a subset of the failed episodes
-    assert m["replans/verified"] <= m["replans/failed"] <= CFG["num_envs"]
+    assert m["replans/verified"] <= m["replans/failed"] <= setup["config"].num_envs
 
 
 def test_switches_are_values_frozen_llm_keeps_adapters(setup):

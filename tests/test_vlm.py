@@ -7,7 +7,7 @@ import optax
 import pytest
 
 from emac_jax import optim
-from emac_jax.nn import PROJECTION, VLM, get_preset, init_vlm, vlm_beam_search, vlm_generate, vlm_sequence_logprobs
+from emac_jax.nn import PROJECTION, get_preset, init_vlm, vlm_beam_search, vlm_generate, vlm_sequence_logprobs
 from emac_jax.train.dpo import PreferenceBatch, make_dpo_step
 
 CFG = get_preset("tiny")

@@ -2,7 +2,6 @@
 closed-set answering (a hand-set scoring and a brute-force reference), a tiny VLM that learns from the VQA examples,
 bad inputs. One small TAMP scene (4 blocks, 32 px) keeps the compiles short."""
 
-import dataclasses
 import re
 
 import jax

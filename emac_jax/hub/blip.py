@@ -30,7 +30,7 @@ from emac_jax.hub.llama import llama_config_from_hf, llama_config_to_hf, llama_p
 from emac_jax.nn.config import DecoderConfig, QFormerConfig, ViTConfig, VLMConfig
 
 __all__ = ["load_instructblip", "load_vlm", "save_instructblip", "blip_configs_from_hf", "blip_params_from_hf",
-           "blip_params_to_hf", "BLIP_ARCHITECTURES"]
+           "BLIP_ARCHITECTURES"]
 
 BLIP_ARCHITECTURES = {
     "InstructBlipForConditionalGeneration": "instructblip",

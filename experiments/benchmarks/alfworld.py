@@ -14,8 +14,6 @@ commands on the same games. The last line is `ratio_vs_textworld: <twin text-mod
 from __future__ import annotations
 
 import argparse
-import glob
-import json
 import os
 import random
 import sys
@@ -30,14 +28,8 @@ import numpy as np  # noqa: E402
 
 
 def _games(root, n):
-    out = []
-    for p in sorted(glob.glob(os.path.join(root, "json_2.1.1", "valid_seen", "*", "*", "game.tw-pddl"))):
-        if "movable" in p or "Sliced" in p:
-            continue
-        with open(p) as f:
-            if json.load(f).get("solvable"):
-                out.append(p)
-    return out[:n]
+    from emac_jax.envs.alfworld import filtered_games
+    return filtered_games(root, "valid_seen")[:n]
 
 
 def _make_run(games, mode, n_steps):

@@ -25,40 +25,8 @@ import time
 import jax
 import numpy as np
 
-from emac_jax.agents import expert as ex
-from emac_jax.agents.textworld import TextWorld
-from emac_jax.envs.tabletop import make_skill_env
-from emac_jax.nn import DecoderLM, get_preset, init_vlm
-from emac_jax.train.emac import emac_config, make_emac, make_emac_host_loop
-
-SETTINGS = {
-    # quick: the tiny VLM, 2 blocks at 16 px, 4 environments x 3 skills
-    "quick": dict(vision="tiny", blocks=2, image_size=16, num_envs=4, horizon=3, batch_size=8, num_batches=2,
-                  skill=dict(travel=4, descend=2, grip=1, lift=2, settle=1), max_skill_steps=3),
-    # small: the small VLM, 3 blocks at 32 px, 8 environments x 4 skills
-    "small": dict(vision="small", blocks=3, image_size=32, num_envs=8, horizon=4, batch_size=16, num_batches=4,
-                  skill=dict(travel=6, descend=3, grip=2, lift=3, settle=2), max_skill_steps=4),
-}
-
-
-def build(setting: dict):
-    s = setting
-    senv = make_skill_env("tamp", num_objects=s["blocks"], min_objects=s["blocks"], max_objects=s["blocks"],
-                          stack_prob=0.0, image_size=s["image_size"], max_skill_steps=s["max_skill_steps"],
-                          skill=s["skill"])
-    world = TextWorld.for_tabletop(senv)
-    espec = ex.ExpertSpec(world.space, prompt_len=96, plan_len=16, memory_len=16, feedback_len=8,
-                          memory_plan_len=16, max_candidates=8, replan_steps=2)
-    vcfg = get_preset(s["vision"], lm={"vocab_size": world.space.vocab_size, "max_len": 160},
-                      vit={"image_size": s["image_size"]})
-    model, params = init_vlm(vcfg, jax.random.key(0))
-    lm = DecoderLM(vcfg.lm)
-    cfg = emac_config(num_envs=s["num_envs"], horizon=s["horizon"], iterations=8, epochs=1,
-                      batch_size=s["batch_size"], num_batches=s["num_batches"], buffer_capacity=256,
-                      warmup_steps=0, history_len=1, lora_steps=1)
-    kw = dict(vlm=(model, params), expert=(lm, params["lm"]), world=world, expert_spec=espec)
-    physics_per_skill = sum(s["skill"].values())
-    return cfg, senv, kw, physics_per_skill
+from emac_jax.testing import SETTINGS, tiny_emac
+from emac_jax.train.emac import make_emac, make_emac_host_loop
 
 
 def _block(tree):
@@ -99,7 +67,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     name = "quick" if args.quick else "small"
     setting = SETTINGS[name]
-    cfg, senv, kw, physics_per_skill = build(setting)
+    cfg, senv, kw = tiny_emac(name, iterations=8, buffer_capacity=256)
+    physics_per_skill = sum(setting["skill"].values())
     init, fused = make_emac(cfg, senv, **kw)
     _, host = make_emac_host_loop(cfg, senv, **kw)
     fused = jax.jit(fused)

@@ -6,10 +6,11 @@
 
 Modules: `pddl` (parsing), `names` (demangling), `phrases` (grammar templates), `info` (per-game structure and
 goal), `vocab`, `scene` (limits and arrays), `commands` (id layout, admissible mask), `text` (token assembly),
-`engine` (rules and feedback), `env`, `render` (pixels), `noise`, `reference` (pure-Python oracle), `host`,
+`engine` (rules and feedback), `env`, `render` (pixels), `noise`, `data` (finding games on disk), `reference` (pure-Python oracle), `host`,
 `expert` (scripted policies), `generator` (procedural games), `dynamics` (optional hidden rules), `conformance`.
 """
 
+from .data import data_root, filtered_games, task_type_of
 from .commands import KINDS, Layout, admissible_commands, admissible_mask, command_text
 from .engine import GameState, game_step, goal_reached, init_game, intro_text
 from .pddl import GameFormatError, parse_game_file
@@ -28,4 +29,5 @@ def __getattr__(name):
 
 __all__ = ["KINDS", "Layout", "admissible_commands", "admissible_mask", "command_text", "GameState", "game_step",
            "goal_reached", "init_game", "intro_text", "AlfState", "AlfworldEnv", "AlfworldTextEnv", "GameFormatError",
-           "parse_game_file", "GameSet", "Limits", "Scene", "SceneLimitError", "TextSpec", "load_games", "Vocab"]
+           "parse_game_file", "GameSet", "Limits", "Scene", "SceneLimitError", "TextSpec", "load_games", "Vocab",
+           "data_root", "filtered_games", "task_type_of"]

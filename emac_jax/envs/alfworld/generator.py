@@ -150,7 +150,7 @@ def generate_problem(seed: int, task_type: str):
         if needs and not any(needs in _PROPS[p] for _, p, _ in room["objects"]):
             continue
         break
-    receps, loc_ids = [], []
+    receps = []
     for typ, openable, (lo, hi) in room["receptacles"]:
         for _ in range(rng.randint(lo, hi)):
             rid = _mangle(typ, rng, basin=typ.endswith("Basin"))

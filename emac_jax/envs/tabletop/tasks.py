@@ -222,7 +222,6 @@ def task_success(data: mjx.Data, data0_pos: jax.Array, cont0: jax.Array, info: S
         return jnp.where(fam == 0, grasped, stacked)
     if domain == "push":
         col = jnp.asarray(_colour_ids(info))
-        n = info.num_objects
         # task 1: the two blocks of the colour touch (within 0.1 m centre to centre).
         t1 = jnp.linalg.norm(pos[args[0], :2] - pos[args[1], :2]) < 0.1
         # task 2: each colour's blocks together in one quadrant, colours in distinct quadrants.

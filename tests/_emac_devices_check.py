@@ -1,0 +1,73 @@
+"""Run by test_emac_devices.py in a fresh process with 8 fake CPU devices (XLA_FLAGS is read at JAX's start).
+
+16 seeds of the tiny EMAC+ run: one iteration of `jax.vmap(step)` sharded over the 8 devices (2 seeds each) against
+16 solo single-device runs of the same step; then a second sharded iteration (outputs stay sharded, no retrace).
+Prints `OK <max abs difference>` or raises.
+"""
+
+import jax
+import numpy as np
+
+from emac_jax.testing import tiny_emac
+from emac_jax.train import sharding
+from emac_jax.train.emac import make_emac
+
+N_SEEDS = 16
+DISCRETE = ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified")
+
+
+def main():
+    assert len(jax.devices()) == 8, jax.devices()
+    config, env, kw = tiny_emac("tiny")
+    init, step = make_emac(config, env, **kw)
+    seeds = jax.random.split(jax.random.key(11), N_SEEDS)
+    keys = jax.random.split(jax.random.key(12), N_SEEDS)
+    states = jax.jit(jax.vmap(init))(seeds)
+
+    solo = jax.jit(step)
+    row = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
+    solo_out = [jax.device_get(solo(row(states, i), keys[i])) for i in range(N_SEEDS)]
+
+    traces = []
+
+    def counted(s, k):
+        traces.append(1)
+        return jax.vmap(step)(s, k)
+
+    mesh = sharding.data_mesh()
+    many = sharding.jit_sharded(counted, mesh, leading_axes=2)
+    sharded_states = sharding.shard_leading(states, mesh)
+    sharded_keys = sharding.shard_leading(keys, mesh)
+    out_states, out_metrics = many(sharded_states, sharded_keys)
+    leaf = jax.tree.leaves(out_states.vlm.trainable)[0]
+    assert len(leaf.sharding.device_set) == 8, leaf.sharding
+    got = jax.device_get((out_states, out_metrics))
+
+    worst = 0.0
+    for i in range(N_SEEDS):
+        s_solo, m_solo = solo_out[i]
+        s_many, m_many = row(got[0], i), row(got[1], i)
+        for k in DISCRETE:
+            assert m_solo[k] == m_many[k], (i, k, m_solo[k], m_many[k])
+        for a, b in zip(jax.tree.leaves(s_solo), jax.tree.leaves(s_many)):
+            a, b = np.asarray(a), np.asarray(b)
+            if a.dtype.kind in "biu" or a.dtype == bool:
+                assert np.array_equal(a, b), (i, a.dtype, a.shape)
+            else:
+                np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+                worst = max(worst, float(np.max(np.abs(a - b))) if a.size else 0.0)
+        for k in m_solo:
+            if k == "dpo/accuracies":  # share of pairs with margin > 0: pairs where the agent agreed with the
+                continue               # expert have chosen == rejected, margin 0 up to rounding (either side)
+            np.testing.assert_allclose(m_solo[k], m_many[k], rtol=1e-4, atol=1e-5, err_msg=f"seed {i} {k}")
+
+    keys2 = sharding.shard_leading(jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys), mesh)
+    out2, m2 = many(out_states, keys2)
+    assert len(traces) == 1, len(traces)
+    assert np.all(np.asarray(jax.device_get(out2.iteration)) == 2)
+    assert len(jax.tree.leaves(out2.buffer)[0].sharding.device_set) == 8
+    print(f"OK {worst:.3e}")
+
+
+if __name__ == "__main__":
+    main()
