@@ -1,11 +1,14 @@
 """Run by test_emac_devices.py in a fresh process with 8 fake CPU devices (XLA_FLAGS is read at JAX's start).
 
-16 seeds of the tiny EMAC+ run: one iteration of `jax.vmap(step)` sharded over the 8 devices (2 seeds each) against
-16 solo single-device runs of the same step; then a second sharded iteration (outputs stay sharded, no retrace).
+16 members of the tiny EMAC+ run, each its own seed and its own settings (DPO beta, learning-rate scale, visual and
+text noise, the replan and expert fine-tuning switches: all values of the state): one iteration of `jax.vmap(step)`
+sharded over the 8 devices (2 members each) against 16 solo single-device runs of the same step; then a second
+sharded iteration (outputs stay sharded, no retrace).
 Prints `OK <max abs difference>` or raises.
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from emac_jax.testing import tiny_emac
@@ -23,9 +26,14 @@ def main():
     seeds = jax.random.split(jax.random.key(11), N_SEEDS)
     keys = jax.random.split(jax.random.key(12), N_SEEDS)
     states = jax.jit(jax.vmap(init))(seeds)
+    settings = [dict(beta=(0.05, 0.1, 0.5, 1.0)[i % 4], lr_scale=(0.5, 1.0, 2.0)[i % 3],
+                     visual_noise=(0.0, 0.2)[i // 8], text_noise=(0.0, 0.1)[(i // 4) % 2]) for i in range(N_SEEDS)]
+    switches = [dict(replan=bool(i % 2), expert_finetune=bool((i // 2) % 2)) for i in range(N_SEEDS)]
+    row = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
+    members = [row(states, i).with_hyper(**settings[i]).with_switches(**switches[i]) for i in range(N_SEEDS)]
+    states = jax.tree.map(lambda *x: jnp.stack(x), *members)
 
     solo = jax.jit(step)
-    row = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
     solo_out = [jax.device_get(solo(row(states, i), keys[i])) for i in range(N_SEEDS)]
 
     traces = []

@@ -61,6 +61,27 @@ def test_switches_are_values_frozen_llm_keeps_adapters(setup):
     assert len(setup["traces"]) == 1  # the same compiled step served both settings
 
 
+def test_value_hyperparameters_take_effect_in_the_same_compiled_step(setup):
+    s0, key = setup["state0"], jax.random.key(4)
+    base, _ = setup["step"](s0, key)
+    doubled, _ = setup["step"](s0.with_hyper(lr_scale=2.0), key)
+    delta = lambda s: [np.asarray(a) - np.asarray(b)  # noqa: E731
+                       for a, b in zip(jax.tree.leaves(s.vlm.trainable), jax.tree.leaves(s0.vlm.trainable))]
+    # the same rollout and minibatches; AdamW's first update is linear in the learning rate (no weight decay here)
+    # (2 envs x 2 skills fill at most one minibatch of 4: the second is masked out, so there is one update)
+    assert any(np.any(d != 0) for d in delta(base))
+    for d1, d2 in zip(delta(base), delta(doubled)):
+        np.testing.assert_allclose(d2, 2.0 * d1, rtol=1e-3, atol=1e-6)
+    _, m_beta = setup["step"](s0.with_hyper(beta=1.0), key)
+    _, m_base = setup["step"](s0, key)
+    assert float(m_beta["policy/loss"]) != float(m_base["policy/loss"])  # beta is in the loss
+    assert len(setup["traces"]) == 1
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['gamma'\]"):
+        s0.with_hyper(gamma=1.0)
+    with pytest.raises(ValueError, match=r"visual_noise=1.5 must be a rate"):
+        s0.with_hyper(visual_noise=1.5)
+
+
 def test_resume_is_bit_identical_and_no_retrace(setup, tmp_path):
     key = jax.random.key(7)
     full, hist = run(setup["step"], setup["state0"], key=key, iterations=4, progress=False, jit=False)

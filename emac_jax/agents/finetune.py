@@ -58,14 +58,17 @@ def plan_logprobs(model: DecoderLM, params, adapters: LoraAdapters | None, batch
 
 def make_finetune_step(model: DecoderLM, optimizer: optax.GradientTransformation, *, average: bool = False
                        ) -> Callable:
-    """`step(adapters, opt_state, batch, params, dropout_rng=None) -> (adapters, opt_state, metrics)`.
+    """`step(adapters, opt_state, batch, params, dropout_rng=None, *, update_scale=None) -> (adapters, opt_state,
+    metrics)`; `update_scale` (a float or traced float32[]) multiplies the optimizer's update (AdamW: the learning
+    rate).
 
     The loss is Eq. 3, `-sum_i log P(x*_{a,i} | s_t, g, x*_{a,<i})`, averaged over the rows with weight > 0
     (per-token averaged within a row when `average`). Gradients exist for the adapters only; `params` (the frozen
     base LM) is an argument rather than a closed-over constant so that large models are not baked into the program.
     """
 
-    def step(adapters: LoraAdapters, opt_state, batch: PlanBatch, params, dropout_rng=None):
+    def step(adapters: LoraAdapters, opt_state, batch: PlanBatch, params, dropout_rng=None, *,
+             update_scale=None):
         w = batch.weight.astype(jnp.float32)
 
         def loss_fn(ad):
@@ -75,6 +78,8 @@ def make_finetune_step(model: DecoderLM, optimizer: optax.GradientTransformation
 
         (loss, n), grads = jax.value_and_grad(loss_fn, has_aux=True)(adapters)
         updates, opt_state = optimizer.update(grads, opt_state, adapters)
+        if update_scale is not None:
+            updates = jax.tree.map(lambda u: u * update_scale, updates)
         adapters = optax.apply_updates(adapters, updates)
         metrics = {"lora/loss": loss, "lora/grad_norm": optax.tree.norm(grads),
                    "lora/plan_tokens": jnp.sum(n * (w > 0))}

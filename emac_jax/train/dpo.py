@@ -92,15 +92,21 @@ def make_dpo_step(
     """
     dpo_loss(jnp.zeros(1), jnp.zeros(1), jnp.zeros(1), jnp.zeros(1), beta=beta, loss_type=loss_type,
              label_smoothing=label_smoothing)  # validates the options now, not at trace time
+    beta_default = beta
 
     def init(params) -> DPOState:
         train, frozen = partition(params, trainable)
         return DPOState(step=jnp.zeros((), jnp.int32), trainable=train, frozen=frozen,
                         ref_trainable=jax.tree.map(jnp.copy, train), opt_state=optimizer.init(train))
 
-    def step(state: DPOState, batch: PreferenceBatch, valid: jax.Array | None = None):
+    def step(state: DPOState, batch: PreferenceBatch, valid: jax.Array | None = None, *, beta=None,
+             update_scale=None):
         """`valid: bool[B]` (optional) drops rows from every term (the empty slots of a buffer's minibatch); a
-        minibatch with no valid row leaves the state unchanged (no weight decay either)."""
+        minibatch with no valid row leaves the state unchanged (no weight decay either).
+
+        `beta` (a float or a traced float32[]) overrides the step's beta; `update_scale` multiplies the optimizer's
+        update (for AdamW: the learning rate, weight decay included). Both may be values, so one compiled step
+        serves a sweep over them under `jax.vmap`."""
         batch.validate()
         b = batch.chosen_tokens.shape[0]
         if valid is None:
@@ -108,6 +114,7 @@ def make_dpo_step(
         _checks.check_shape("dpo step", "valid", valid, (b,), "bool[B]", "the batch of `chosen_tokens`")
         valid = valid.astype(bool)
         n_valid = jnp.sum(valid).astype(jnp.float32)
+        beta_ = beta_default if beta is None else beta
         features = model.apply({"params": state.params}, batch.image, method=VLM.image_features)
         features = jax.lax.stop_gradient(jnp.concatenate([features, features], axis=0))
         tokens = jnp.concatenate([batch.chosen_tokens, batch.rejected_tokens], axis=0)
@@ -131,12 +138,14 @@ def make_dpo_step(
             lp = logps(train)
             nll = -lp[:b] if average else -lp[:b] / chosen_len
             nll = jnp.where(valid, nll, 0.0) * (b / jnp.maximum(n_valid, 1.0))  # its batch mean: over valid rows
-            return dpo_loss(lp[:b], lp[b:], ref[:b], ref[b:], beta=beta, loss_type=loss_type,
+            return dpo_loss(lp[:b], lp[b:], ref[:b], ref[b:], beta=beta_, loss_type=loss_type,
                             label_smoothing=label_smoothing, chosen_nll=nll, nll_weight=nll_weight,
                             pair_mask=~same & valid)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
+        if update_scale is not None:
+            updates = jax.tree.map(lambda u: u * update_scale, updates)
         train = optax.apply_updates(state.trainable, updates)
         any_valid = n_valid > 0
         keep = lambda new, old: jax.tree.map(lambda a, c: jnp.where(any_valid, a, c), new, old)

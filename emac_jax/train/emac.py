@@ -22,8 +22,9 @@ One call of `step` does the six steps of DESIGN section 1, with no host round tr
 Ablation switches: `loss` in {"dpo", "ce"} (config, static); `expert_finetune` False = the "frozen LLM" row (no
 step 6) and `replan` False = "w/o LLM re-planning" (no memory, no step 6) are *values* in the state (set from the
 config by `init`, changed by `EmacState.with_switches`), so those rows share one compiled step and vmap together;
-the "abla" row (no LM pretraining) is another `lm_params` value (`init(key, lm_params=...)`); `visual_noise` /
-`text_noise` rates (the robustness figure).
+the "abla" row (no LM pretraining) is another `lm_params` value (`init(key, lm_params=...)`). DPO's beta, the
+learning-rate scales and the `visual_noise` / `text_noise` rates (the robustness figure) are values too
+(`EmacState.hyper`, set by `with_hyper`): a sweep over them and the seeds is one vmapped program.
 
 Seeds in parallel: `init` and `step` are pure, so `jax.vmap(init)(keys)` and `jax.vmap(step)(states, keys)` run one
 EMAC+ run per seed in one program (see `experiments/`).
@@ -54,7 +55,8 @@ from emac_jax.nn.vlm import PROJECTION, VLM
 from emac_jax.train import buffer as buf
 from emac_jax.train.dpo import DPOState, PreferenceBatch, make_dpo_step
 
-__all__ = ["EmacState", "emac_config", "validate_config", "make_emac", "make_emac_host_loop", "LOSSES"]
+__all__ = ["EmacState", "Hyper", "HYPER_KEYS", "emac_config", "validate_config", "make_emac", "make_emac_host_loop",
+           "LOSSES"]
 
 LOSSES = ("dpo", "ce")
 
@@ -130,6 +132,26 @@ def validate_config(cfg) -> None:
 
 
 @struct.dataclass
+class Hyper:
+    """Hyperparameters the compiled step takes as values (float32[] each), so that a sweep over them is one program
+    under `jax.vmap` (see `EmacState.with_hyper` and `emac_jax.experiments.sweep`).
+
+    Attributes:
+      beta: DPO's inverse temperature. lr_scale / lora_lr_scale: multipliers of the projection's and the LoRA
+        adapters' learning-rate schedules (1: the config's). visual_noise / text_noise: the noise rates.
+    """
+
+    beta: jax.Array
+    lr_scale: jax.Array
+    lora_lr_scale: jax.Array
+    visual_noise: jax.Array
+    text_noise: jax.Array
+
+
+HYPER_KEYS = ("beta", "lr_scale", "lora_lr_scale", "visual_noise", "text_noise")
+
+
+@struct.dataclass
 class EmacState:
     """The whole run's state (checkpointed as one pytree).
 
@@ -139,6 +161,8 @@ class EmacState:
       memory: P. buffer: D (preference pairs). iteration: int32[] trials done.
       replan, expert_finetune: bool[], the ablation switches as values (so the paper's rows share one compiled
         step and can be vmapped together with seeds; `init` sets them from the config, `with_switches` changes them).
+      hyper: `Hyper`, the hyperparameters that are values (`init` sets them from the config, `with_hyper` changes
+        them).
     """
 
     vlm: DPOState
@@ -150,6 +174,20 @@ class EmacState:
     iteration: jax.Array
     replan: jax.Array
     expert_finetune: jax.Array
+    hyper: Hyper
+
+    def with_hyper(self, **values) -> "EmacState":
+        """The state with other value hyperparameters, e.g. `with_hyper(beta=0.5, visual_noise=0.2)` (keys:
+        `HYPER_KEYS`)."""
+        bad = sorted(set(values) - set(HYPER_KEYS))
+        if bad:
+            raise ValueError(f"with_hyper: unknown key(s) {bad}; the value hyperparameters are {HYPER_KEYS}.")
+        for k, v in values.items():
+            if k in ("visual_noise", "text_noise") and not 0.0 <= float(v) <= 1.0:
+                raise ValueError(f"with_hyper: {k}={v} must be a rate in [0, 1].")
+            if k in ("beta", "lr_scale", "lora_lr_scale") and not float(v) > 0.0:
+                raise ValueError(f"with_hyper: {k}={v} must be > 0.")
+        return self.replace(hyper=self.hyper.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()}))
 
     def with_switches(self, *, replan: bool | None = None, expert_finetune: bool | None = None) -> "EmacState":
         """The state with other ablation switches (e.g. the "frozen LLM" row: `expert_finetune=False`)."""
@@ -209,6 +247,8 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
     vocab = world.space.env_vocab
     example = _example_shapes(spec, env)
 
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+
     def init(key, lm_params=None, vlm_params=None) -> EmacState:
         """The start of a run: pi_theta = pi_ref = `vlm_params` (default: the given pi_ref), M_l = `lm_params`
         (default: the given expert's) with fresh LoRA adapters (B = 0: M_l starts exactly as given)."""
@@ -218,7 +258,9 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
                          adapters=adapters,
                          lora_opt=lora_tx.init(adapters), memory=espec.memory(e.num_tasks()),
                          buffer=buf.Buffer.create(example, cfg.buffer_capacity), iteration=jnp.zeros((), jnp.int32),
-                         replan=jnp.asarray(cfg.replan, bool), expert_finetune=jnp.asarray(cfg.expert_finetune, bool))
+                         replan=jnp.asarray(cfg.replan, bool), expert_finetune=jnp.asarray(cfg.expert_finetune, bool),
+                         hyper=Hyper(beta=f32(cfg.beta), lr_scale=f32(1.0), lora_lr_scale=f32(1.0),
+                                     visual_noise=f32(cfg.visual_noise), text_noise=f32(cfg.text_noise)))
 
     # ------------------------------------------------------------------------------ 1, 2, 4: rollout + labels
     def start(state: EmacState, key):
@@ -232,16 +274,15 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         """One skill of one environment: the agent acts, the expert labels, the env steps (a live-masked update)."""
         k_noise, k_act, k_exp, k_txt = jax.random.split(key, 4)
         ct, cl = commands_fn(s)
+        hp = state.hyper
         seen = s.obs
-        if cfg.visual_noise > 0:
-            seen = noise_fns.noisy_observation(k_noise, seen, vocab_size=vocab, crop_rate=cfg.visual_noise,
-                                               enlarge_rate=cfg.visual_noise, patch_rate=cfg.visual_noise)
+        # the rates are values (so they sweep in one program); rate 0 leaves a channel exact
+        seen = noise_fns.noisy_observation(k_noise, seen, vocab_size=vocab, crop_rate=hp.visual_noise,
+                                           enlarge_rate=hp.visual_noise, patch_rate=hp.visual_noise)
         a, said = pol.act(vlm_model, state.vlm.params, spec, seen, hist, hlen, ct, cl, k_act, greedy=cfg.greedy,
                           temperature=cfg.temperature)
-        text_obs = s.obs
-        if cfg.text_noise > 0:
-            text_obs = text_obs.replace(text=noise_fns.replace_tokens(k_txt, s.obs.text, s.obs.text_len,
-                                                                      cfg.text_noise, vocab))
+        text_obs = s.obs.replace(text=noise_fns.replace_tokens(k_txt, s.obs.text, s.obs.text_len, hp.text_noise,
+                                                               vocab))
         a_star, star = ex.next_action(lm_model, state.lm_params, state.adapters, espec, world, text_obs, mem,
                                       k_exp, commands=(ct, cl), temperature=cfg.expert_temperature)
         live = (s.done == 0) & ~won
@@ -308,7 +349,7 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         return remember(state, tasks, retro)
 
     # ------------------------------------------------------------------------------ 5: DPO / CE epochs on D
-    def ce_update(vstate: DPOState, batch: PreferenceBatch, valid):
+    def ce_update(vstate: DPOState, batch: PreferenceBatch, valid, update_scale):
         def loss_fn(train):
             params = optim.combine(train, vstate.frozen)
             logits = vlm_model.apply({"params": params}, batch.image, batch.chosen_tokens, batch.chosen_attention)
@@ -317,6 +358,7 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
 
         loss, grads = jax.value_and_grad(loss_fn)(vstate.trainable)
         updates, opt = vlm_tx.update(grads, vstate.opt_state, vstate.trainable)
+        updates = jax.tree.map(lambda u: u * update_scale, updates)
         train = optax.apply_updates(vstate.trainable, updates)
         anyv = jnp.any(valid)
         new = vstate.replace(step=vstate.step + anyv.astype(jnp.int32), trainable=_where(anyv, train, vstate.trainable),
@@ -328,8 +370,11 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
     def minibatches(buffer, key):
         return buf.minibatches(buffer, key, batch_size=cfg.batch_size, num_batches=cfg.num_batches)
 
-    def minibatch_update(vs: DPOState, batch, valid):
-        vs, m = dpo_step(vs, batch, valid) if cfg.loss == "dpo" else ce_update(vs, batch, valid)
+    def minibatch_update(vs: DPOState, batch, valid, hp: Hyper):
+        if cfg.loss == "dpo":
+            vs, m = dpo_step(vs, batch, valid, beta=hp.beta, update_scale=hp.lr_scale)
+        else:
+            vs, m = ce_update(vs, batch, valid, hp.lr_scale)
         return vs, {kk: m[kk] for kk in ("loss", "rewards/accuracies", "rewards/margins", "pairs/valid")}
 
     def policy_metrics(ms):
@@ -338,10 +383,10 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         return {"policy/loss": mean(ms["loss"]), "dpo/accuracies": mean(ms["rewards/accuracies"]),
                 "dpo/margins": mean(ms["rewards/margins"])}
 
-    def update_policy(vstate: DPOState, buffer, key):
+    def update_policy(vstate: DPOState, buffer, key, hp: Hyper):
         def epoch(vs, k):
             batches, mask = minibatches(buffer, k)
-            return jax.lax.scan(lambda v, xs: minibatch_update(v, *xs), vs, (batches, mask))
+            return jax.lax.scan(lambda v, xs: minibatch_update(v, *xs, hp), vs, (batches, mask))
 
         vstate, ms = jax.lax.scan(epoch, vstate, jax.random.split(key, cfg.epochs))
         return vstate, policy_metrics(ms)
@@ -352,7 +397,8 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         return batch.replace(weight=batch.weight * state.expert_finetune.astype(jnp.float32))
 
     def lora_update(state: EmacState, adapters, opt, batch):
-        adapters2, opt2, m = ft_step(adapters, opt, batch, state.lm_params)
+        adapters2, opt2, m = ft_step(adapters, opt, batch, state.lm_params,
+                                     update_scale=state.hyper.lora_lr_scale)
         anyv = jnp.sum(batch.weight) > 0
         return _where(anyv, adapters2, adapters), _where(anyv, opt2, opt), m["lora/loss"]
 
@@ -388,7 +434,7 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         retro, memory = feedback(state, tasks, entries, states, won, rec, k_fb)
         adapters, lora_opt, losses = update_expert(state, retro)
         buffer = aggregate(state.buffer, rec)
-        vstate, pm = update_policy(state.vlm, buffer, k_pol)
+        vstate, pm = update_policy(state.vlm, buffer, k_pol, state.hyper)
         return finish(state, metrics, retro, memory, adapters, lora_opt, losses[-1], buffer, vstate, pm)
 
     pieces = _Pieces(start=start, one=one, first_carry=first_carry, finish_rollout=finish_rollout,
@@ -494,7 +540,7 @@ def make_emac_host_loop(config, env, *, vlm: tuple[VLM, Any], expert: tuple[Deco
         for ke in jax.random.split(k_pol, p.epochs):
             batches, mask = j["minibatches"](buffer, ke)
             for n in range(p.num_batches):
-                vstate, m = j["minibatch_update"](vstate, row(batches, n), mask[n])
+                vstate, m = j["minibatch_update"](vstate, row(batches, n), mask[n], state.hyper)
                 ms.append(m)
         pm = j["policy_metrics"](stack(ms))
         return j["finish"](state, metrics, retro, memory, adapters, lora_opt, lora_loss, buffer, vstate, pm)
