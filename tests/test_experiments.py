@@ -58,3 +58,92 @@ def test_markdown_table_and_gif(tmp_path):
         assert im.n_frames == 3 and im.size == (8, 8)
     with pytest.raises(ValueError, match="expected uint8"):
         report.write_gif(tmp_path / "y.gif", np.zeros((0, 4, 4, 3), np.uint8))
+
+
+# ---- sweep (no compilation: grid parsing, grouping, tables and the plot) -------------------------------------
+from emac_jax.experiments import sweep  # noqa: E402
+from emac_jax.experiments.configs import sweep as sweep_configs  # noqa: E402
+
+
+def test_sweep_grid_groups_value_keys_into_one_program():
+    c = sweep_configs.get_config("cpu")
+    grid = sweep.parse_grid("emac.beta=0.05,0.5; emac.learning_rate=2e-3; row=emac,frozen_llm; emac.epochs=1,2", c)
+    assert grid == {"emac.beta": [0.05, 0.5], "emac.learning_rate": [0.002], "row": ["emac", "frozen_llm"],
+                    "emac.epochs": [1, 2]}
+    groups = sweep.plan(grid, c, seeds=3)
+    assert [g["static"] for g in groups] == [{"emac.epochs": 1}, {"emac.epochs": 2}]  # static: one program each
+    members = groups[0]["members"]
+    assert len(members) == 2 * 1 * 2 * 3  # beta x lr x row x seeds, all in one vmapped program
+    m = members[0]
+    assert m["hyper"] == {"beta": 0.05, "lr_scale": 0.002 / c.emac.learning_rate} and m["row"] == "emac"
+    assert m["label"] == "epochs=1, beta=0.05, learning_rate=0.002, row=emac"
+    assert {mm["seed"] for mm in members} == {0, 1, 2}
+    before = c.emac.epochs
+    assert sweep.group_config(c, groups[1]["static"]).emac.epochs == 2 and c.emac.epochs == before  # a copy
+
+
+def test_sweep_grid_errors_name_the_part():
+    c = sweep_configs.get_config("cpu")
+    with pytest.raises(ValueError, match="grid is empty"):
+        sweep.parse_grid(" ; ", c)
+    with pytest.raises(ValueError, match=r"'emac.bta' is not a key of the config"):
+        sweep.parse_grid("emac.bta=0.1", c)
+    with pytest.raises(ValueError, match=r"row 'best' is unknown"):
+        sweep.parse_grid("row=emac,best", c)
+    with pytest.raises(ValueError, match=r"a value of 'emac.epochs' does not parse as int"):
+        sweep.parse_grid("emac.epochs=1,two", c)
+    with pytest.raises(ValueError, match=r"visual_noise values must be rates"):
+        sweep.parse_grid("emac.visual_noise=0,1.5", c)
+    with pytest.raises(ValueError, match=r"has no '='"):
+        sweep.parse_grid("emac.beta", c)
+
+
+def test_sweep_bad_grid_fails_before_anything_runs(tmp_path):
+    with pytest.raises(ValueError, match="is not a key"):
+        sweep.cli(["sweep", "--config.grid=model.size=1,2", f"--workdir={tmp_path}"])
+    with pytest.raises(ValueError, match=r"emac config: num_envs=0 must be a positive int"):
+        sweep.cli(["sweep", "--config.grid=emac.num_envs=4,0", f"--workdir={tmp_path}"])
+    assert not any(tmp_path.iterdir())
+
+
+def test_sweep_summary_table_and_plot(tmp_path):
+    c = sweep_configs.get_config("cpu")
+    groups = sweep.plan(sweep.parse_grid("emac.beta=0.1,0.5", c), c, seeds=2)
+    evals = [[{"id/p1": 10.0 * (i + 1), "ood/p1": 5.0} for i in range(4)]]  # members: beta 0.1 x2, beta 0.5 x2
+    table, settings = sweep.summarize(groups, evals)
+    assert list(table) == ["beta=0.1", "beta=0.5"] and settings["beta=0.5"] == {"emac.beta": 0.5}
+    assert table["beta=0.1"]["id/p1"] == report.mean_ci([10.0, 20.0])
+    assert table["beta=0.5"]["id/p1"][0] == 35.0
+    md = sweep.markdown(table, 2, 1.5, 1, 4)
+    assert "| setting | q1 (%)" in md and "| beta=0.5 (ours) | - | - | - | - | 35.0 ± " in md
+    sweep.plot(tmp_path / "s.png", table, "id/p1")
+    assert (tmp_path / "s.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="plot_metric 'id/p9' is not a column"):
+        sweep.plot(tmp_path / "t.png", table, "id/p9")
+
+
+def test_sweep_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
+    """sweep.main end to end with the compiled pipeline replaced by recorders: groups, members, files."""
+    from emac_jax.experiments import _tabletop as tt
+
+    calls = []
+    monkeypatch.setattr(tt, "make_envs", lambda c: ("envs", c.emac.epochs))
+    monkeypatch.setattr(tt, "build_models", lambda c, e: "models")
+    monkeypatch.setattr(tt, "build_stage_a", lambda c, e, m, w: ("lm", {}))
+    monkeypatch.setattr(tt, "build_vision", lambda c, e, m, lm, w: ("pi_ref", {}))
+
+    def run_members(c, envs, models, lm, pi_ref, workdir, members, *, resume, subdir):
+        calls.append((c.emac.epochs, [m["label"] for m in members], subdir))
+        return list(range(len(members))), []
+
+    monkeypatch.setattr(tt, "run_members", run_members)
+    monkeypatch.setattr(tt, "params_of", lambda state, j: state[j])
+    monkeypatch.setattr(tt, "evaluate", lambda c, e, m, ps: [{"id/p1": float(p), "ood/p1": 1.0} for p in ps])
+    monkeypatch.setenv("EMAC_JAX_CACHE", "0")
+    sweep.cli(["sweep", "--config.grid=emac.beta=0.1,0.5;emac.epochs=1,2", "--config.seeds=2",
+               f"--workdir={tmp_path}"])
+    assert [(e, s) for e, _, s in calls] == [(1, "group-0"), (2, "group-1")]
+    assert calls[0][1] == ["epochs=1, beta=0.1"] * 2 + ["epochs=1, beta=0.5"] * 2
+    data = __import__("json").loads((tmp_path / "sweep.json").read_text())
+    assert data["table"]["epochs=2, beta=0.5"]["id/p1"][0] == 2.5  # members 2, 3 of its group: mean of 2 and 3
+    assert (tmp_path / "sweep.png").exists() and "| setting |" in (tmp_path / "sweep.md").read_text()

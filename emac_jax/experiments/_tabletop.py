@@ -163,39 +163,49 @@ def emac_cfg(config):
 
 def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, resume: bool = False):
     """EMAC+ for every row x seed as one vmapped program; returns (stacked EmacState [R * S], history, labels)."""
-    rows = tuple(config.rows)
-    for r in rows:
-        if r not in ROWS:
-            raise ValueError(f"config.rows: unknown row {r!r}; valid: {', '.join(ROWS)}.")
+    members = [dict(label=r, row=r, seed=s, hyper={}) for r in tuple(config.rows) for s in range(config.seeds)]
+    state, history = run_members(config, envs, models, lm_params, pi_ref, workdir, members, resume=resume)
+    return state, history, [(m["row"], m["seed"]) for m in members]
+
+
+def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, members, *, resume: bool = False,
+                subdir: str = "emac"):
+    """EMAC+ for every member as one vmapped program: (stacked EmacState [M], history).
+
+    A member is `dict(label=str, row=one of ROWS, seed=int, hyper={EmacState.with_hyper keys})`: rows, seeds and
+    value hyperparameters are values of the state, so any mix of them is the same compiled step."""
+    for m in members:
+        if m["row"] not in ROWS:
+            raise ValueError(f"unknown row {m['row']!r}; valid: {', '.join(ROWS)}.")
     init, step = make_emac(emac_cfg(config), envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
                            world=envs.world, expert_spec=envs.espec)
     random_lm = models.lm.init(jax.random.key(config.seed + 99), jnp.ones((1, 8), jnp.int32))["params"]
-    states, labels = [], []
-    for r in rows:
-        spec = ROWS[r]
-        for s in range(config.seeds):
-            st = init(jax.random.key(1000 * s + config.seed), lm_params if spec["pretrained"] else random_lm)
-            states.append(st.with_switches(replan=spec["replan"], expert_finetune=spec["expert_finetune"]))
-            labels.append((r, s))
+    states = []
+    for m in members:
+        spec = ROWS[m["row"]]
+        st = init(jax.random.key(1000 * m["seed"] + config.seed), lm_params if spec["pretrained"] else random_lm)
+        st = st.with_switches(replan=spec["replan"], expert_finetune=spec["expert_finetune"])
+        states.append(st.with_hyper(**m.get("hyper", {})))
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *states)
-    n = len(labels)
+    n = len(members)
     vstep = jax.vmap(step)
+    names = list(dict.fromkeys(m["label"] for m in members))
 
     def batched(state, key):
         return vstep(state, jax.random.split(key, n))
 
-    def summary(it, m):
+    def summary(it, mets):
         parts = []
-        for r in rows:
-            idx = [i for i, (rr, _) in enumerate(labels) if rr == r]
-            parts.append(f"{r} {np.mean([m['success'][i] for i in idx]):.2f}")
-        extra = f"dpo acc {np.mean(m['dpo/accuracies']):.2f}, verified replans {np.sum(m['replans/verified']):.0f}"
-        return f"iteration {it + 1}: train success " + ", ".join(parts) + f" | {extra} | {m['time_s']:.1f}s"
+        for name in names:
+            idx = [i for i, m in enumerate(members) if m["label"] == name]
+            parts.append(f"{name} {np.mean([mets['success'][i] for i in idx]):.2f}")
+        extra = (f"dpo acc {np.mean(mets['dpo/accuracies']):.2f}, verified replans "
+                 f"{np.sum(mets['replans/verified']):.0f}")
+        return f"iteration {it + 1}: train success " + ", ".join(parts) + f" | {extra} | {mets['time_s']:.1f}s"
 
-    state, history = run(batched, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
-                         workdir=pathlib.Path(workdir) / "emac", config=config_to_dict(config), resume=resume,
-                         desc="EMAC+", summary=summary)
-    return state, history, labels
+    return run(batched, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
+               workdir=pathlib.Path(workdir) / subdir, config=config_to_dict(config), resume=resume, desc="EMAC+",
+               summary=summary)
 
 
 # ------------------------------------------------------------------------------------------------ evaluation

@@ -56,7 +56,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         history_len=2, lora_steps=4, lora_lr=1e-3,
     ))
     # Evaluation: fresh scenes per planning family (p1, p2) and distribution; VQA questions per family.
-    c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 8, rounds=4 if big else 2, vqa_scenes=256 if big else 16,
-                                            vqa_per_scene=4, gif=True))
+    c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 8, rounds=4 if big else 2,
+                                            vqa_scenes=256 if big else 16, vqa_per_scene=4, gif=True))
     c.rows = ("emac", "abla", "frozen_llm")
     return c
