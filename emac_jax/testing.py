@@ -27,8 +27,9 @@ SETTINGS = {
 }
 
 
-def tiny_emac(setting: str = "tiny", *, seed: int = 0, **config_overrides):
-    """`(config, env, make_emac_kwargs)` of a named setting (see `SETTINGS`).
+def tiny_emac(setting: str = "tiny", *, domain: str = "tamp", seed: int = 0, **config_overrides):
+    """`(config, env, make_emac_kwargs)` of a named setting (see `SETTINGS`) in a tabletop `domain`
+    (tamp, push, manipulation).
 
     `config_overrides` go to `emac_config` over the setting's defaults (e.g. `iterations=8`).
     """
@@ -41,7 +42,7 @@ def tiny_emac(setting: str = "tiny", *, seed: int = 0, **config_overrides):
     if setting not in SETTINGS:
         raise ValueError(f"tiny_emac: unknown setting {setting!r}; choose one of {sorted(SETTINGS)}")
     s = SETTINGS[setting]
-    env = make_skill_env("tamp", num_objects=s["blocks"], min_objects=s["blocks"], max_objects=s["blocks"],
+    env = make_skill_env(domain, num_objects=s["blocks"], min_objects=s["blocks"], max_objects=s["blocks"],
                          stack_prob=0.0, image_size=s["image_size"], max_skill_steps=s["max_skill_steps"],
                          skill=s["skill"])
     world = TextWorld.for_tabletop(env)

@@ -2,7 +2,8 @@
 
 Two real valid_seen games (skipped without ALFWORLD_DATA), the tiny VLM at 64 px (the twin's smallest image) and a
 tiny expert LM over the games' vocabulary: the step runs in one jit, labels every live step of the rollout, and
-trains the projection only.
+trains the projection only. It uses the "w/ CE loss" ablation (`loss="ce"`), so that path compiles and trains too
+(the tabletop tests use DPO).
 """
 
 import os
@@ -33,7 +34,8 @@ def test_emac_step_on_two_real_alfworld_games():
     vcfg = get_preset("tiny", lm={"vocab_size": world.space.vocab_size, "max_len": 160}, vit={"image_size": 64})
     model, params = init_vlm(vcfg, jax.random.key(0))
     cfg = emac_config(num_envs=2, horizon=3, iterations=2, epochs=1, batch_size=4, num_batches=1,
-                      buffer_capacity=16, learning_rate=1e-2, warmup_steps=0, history_len=1, lora_steps=1)
+                      buffer_capacity=16, learning_rate=1e-2, warmup_steps=0, history_len=1, lora_steps=1,
+                      loss="ce")
     init, step = make_emac(cfg, env, vlm=(model, params), expert=(DecoderLM(vcfg.lm), params["lm"]), world=world,
                            expert_spec=espec)
     s0 = jax.jit(init)(jax.random.key(1))
@@ -41,6 +43,7 @@ def test_emac_step_on_two_real_alfworld_games():
     s1, m = jax.jit(step)(s0, jax.random.key(2))
     m = jax.device_get(m)
     assert all(np.isfinite(v) for v in m.values()), m
+    assert m["policy/loss"] > 0 and m["dpo/accuracies"] == 0.0  # token CE on the expert's actions, no DPO terms
     assert 0 <= m["invalid"] <= 1 and 0 <= m["expert_agreement"] <= 1
     # nobody wins a heat-and-place or pick-and-place game in 3 steps: every step of both episodes is live
     assert m["success"] == 0.0 and m["steps"] == 3.0
