@@ -178,24 +178,43 @@ class EmacState:
 
     def with_hyper(self, **values) -> "EmacState":
         """The state with other value hyperparameters, e.g. `with_hyper(beta=0.5, visual_noise=0.2)` (keys:
-        `HYPER_KEYS`)."""
+        `HYPER_KEYS`). On a stacked state (`jax.vmap(init)(keys)`) a value may be one per member:
+        `with_hyper(beta=jnp.array([0.05, 0.1, 0.5]))`."""
         bad = sorted(set(values) - set(HYPER_KEYS))
         if bad:
             raise ValueError(f"with_hyper: unknown key(s) {bad}; the value hyperparameters are {HYPER_KEYS}.")
+        out = {}
         for k, v in values.items():
-            if k in ("visual_noise", "text_noise") and not 0.0 <= float(v) <= 1.0:
-                raise ValueError(f"with_hyper: {k}={v} must be a rate in [0, 1].")
-            if k in ("beta", "lr_scale", "lora_lr_scale") and not float(v) > 0.0:
-                raise ValueError(f"with_hyper: {k}={v} must be > 0.")
-        return self.replace(hyper=self.hyper.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()}))
+            v = jnp.asarray(v, jnp.float32)
+            cur = getattr(self.hyper, k)
+            if v.shape != cur.shape:  # a stacked state (leading member axis) takes one value per member
+                v = jnp.broadcast_to(v, cur.shape) if v.ndim == 0 else v
+            if v.shape != cur.shape:
+                raise ValueError(f"with_hyper: {k} has shape {v.shape}; this state's is {cur.shape} (one value, or "
+                                 "one per member of a stacked state).")
+            if not isinstance(v, jax.core.Tracer):
+                if k in ("visual_noise", "text_noise") and not bool(jnp.all((v >= 0.0) & (v <= 1.0))):
+                    raise ValueError(f"with_hyper: {k}={values[k]} must be a rate in [0, 1].")
+                if k in ("beta", "lr_scale", "lora_lr_scale") and not bool(jnp.all(v > 0.0)):
+                    raise ValueError(f"with_hyper: {k}={values[k]} must be > 0.")
+            out[k] = v
+        return self.replace(hyper=self.hyper.replace(**out))
 
     def with_switches(self, *, replan: bool | None = None, expert_finetune: bool | None = None) -> "EmacState":
-        """The state with other ablation switches (e.g. the "frozen LLM" row: `expert_finetune=False`)."""
+        """The state with other ablation switches (e.g. the "frozen LLM" row: `expert_finetune=False`); on a stacked
+        state, one value or one per member."""
+        def value(v, cur):
+            v = jnp.asarray(v, bool)
+            v = jnp.broadcast_to(v, cur.shape) if v.ndim == 0 else v  # a stacked state: one value, or one per member
+            if v.shape != cur.shape:
+                raise ValueError(f"with_switches: a switch of shape {v.shape}; this state's are {cur.shape}.")
+            return v
+
         out = self
         if replan is not None:
-            out = out.replace(replan=jnp.asarray(replan, bool))
+            out = out.replace(replan=value(replan, out.replan))
         if expert_finetune is not None:
-            out = out.replace(expert_finetune=jnp.asarray(expert_finetune, bool))
+            out = out.replace(expert_finetune=value(expert_finetune, out.expert_finetune))
         return out
 
 
