@@ -159,3 +159,31 @@ def test_valid_mask_drops_rows_and_an_empty_batch_changes_nothing(vlm):
     assert int(s_none.step) == 0 and float(m_none["pairs/valid"]) == 0.0
     for a, b in zip(jax.tree.leaves(s_none.trainable), jax.tree.leaves(init(params).trainable)):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+
+
+def test_microbatches_give_the_whole_batch_step(vlm):
+    """Gradient accumulation over 4 slices == one step on the whole batch: loss, metrics, update (with an equal pair,
+    masked rows and the NLL term, so every re-weighted mean is exercised)."""
+    model, params = vlm
+    batch = _toy_batch(jax.random.key(3), 8)
+    batch = batch.replace(rejected_tokens=batch.rejected_tokens.at[1].set(batch.chosen_tokens[1]))  # an equal pair
+    valid = jnp.array([True, True, True, False, True, True, False, False])  # slice 4 has no valid row
+    tx = optim.adamw(1e-2, total_steps=4, weight_decay=0.1)
+    out = {}
+    for k in (1, 4):
+        init, step = make_dpo_step(model, optimizer=tx, beta=0.3, nll_weight=0.5, microbatches=k)
+        state = init(params)
+        state = state.replace(trainable=jax.tree.map(lambda x: x + 0.01, state.trainable))  # off the reference
+        out[k] = jax.jit(step)(state, batch, valid)
+    (s1, m1), (s4, m4) = out[1], out[4]
+    assert set(m1) == set(m4)
+    for key in m1:
+        np.testing.assert_allclose(float(m4[key]), float(m1[key]), rtol=2e-5, atol=1e-6, err_msg=key)
+    assert float(m1["pairs/masked"]) == 4.0 and float(m1["rewards/margins"]) != 0.0
+    for a, b in zip(jax.tree.leaves(s4.trainable), jax.tree.leaves(s1.trainable)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    init, step = make_dpo_step(model, optimizer=tx, microbatches=3)
+    with pytest.raises(ValueError, match="a batch of 8 pairs does not split into microbatches=3"):
+        step(init(params), batch)
+    with pytest.raises(ValueError, match="microbatches=0 must be an int >= 1"):
+        make_dpo_step(model, optimizer=tx, microbatches=0)

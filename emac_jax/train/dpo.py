@@ -84,20 +84,57 @@ def make_dpo_step(
     nll_weight: float = 0.0,
     average: bool = False,
     trainable: str = PROJECTION,
+    microbatches: int = 1,
 ) -> tuple[Callable[..., DPOState], Callable[[DPOState, PreferenceBatch], tuple[DPOState, dict]]]:
     """`(init(params) -> DPOState, step(state, batch) -> (state, metrics))` for DPO on the VLM's projection.
 
     `average=True` scores length-averaged log-probs (EMMA; use it for IPO). Pairs whose chosen and rejected
     responses are token-for-token equal are masked out of the preference term (their NLL term still counts).
+    `microbatches=k` accumulates the gradient over k equal slices of the batch in a `lax.scan` (one optimizer
+    update, activations of one slice at a time: how the paper's batch of 128 fits on one GPU at 7B); loss,
+    gradient and metrics are those of the whole batch (every mean is re-weighted to the batch's counts).
     """
     dpo_loss(jnp.zeros(1), jnp.zeros(1), jnp.zeros(1), jnp.zeros(1), beta=beta, loss_type=loss_type,
              label_smoothing=label_smoothing)  # validates the options now, not at trace time
+    if not isinstance(microbatches, int) or microbatches < 1:
+        raise ValueError(f"make_dpo_step: microbatches={microbatches!r} must be an int >= 1.")
     beta_default = beta
 
     def init(params) -> DPOState:
         train, frozen = partition(params, trainable)
         return DPOState(step=jnp.zeros((), jnp.int32), trainable=train, frozen=frozen,
                         ref_trainable=jax.tree.map(jnp.copy, train), opt_state=optimizer.init(train))
+
+    def slice_loss(train, state, mb: PreferenceBatch, valid, keep, b, n_valid, n_keep, beta_):
+        """(the slice's share of the batch loss, its share of the metrics) for one slice `mb` of the batch."""
+        bs = mb.chosen_tokens.shape[0]
+        features = model.apply({"params": state.params}, mb.image, method=VLM.image_features)
+        features = jax.lax.stop_gradient(jnp.concatenate([features, features], axis=0))
+        tokens = jnp.concatenate([mb.chosen_tokens, mb.rejected_tokens], axis=0)
+        attention = jnp.concatenate([mb.chosen_attention, mb.rejected_attention], axis=0).astype(bool)
+        response = jnp.concatenate([mb.chosen_response, mb.rejected_response], axis=0).astype(bool) & attention
+
+        def logps(tr):
+            params = combine(tr, state.frozen)
+            logits, _ = model.apply({"params": params}, features, tokens, attention,
+                                    method=VLM.logits_from_features)
+            return sequence_logprobs(logits, tokens, response, average=average)
+
+        ref = jax.lax.stop_gradient(logps(state.ref_trainable))
+        chosen_len = jnp.maximum(jnp.sum(response[:bs, 1:], axis=-1), 1).astype(jnp.float32)
+        lp = logps(train)
+        nll = -lp[:bs] if average else -lp[:bs] / chosen_len
+        nll = jnp.where(valid, nll, 0.0) * (b / jnp.maximum(n_valid, 1.0))  # its batch mean: over valid rows
+        _, m = dpo_loss(lp[:bs], lp[bs:], ref[:bs], ref[bs:], beta=beta_, loss_type=loss_type,
+                        label_smoothing=label_smoothing, chosen_nll=nll, nll_weight=nll_weight, pair_mask=keep)
+        if b == bs:  # one slice: the batch itself (no re-weighting at all)
+            w_pref = w_nll = 1.0
+        else:  # this slice's means -> its share of the batch's means
+            w_pref = jnp.maximum(jnp.sum(keep), 1).astype(jnp.float32) / jnp.maximum(n_keep, 1.0)
+            w_nll = bs / b
+        metrics = {k: v * (w_nll if k == "loss/nll" else 1.0 if k == "pairs/masked" else w_pref)
+                   for k, v in m.items()}
+        return metrics["loss/preference"] + nll_weight * metrics["loss/nll"], metrics
 
     def step(state: DPOState, batch: PreferenceBatch, valid: jax.Array | None = None, *, beta=None,
              update_scale=None):
@@ -112,44 +149,43 @@ def make_dpo_step(
         if valid is None:
             valid = jnp.ones((b,), bool)
         _checks.check_shape("dpo step", "valid", valid, (b,), "bool[B]", "the batch of `chosen_tokens`")
+        if b % microbatches:
+            raise ValueError(f"dpo step: a batch of {b} pairs does not split into microbatches={microbatches}; "
+                             "use a batch size that is a multiple of it.")
         valid = valid.astype(bool)
         n_valid = jnp.sum(valid).astype(jnp.float32)
         beta_ = beta_default if beta is None else beta
-        features = model.apply({"params": state.params}, batch.image, method=VLM.image_features)
-        features = jax.lax.stop_gradient(jnp.concatenate([features, features], axis=0))
-        tokens = jnp.concatenate([batch.chosen_tokens, batch.rejected_tokens], axis=0)
-        attention = jnp.concatenate([batch.chosen_attention, batch.rejected_attention], axis=0).astype(bool)
-        response = jnp.concatenate([batch.chosen_response, batch.rejected_response], axis=0).astype(bool)
-        response = response & attention
-
-        def logps(train):
-            params = combine(train, state.frozen)
-            logits, _ = model.apply({"params": params}, features, tokens, attention,
-                                    method=VLM.logits_from_features)
-            return sequence_logprobs(logits, tokens, response, average=average)
-
-        ref = jax.lax.stop_gradient(logps(state.ref_trainable))
         # A pair whose two sides are the same sequence carries no preference.
-        same = jnp.all((jnp.where(attention[:b], tokens[:b], -1) == jnp.where(attention[b:], tokens[b:], -1))
-                       & (response[:b] == response[b:]), axis=-1)
-        chosen_len = jnp.maximum(jnp.sum(response[:b, 1:], axis=-1), 1).astype(jnp.float32)
+        att_c, att_r = batch.chosen_attention.astype(bool), batch.rejected_attention.astype(bool)
+        same = jnp.all((jnp.where(att_c, batch.chosen_tokens, -1) == jnp.where(att_r, batch.rejected_tokens, -1))
+                       & ((batch.chosen_response.astype(bool) & att_c) == (batch.rejected_response.astype(bool)
+                                                                            & att_r)), axis=-1)
+        keep = ~same & valid
+        n_keep = jnp.sum(keep).astype(jnp.float32)
+        grad_fn = jax.value_and_grad(slice_loss, has_aux=True)
+        if microbatches == 1:
+            (loss, metrics), grads = grad_fn(state.trainable, state, batch, valid, keep, b, n_valid, n_keep, beta_)
+        else:
+            split = lambda x: x.reshape((microbatches, b // microbatches) + x.shape[1:])  # noqa: E731
+            xs = jax.tree.map(split, (batch, valid, keep))
 
-        def loss_fn(train):
-            lp = logps(train)
-            nll = -lp[:b] if average else -lp[:b] / chosen_len
-            nll = jnp.where(valid, nll, 0.0) * (b / jnp.maximum(n_valid, 1.0))  # its batch mean: over valid rows
-            return dpo_loss(lp[:b], lp[b:], ref[:b], ref[b:], beta=beta_, loss_type=loss_type,
-                            label_smoothing=label_smoothing, chosen_nll=nll, nll_weight=nll_weight,
-                            pair_mask=~same & valid)
+            def body(acc, x):
+                mb, mv, mk = x
+                (l, m), g = grad_fn(state.trainable, state, mb, mv, mk, b, n_valid, n_keep, beta_)
+                return jax.tree.map(jnp.add, acc, (l, m, g)), None
 
-        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
+            zero = jax.tree.map(jnp.zeros_like, jax.eval_shape(
+                lambda: grad_fn(state.trainable, state, jax.tree.map(lambda x: x[0], xs[0]), xs[1][0], xs[2][0],
+                                b, n_valid, n_keep, beta_)))
+            zero = (zero[0][0], zero[0][1], zero[1])
+            (loss, metrics, grads), _ = jax.lax.scan(body, zero, xs)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
         if update_scale is not None:
             updates = jax.tree.map(lambda u: u * update_scale, updates)
         train = optax.apply_updates(state.trainable, updates)
         any_valid = n_valid > 0
-        keep = lambda new, old: jax.tree.map(lambda a, c: jnp.where(any_valid, a, c), new, old)
-        train, opt_state = keep(train, state.trainable), keep(opt_state, state.opt_state)
+        keep_if = lambda new, old: jax.tree.map(lambda a, c: jnp.where(any_valid, a, c), new, old)  # noqa: E731
+        train, opt_state = keep_if(train, state.trainable), keep_if(opt_state, state.opt_state)
         metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads), "pairs/valid": n_valid}
         return state.replace(step=state.step + any_valid.astype(jnp.int32), trainable=train,
                              opt_state=opt_state), metrics
