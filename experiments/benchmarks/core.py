@@ -49,10 +49,12 @@ def step_flops(config, batch: int, text_len: int) -> float:
     return batch * vision_flops_per_image(config) + lm
 
 
-def bench(preset: str, batch: int, text_len: int, steps: int, overrides: dict | None = None) -> dict:
+def bench(preset: str, batch: int, text_len: int, steps: int, overrides: dict | None = None,
+          microbatches: int = 1) -> dict:
     config = get_preset(preset, **(overrides or {}))
     model, params = init_vlm(config, jax.random.key(0))
-    init, step = make_dpo_step(model, optimizer=optim.adamw(5e-6, total_steps=max(steps, 10), warmup_steps=1))
+    init, step = make_dpo_step(model, optimizer=optim.adamw(5e-6, total_steps=max(steps, 10), warmup_steps=1),
+                               microbatches=microbatches)
     state = init(params)
     del params
     batch_data = make_batch(jax.random.key(1), config, batch, text_len)
@@ -71,6 +73,7 @@ def bench(preset: str, batch: int, text_len: int, steps: int, overrides: dict | 
         "preset": preset,
         "device": jax.devices()[0].device_kind,
         "batch_pairs": batch,
+        "microbatches": microbatches,
         "text_len": text_len,
         "compile_s": round(compile_s, 2),
         "step_ms": round(dt * 1e3, 2),
