@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import sys
 import time
 
 PAPER = {  # Table 2 of the paper: q1, q2, q3, q4, p1, p2 (%)
@@ -26,15 +25,6 @@ PAPER = {  # Table 2 of the paper: q1, q2, q3, q4, p1, p2 (%)
 }
 ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla)", "frozen_llm": "EMAC+ (frozen LLM)", "pi_ref": "BC start (pi_ref)"}
 COLUMNS = ("q1", "q2", "q3", "q4", "p1", "p2")
-
-
-def _preset_from_argv(argv) -> str:
-    for i, a in enumerate(argv):
-        if a.startswith("--config.preset="):
-            return a.split("=", 1)[1]
-        if a == "--config.preset" and i + 1 < len(argv):
-            return argv[i + 1]
-    return "cpu"
 
 
 def _compilation_cache() -> None:
@@ -112,23 +102,10 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
 
 
 def cli(argv=None) -> None:
-    from absl import flags
-    from ml_collections import config_flags
-
+    from emac_jax.experiments._cli import run_cli
     from emac_jax.experiments.configs import rt1_tamp as configs
 
-    argv = list(sys.argv if argv is None else argv)
-    preset = _preset_from_argv(argv[1:])
-    flags_ = flags.FlagValues()
-    config_flags.DEFINE_config_dict("config", configs.get_config(preset), "experiment config", flag_values=flags_,
-                                    sys_argv=argv)
-    flags.DEFINE_string("workdir", "runs/rt1_tamp", "run directory", flag_values=flags_)
-    flags.DEFINE_bool("resume", False, "continue the run in --workdir", flag_values=flags_)
-    try:
-        flags_(argv)
-    except flags.Error as e:
-        raise SystemExit(f"rt1_tamp: {e}") from None
-    main(flags_.config, pathlib.Path(flags_.workdir), flags_.resume)
+    run_cli("rt1_tamp", configs.get_config, main, argv, workdir="runs/rt1_tamp")
 
 
 if __name__ == "__main__":

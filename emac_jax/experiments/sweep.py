@@ -18,7 +18,6 @@ from __future__ import annotations
 import itertools
 import json
 import pathlib
-import sys
 import time
 
 VALUE_KEYS = ("emac.beta", "emac.learning_rate", "emac.lora_lr", "emac.visual_noise", "emac.text_noise", "row")
@@ -236,23 +235,10 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
 
 
 def cli(argv=None) -> None:
-    from absl import flags
-    from ml_collections import config_flags
-
+    from emac_jax.experiments._cli import run_cli
     from emac_jax.experiments.configs import sweep as configs
-    from emac_jax.experiments.rt1_tamp import _preset_from_argv
 
-    argv = list(sys.argv if argv is None else argv)
-    flags_ = flags.FlagValues()
-    config_flags.DEFINE_config_dict("config", configs.get_config(_preset_from_argv(argv[1:])), "sweep config",
-                                    flag_values=flags_, sys_argv=argv)
-    flags.DEFINE_string("workdir", "runs/sweep", "run directory", flag_values=flags_)
-    flags.DEFINE_bool("resume", False, "continue the sweep in --workdir", flag_values=flags_)
-    try:
-        flags_(argv)
-    except flags.Error as e:
-        raise SystemExit(f"sweep: {e}") from None
-    main(flags_.config, pathlib.Path(flags_.workdir), flags_.resume)
+    run_cli("sweep", configs.get_config, main, argv, workdir="runs/sweep")
 
 
 if __name__ == "__main__":

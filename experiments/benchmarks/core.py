@@ -94,6 +94,14 @@ def bench(preset: str, batch: int, text_len: int, steps: int, overrides: dict | 
     return out
 
 
+def print_table(rows: list[dict], keys: list[str]) -> None:
+    """A markdown table of `keys` over `rows` (blank where a row lacks a key)."""
+    print("| " + " | ".join(keys) + " |")
+    print("|" + "|".join("---" for _ in keys) + "|")
+    for r in rows:
+        print("| " + " | ".join(str(r.get(k, "")) for k in keys) + " |")
+
+
 def attention_parity() -> dict:
     """cuDNN fused attention vs the XLA path: the same LM logits on right-padded rows (bf16, small LM)."""
     from emac_jax.nn import DecoderLM
@@ -141,10 +149,7 @@ def main() -> None:
             json.dump(rows, f, indent=1)
     keys = ["preset", "device", "batch_pairs", "text_len", "compile_s", "step_ms", "sequences_per_s",
             "achieved_tflops"] + (["mfu_vs_814T", "peak_mem_gib"] if args.paper else [])
-    print("| " + " | ".join(keys) + " |")
-    print("|" + "|".join("---" for _ in keys) + "|")
-    for r in rows:
-        print("| " + " | ".join(str(r.get(k, "")) for k in keys) + " |")
+    print_table(rows, keys)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from core import H100_BF16_PEAK, bench  # noqa: E402
+from core import H100_BF16_PEAK, bench, print_table  # noqa: E402
 
 from emac_jax import lora, optim  # noqa: E402
 from emac_jax.agents.finetune import PlanBatch, make_finetune_step  # noqa: E402
@@ -109,10 +109,7 @@ def main(argv=None) -> None:
             json.dump(rows, f, indent=1)
     keys = ["row", "preset", "device", "remat", "step_ms", "sequences_per_s", "tokens_per_s", "achieved_tflops",
             "mfu_vs_814T", "peak_mem_gib", "compile_s"]
-    print("| " + " | ".join(keys) + " |")
-    print("|" + "|".join("---" for _ in keys) + "|")
-    for r in rows:
-        print("| " + " | ".join(str(r.get(k, "")) for k in keys) + " |")
+    print_table(rows, keys)
 
 
 if __name__ == "__main__":
