@@ -239,7 +239,6 @@ def task_success(data: mjx.Data, data0_pos: jax.Array, cont0: jax.Array, info: S
         together = jnp.all(jnp.where(mine, jnp.linalg.norm(pos[:, :2] - cen, axis=-1) < 0.1, True))
         kept = jnp.all(jnp.where(pres, (pos[:, 0] > 0) == side0, True))
         t3 = together & kept
-        del n
         return jnp.select([fam == 0, fam == 1], [t1, t2], t3)
     # manipulation: the skill's own success test against the start state.
     entry = table[a]
