@@ -148,7 +148,19 @@ class Hyper:
     text_noise: jax.Array
 
 
-HYPER_KEYS = ("beta", "lr_scale", "lora_lr_scale", "visual_noise", "text_noise")
+HYPER_KEYS = tuple(f.name for f in dataclasses.fields(Hyper))
+
+
+def _member_value(fn: str, key: str, value, current: jax.Array, dtype) -> jax.Array:
+    """`value` as a value of the state field `current`: one value (broadcast over the members of a stacked state)
+    or one per member; a ValueError naming `fn` and `key` when the shape fits neither."""
+    v = jnp.asarray(value, dtype)
+    if v.ndim == 0:
+        v = jnp.broadcast_to(v, current.shape)
+    if v.shape != current.shape:
+        raise ValueError(f"{fn}: {key} has shape {v.shape}; this state's is {current.shape} (one value, or one per "
+                         "member of a stacked state).")
+    return v
 
 
 @struct.dataclass
@@ -185,13 +197,7 @@ class EmacState:
             raise ValueError(f"with_hyper: unknown key(s) {bad}; the value hyperparameters are {HYPER_KEYS}.")
         out = {}
         for k, v in values.items():
-            v = jnp.asarray(v, jnp.float32)
-            cur = getattr(self.hyper, k)
-            if v.shape != cur.shape:  # a stacked state (leading member axis) takes one value per member
-                v = jnp.broadcast_to(v, cur.shape) if v.ndim == 0 else v
-            if v.shape != cur.shape:
-                raise ValueError(f"with_hyper: {k} has shape {v.shape}; this state's is {cur.shape} (one value, or "
-                                 "one per member of a stacked state).")
+            v = _member_value("with_hyper", k, v, getattr(self.hyper, k), jnp.float32)
             if not isinstance(v, jax.core.Tracer):
                 if k in ("visual_noise", "text_noise") and not bool(jnp.all((v >= 0.0) & (v <= 1.0))):
                     raise ValueError(f"with_hyper: {k}={values[k]} must be a rate in [0, 1].")
@@ -203,18 +209,12 @@ class EmacState:
     def with_switches(self, *, replan: bool | None = None, expert_finetune: bool | None = None) -> "EmacState":
         """The state with other ablation switches (e.g. the "frozen LLM" row: `expert_finetune=False`); on a stacked
         state, one value or one per member."""
-        def value(v, cur):
-            v = jnp.asarray(v, bool)
-            v = jnp.broadcast_to(v, cur.shape) if v.ndim == 0 else v  # a stacked state: one value, or one per member
-            if v.shape != cur.shape:
-                raise ValueError(f"with_switches: a switch of shape {v.shape}; this state's are {cur.shape}.")
-            return v
-
         out = self
         if replan is not None:
-            out = out.replace(replan=value(replan, out.replan))
+            out = out.replace(replan=_member_value("with_switches", "replan", replan, out.replan, bool))
         if expert_finetune is not None:
-            out = out.replace(expert_finetune=value(expert_finetune, out.expert_finetune))
+            out = out.replace(expert_finetune=_member_value("with_switches", "expert_finetune", expert_finetune,
+                                                            out.expert_finetune, bool))
         return out
 
 
