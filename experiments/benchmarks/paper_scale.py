@@ -2,6 +2,7 @@
 
     python experiments/benchmarks/paper_scale.py                     # one H100/H200: the paper's dimensions
     python experiments/benchmarks/paper_scale.py --remat full,dots   # compare rematerialisation policies
+    python experiments/benchmarks/paper_scale.py --attention cudnn   # cuDNN's fused attention in the LM
     python experiments/benchmarks/paper_scale.py --preset tiny       # a CPU smoke run of the same code
 
 Rows:
@@ -45,8 +46,9 @@ def _memory() -> dict:
     return {"peak_mem_gib": round(stats["peak_bytes_in_use"] / 2**30, 2)} if "peak_bytes_in_use" in stats else {}
 
 
-def bench_lora(preset: str, batch: int, seq: int, steps: int, remat: str) -> dict:
-    cfg = dataclasses.replace(get_preset(preset).lm, remat=remat, max_len=max(seq, get_preset(preset).lm.max_len))
+def bench_lora(preset: str, batch: int, seq: int, steps: int, remat: str, attention: str = "xla") -> dict:
+    cfg = dataclasses.replace(get_preset(preset).lm, remat=remat, attention_impl=attention,
+                              max_len=max(seq, get_preset(preset).lm.max_len))
     model = DecoderLM(cfg)
     tokens = jax.random.randint(jax.random.key(0), (batch, seq), 1, cfg.vocab_size)
     params = jax.jit(lambda t: model.init(jax.random.key(1), t[:1, :8])["params"])(tokens)
@@ -69,7 +71,7 @@ def bench_lora(preset: str, batch: int, seq: int, steps: int, remat: str) -> dic
     dt = (time.perf_counter() - t0) / steps
     flops = 2.0 * batch * seq * lm_flops_per_token(cfg, context=seq)
     out = {"row": "lora", "preset": preset, "device": jax.devices()[0].device_kind, "batch": batch, "seq": seq,
-           "remat": remat, "compile_s": round(compile_s, 2), "step_ms": round(dt * 1e3, 2),
+           "remat": remat, "attention": attention, "compile_s": round(compile_s, 2), "step_ms": round(dt * 1e3, 2),
            "tokens_per_s": round(batch * seq / dt, 1), "achieved_tflops": round(flops / dt / 1e12, 3),
            "loss": float(m["lora/loss"]), **_memory()}
     if jax.default_backend() == "gpu":
@@ -86,6 +88,8 @@ def main(argv=None) -> None:
     ap.add_argument("--lora-batch", type=int, default=8)
     ap.add_argument("--lora-len", type=int, default=1024)
     ap.add_argument("--remat", default="full", help="comma-separated LM remat policies: none, full, dots, ...")
+    ap.add_argument("--attention", default="xla", choices=["xla", "cudnn"],
+                    help="LM attention: XLA's einsum path or cuDNN's fused (flash) kernel")
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--rows", default="dpo,lora")
     ap.add_argument("--json", default="")
@@ -95,19 +99,19 @@ def main(argv=None) -> None:
     rows = []
     for remat in args.remat.split(","):
         if "dpo" in args.rows:
-            r = bench(args.preset, args.batch, args.text_len, args.steps, {"lm": {"remat": remat}},
-                      microbatches=args.microbatches)
-            r = {"row": "dpo", "remat": remat, **r}
+            lm = {"remat": remat, "attention_impl": args.attention}
+            r = bench(args.preset, args.batch, args.text_len, args.steps, {"lm": lm}, microbatches=args.microbatches)
+            r = {"row": "dpo", "remat": remat, "attention": args.attention, "text_len": args.text_len, **r}
             rows.append(r)
             print(json.dumps(r), flush=True)
         if "lora" in args.rows:
-            r = bench_lora(args.preset, args.lora_batch, args.lora_len, args.steps, remat)
+            r = bench_lora(args.preset, args.lora_batch, args.lora_len, args.steps, remat, args.attention)
             rows.append(r)
             print(json.dumps(r), flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
-    keys = ["row", "preset", "device", "remat", "step_ms", "sequences_per_s", "tokens_per_s", "achieved_tflops",
+    keys = ["row", "preset", "device", "remat", "attention", "step_ms", "sequences_per_s", "tokens_per_s", "achieved_tflops",
             "mfu_vs_814T", "peak_mem_gib", "compile_s"]
     print_table(rows, keys)
 

@@ -3,7 +3,8 @@
 A scene is built in code from a `SceneSpec` and compiled once with `mujoco.MjModel.from_xml_string`. It is
 written for MJX: only primitive geoms (plane, box, sphere, capsule, cylinder for looks), contact filtering by
 `contype`/`conaffinity` bits so that only object-object, object-table, object-gripper and
-object-receptacle pairs are ever tested, few solver iterations, Euler integration with `eulerdamp` off.
+object-receptacle pairs are ever tested, few solver iterations, Euler integration with `eulerdamp` off, and (tamp, push) MJX's `max_geom_pairs` broad
+phase so that each step collides only the nearest object pairs.
 
 Frame: the table top is the plane z = 0, x points to the right of the camera, y away from it; the table
 spans `[-TABLE_X, TABLE_X] x [-TABLE_Y, TABLE_Y]`.
@@ -97,6 +98,10 @@ class SceneSpec:
     timestep: float = 0.005
     iterations: int = 4
     ls_iterations: int = 6
+    # MJX's broad phase: of each group of same-type geom pairs larger than this, only the this-many nearest
+    # (bounding-sphere distance) are collided each step; None tests every pair. Box-box collision dominates a
+    # step (28 pairs among 8 blocks), while a scene has few touching pairs at once (stacks of at most 3).
+    max_geom_pairs: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,6 +165,9 @@ def build_mjcf(spec: SceneSpec) -> str:
             raise ValueError(f"object colour {o.colour!r} is unknown; use one of {sorted(COLOURS)}")
         if o.kind not in KINDS:
             raise ValueError(f"object kind {o.kind!r} is unknown; use one of {KINDS}")
+    if spec.max_geom_pairs is not None and (not isinstance(spec.max_geom_pairs, int) or spec.max_geom_pairs < 1):
+        raise ValueError(f"SceneSpec.max_geom_pairs={spec.max_geom_pairs!r} must be a positive int or None (test "
+                         "every pair).")
     cam_pos, cam_xy = _camera_xyaxes(spec.camera_distance, spec.camera_elevation_deg)
     obj = "contype='1' conaffinity='15'"
     lines = [
@@ -169,6 +177,8 @@ def build_mjcf(spec: SceneSpec) -> str:
         "    <flag eulerdamp='disable'/>",
         "  </option>",
         "  <visual><global offwidth='256' offheight='256'/><map znear='0.01' zfar='10'/></visual>",
+        *([f"  <custom><numeric name='max_geom_pairs' data='{int(spec.max_geom_pairs)}'/></custom>"]
+          if spec.max_geom_pairs is not None else []),
         "  <default><geom solref='0.01 1' friction='0.8 0.01 0.001' condim='3'/></default>",
         "  <worldbody>",
         "    <light pos='0 -0.3 1.5' dir='0 0.2 -1' directional='true' diffuse='0.7 0.7 0.7'/>",
