@@ -2,6 +2,7 @@
 symbolic plan's first step equal to the scripted expert's action."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -61,6 +62,15 @@ def test_save_load_and_batch(built, tmp_path):
     b = back.batch(np.arange(3))
     b.validate()
     assert b.tokens.shape == (3, c.tokens.shape[1]) and float(b.weight.sum()) == 3.0
+    from emac_jax.envs import tabletop
+    push = tabletop.make_skill_env("push", render=False)
     with pytest.raises(ValueError, match="domain 'push'"):
-        from emac_jax.envs import tabletop
-        cp.tamp_corpus(tabletop.make_skill_env("push", render=False), None, None, jax.random.key(0))
+        cp.tamp_corpus(push, None, None, jax.random.key(0))
+    with pytest.raises(ValueError, match="no plan labels for domain 'push'; corpora exist for tamp, manipulation"):
+        cp.skill_corpus(push, None, None, jax.random.key(0))
+
+
+def test_manipulation_plan_is_the_task_skill_then_nothing():
+    row = jnp.array([0, 5, 0], jnp.int32)  # family 0 (one RT-1 skill), action-dictionary id 5
+    plan = cp.manipulation_plan(None, None, None, row, 4)
+    np.testing.assert_array_equal(np.asarray(plan), [5, -1, -1, -1])

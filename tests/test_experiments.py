@@ -6,7 +6,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from emac_jax.experiments import report, rt1_tamp
+from emac_jax.experiments import report, rt1_manipulation, rt1_tamp
+from emac_jax.experiments.configs import rt1_manipulation as manip_configs
 from emac_jax.experiments.configs import rt1_tamp as configs
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -32,6 +33,25 @@ def test_bad_values_fail_before_compiling(tmp_path):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.num_envs=eight", f"--workdir={tmp_path}"])
     with pytest.raises(ValueError, match=r"unknown preset 'huge'"):
         rt1_tamp.cli(["rt1_tamp", "--config.preset=huge"])
+    assert not (tmp_path / "stages").exists()
+
+
+@pytest.mark.parametrize("preset", manip_configs.PRESETS)
+def test_rt1_manipulation_config_is_the_manipulation_scene(preset):
+    c = manip_configs.get_config(preset)
+    assert c.env.domain == "manipulation" and c.env.ood_objects is None and tuple(c.env.id_objects) == (5, 5)
+    assert c.stage_a.num_steps == c.stage_b.num_steps == c.stage_c.num_steps == c.env.max_skill_steps
+    assert c.stage_b.num_envs == c.stage_c.num_envs == c.eval.num_envs
+    assert set(c.rows) <= {"emac", "abla", "frozen_llm"} and "emac" in c.rows
+
+
+def test_rt1_manipulation_bad_input_fails_before_compiling(tmp_path):
+    with pytest.raises(ValueError, match=r"emac config: num_envs=0 must be a positive int"):
+        rt1_manipulation.cli(["rt1_manipulation", "--config.emac.num_envs=0", f"--workdir={tmp_path}"])
+    with pytest.raises(ValueError, match=r"rt1_manipulation: unknown preset 'huge'"):
+        rt1_manipulation.cli(["rt1_manipulation", "--config.preset=huge"])
+    with pytest.raises(ValueError, match=r"config.env.domain='tamp'; this experiment is the manipulation"):
+        rt1_manipulation.main(configs.get_config("cpu"), tmp_path, False)
     assert not (tmp_path / "stages").exists()
 
 

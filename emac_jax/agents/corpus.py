@@ -9,13 +9,14 @@ learns to read memory P.
     corpus = tamp_corpus(senv, world, spec, jax.random.key(0), num_envs=32, num_steps=6)
     batch = corpus.batch(np.arange(16))            # an agents.finetune.PlanBatch
 
-TAMP (`tamp_corpus`): vmapped physics rollouts of `envs.tabletop.experts.expert_action` in which, with probability
+TAMP (`tamp_corpus`, or `skill_corpus` for any domain in `CORPUS_DOMAINS`): vmapped physics rollouts of `envs.tabletop.experts.expert_action` in which, with probability
 `epsilon`, a random admissible skill is taken instead (so states off the expert's path appear, and the prior is good
 but imperfect); at every visited state the label is the expert's plan from that state for the episode's task and for
 `extra_tasks` other tasks valid in the scene. The plan is the privileged expert's decision rule rolled forward on the
 symbolic relations read from physics (`tamp_plan`; its first step equals `expert_action`). Failure rows: skills
 that failed physically in the rollouts, and, at every state, one impossible skill (the environment answers
-`nothing happens .`, the state is unchanged) followed by the replan.
+`nothing happens .`, the state is unchanged) followed by the replan. Manipulation (`skill_corpus` of a
+"manipulation" env): the same rollouts; a task is one RT-1 skill, so its plan is that skill (`manipulation_plan`).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from emac_jax.agents import textworld as tw
 from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import MemoryEntries
 
-__all__ = ["Corpus", "tamp_plan", "tamp_corpus"]
+__all__ = ["Corpus", "tamp_plan", "manipulation_plan", "skill_corpus", "tamp_corpus", "CORPUS_DOMAINS"]
 
 
 @struct.dataclass
@@ -133,26 +134,39 @@ def tamp_plan(senv, lut, data, row, num_steps: int):
     return acts
 
 
+def manipulation_plan(senv, lut, data, row, num_steps: int):
+    """int32[S]: the plan of a manipulation task (one RT-1 skill, task row (0, k, 0)): skill k, then nothing. After
+    a failed attempt the replan is the same skill again (the retry the environment's dynamics may need)."""
+    del senv, lut, data
+    return jnp.full((num_steps,), -1, jnp.int32).at[0].set(row[1])
+
+
+_PLANS = {"tamp": tamp_plan, "manipulation": manipulation_plan}
+CORPUS_DOMAINS = tuple(_PLANS)
+
+
 def _with_task(senv, obs, task):
     return obs.replace(task=jnp.asarray(senv.tasks.tokens)[task], task_len=jnp.asarray(senv.tasks.lengths)[task])
 
 
-def _tamp_episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int, epsilon: float,
-                  extra_tasks: int, memory_prob: float, plan_steps: int):
+def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int, epsilon: float,
+             extra_tasks: int, memory_prob: float, plan_steps: int):
     from emac_jax.envs.tabletop import experts, tasks
+
+    plan_of = _PLANS[senv.domain]
 
     lut = jnp.asarray(experts.id_lookup(senv))
     rows_tab = jnp.asarray(senv.tasks.rows)
     L = spec.row_len
 
     def plan_row(obs, data, task, entries):
-        acts = tamp_plan(senv, lut, data, rows_tab[task], plan_steps)
+        acts = plan_of(senv, lut, data, rows_tab[task], plan_steps)
         target, tn, kept = tw.plan_tokens(world, acts, 1, spec.plan_len)
         p, pn = ex.expert_prompt(spec, obs, entries)
         return ex.make_row(p, pn, target, tn, L), kept > 0, acts
 
     def replan_row(obs_after, data_after, task, failed, t):
-        acts = tamp_plan(senv, lut, data_after, rows_tab[task], plan_steps)
+        acts = plan_of(senv, lut, data_after, rows_tab[task], plan_steps)
         target, tn, kept = tw.plan_tokens(world, acts, t + 1, spec.plan_len)
         ct, cl = world.commands()
         p, pn = ex.replan_prompt(spec, obs_after, ct[failed], cl[failed], t, None)
@@ -169,7 +183,7 @@ def _tamp_episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps
     s0 = senv.reset(k_reset)
     # the memory entry every later row may show: an impossible skill at step 0 and the plan from s0
     a0, obs_f0, _ = impossible(k_mem, s0)
-    acts0 = tamp_plan(senv, lut, s0.pipeline_state, rows_tab[s0.info["task"]], plan_steps)
+    acts0 = plan_of(senv, lut, s0.pipeline_state, rows_tab[s0.info["task"]], plan_steps)
     mem_plan, _, _ = tw.plan_tokens(world, acts0, 1, spec.memory_plan_len, eos=False)
     c = spec.capacity
     entries = MemoryEntries(
@@ -200,7 +214,7 @@ def _tamp_episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps
         # act: the expert, or with probability epsilon a random admissible skill
         rand = jax.random.categorical(ks[2], jnp.where(obs.admissible, 0.0, -jnp.inf)).astype(jnp.int32)
         e_act = experts.expert_action(senv, state)
-        own = tamp_plan(senv, lut, data, rows_tab[task], 1)[0]
+        own = plan_of(senv, lut, data, rows_tab[task], 1)[0]
         agree = ~live | (own == e_act) | (own < 0)
         act = jnp.where(jax.random.uniform(ks[3]) < epsilon, rand, e_act)
         nxt = senv.step(state, act)
@@ -215,30 +229,40 @@ def _tamp_episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps
     return rows, ok, kinds, agree
 
 
-def tamp_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_envs: int = 32, num_steps: int = 6,
-                epsilon: float = 0.3, extra_tasks: int = 3, memory_prob: float = 0.3, plan_steps: int = 8,
-                return_stats: bool = False):
-    """A TAMP corpus from `num_envs` vmapped episodes of `num_steps` skills (see the module docstring).
+def skill_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_envs: int = 32, num_steps: int = 6,
+                 epsilon: float = 0.3, extra_tasks: int = 3, memory_prob: float = 0.3, plan_steps: int = 8,
+                 return_stats: bool = False):
+    """A corpus from `num_envs` vmapped episodes of `num_steps` skills (see the module docstring) of a tabletop
+    `SkillEnv` of a domain in `CORPUS_DOMAINS` (`render=False` saves the camera's cost): TAMP plans from `tamp_plan`,
+    manipulation plans (one skill per task) from `manipulation_plan`.
 
-    senv: a tabletop `SkillEnv` of the "tamp" domain (`render=False` saves the camera's cost). Rows per visited
-    live state: 1 + extra_tasks plan rows, 1 impossible-skill replan, and 1 replan after a physically failed
-    skill. Deterministic in `key`. With `return_stats`, returns `(corpus, stats)`; `stats["expert_agreement"]`
-    is the fraction of visited live states where `tamp_plan`'s first step equals `expert_action`.
+    Rows per visited live state: 1 + extra_tasks plan rows, 1 impossible-skill replan, and 1 replan after a
+    physically failed skill. Deterministic in `key`. With `return_stats`, returns `(corpus, stats)`;
+    `stats["expert_agreement"]` is the fraction of visited live states where the plan's first step equals
+    `expert_action`.
     """
-    if senv.domain != "tamp":
-        raise ValueError(f"tamp_corpus: senv is of domain {senv.domain!r}; build it with make_skill_env('tamp').")
+    if senv.domain not in _PLANS:
+        raise ValueError(f"skill_corpus: no plan labels for domain {senv.domain!r}; corpora exist for "
+                         f"{', '.join(CORPUS_DOMAINS)} (make_skill_env('tamp') or ('manipulation')).")
     if world.command_tokens is None or world.num_actions != senv.num_actions:
-        raise ValueError("tamp_corpus: `world` is not this env's TextWorld; use TextWorld.for_tabletop(senv).")
+        raise ValueError("skill_corpus: `world` is not this env's TextWorld; use TextWorld.for_tabletop(senv).")
     ck = (id(senv), world, spec, num_steps, epsilon, extra_tasks, memory_prob, plan_steps)
     fn = _JIT.get(ck)
     if fn is None:
-        fn = _JIT[ck] = jax.jit(jax.vmap(lambda k: _tamp_episode(senv, world, spec, k, num_steps, epsilon,
-                                                                 extra_tasks, memory_prob, plan_steps)))
+        fn = _JIT[ck] = jax.jit(jax.vmap(lambda k: _episode(senv, world, spec, k, num_steps, epsilon,
+                                                            extra_tasks, memory_prob, plan_steps)))
     rows, ok, kinds, agree = fn(jax.random.split(key, num_envs))
     corpus = _finish(rows, ok, kinds)
     if return_stats:
         return corpus, {"expert_agreement": float(np.mean(np.asarray(agree)))}
     return corpus
+
+
+def tamp_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, **kwargs):
+    """`skill_corpus` of a "tamp" `SkillEnv` (raises for another domain)."""
+    if senv.domain != "tamp":
+        raise ValueError(f"tamp_corpus: senv is of domain {senv.domain!r}; build it with make_skill_env('tamp').")
+    return skill_corpus(senv, world, spec, key, **kwargs)
 
 
 _JIT: dict = {}

@@ -24,7 +24,7 @@ from emac_jax import optim
 from emac_jax.agents import expert as ex
 from emac_jax.agents import policy as pol
 from emac_jax.agents import vqa
-from emac_jax.agents.corpus import Corpus, tamp_corpus
+from emac_jax.agents.corpus import Corpus, skill_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
 from emac_jax.nn import DecoderLM, get_preset, init_vlm
@@ -32,7 +32,7 @@ from emac_jax.nn.config import VLMConfig
 from emac_jax.nn.vlm import VLM
 from emac_jax.train import stages
 from emac_jax.train.checkpoint import cache_key, config_to_dict
-from emac_jax.train.emac import emac_config, make_emac
+from emac_jax.train.emac import emac_config, make_emac, validate_config
 from emac_jax.train.loop import run
 from emac_jax.train.pretrain_lm import PretrainConfig, expert_lm_config, pretrain_lm
 
@@ -43,10 +43,18 @@ ROWS = {
 }
 
 
+FAMILY_NAMES = {"tamp": ("p1", "p2"), "manipulation": ("skill",)}  # task families (tasks.make_tasks), as columns
+
+
+def domain_of(config) -> str:
+    """The tabletop domain of an experiment config (`config.env.domain`, default "tamp")."""
+    return config.env.get("domain", "tamp")
+
+
 @dataclasses.dataclass
 class Envs:
     train: Any  # SkillEnv, in-distribution scenes (EMAC+ trains here)
-    ood: Any  # SkillEnv, out-of-distribution scenes (evaluation only)
+    ood: Any  # SkillEnv, out-of-distribution scenes (evaluation only), or None (config.env.ood_objects None)
     world: TextWorld
     spec: pol.PolicySpec
     espec: ex.ExpertSpec
@@ -62,13 +70,15 @@ class Models:
 def _env(config, objects, render: bool = True):
     e = config.env
     return make_skill_env(
-        "tamp", num_objects=e.num_objects, min_objects=objects[0], max_objects=objects[1], stack_prob=e.stack_prob,
-        image_size=e.image_size, max_skill_steps=e.max_skill_steps, render=render,
+        domain_of(config), num_objects=e.num_objects, min_objects=objects[0], max_objects=objects[1],
+        stack_prob=e.stack_prob, image_size=e.image_size, max_skill_steps=e.max_skill_steps, render=render,
         skill=dict(travel=e.travel, descend=e.descend, grip=e.grip, lift=e.lift, settle=e.settle))
 
 
 def make_envs(config) -> Envs:
-    train, ood = _env(config, tuple(config.env.id_objects)), _env(config, tuple(config.env.ood_objects))
+    ood_objects = config.env.get("ood_objects")
+    train = _env(config, tuple(config.env.id_objects))
+    ood = _env(config, tuple(ood_objects)) if ood_objects else None
     world = TextWorld.for_tabletop(train)
     spec = pol.PolicySpec.for_env(train, world.space, history_len=config.emac.history_len)
     espec = ex.ExpertSpec(world.space)
@@ -82,9 +92,52 @@ def build_models(config, envs: Envs) -> Models:
     return Models(vlm=VLM(vlm_cfg), vlm_config=vlm_cfg, lm=DecoderLM(lm_cfg))
 
 
+def compilation_cache() -> None:
+    """JAX's persistent compilation cache (`$EMAC_JAX_CACHE`, default ~/.cache/emac_jax/xla): a second run, a
+    `--resume` or another experiment over the same scenes reuses the compiled programs instead of compiling again."""
+    import os
+
+    path = os.environ.get("EMAC_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "emac_jax", "xla"))
+    if path and path != "0":
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
+def start_run(name: str, config, workdir, resume: bool) -> dict:
+    """Validates `config` (before anything compiles), turns on the compilation cache and writes
+    `workdir/config.json` (refusing `--resume` into a run made with another config). Returns the config as a dict."""
+    import json
+
+    validate_config(emac_cfg(config))
+    compilation_cache()
+    if config.seeds < 1:
+        raise ValueError(f"config.seeds={config.seeds} must be >= 1.")
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    saved = workdir / "config.json"
+    cfg_dict = config_to_dict(config)
+    if saved.exists() and resume and json.loads(saved.read_text()) != json.loads(json.dumps(cfg_dict)):
+        raise ValueError(f"{workdir} was run with another config ({saved}); drop --resume or pick a new --workdir.")
+    saved.write_text(json.dumps(cfg_dict, indent=1) + "\n")
+    print(f"{name}: preset {config.preset}, devices {jax.devices()}, run directory {workdir}", flush=True)
+    return cfg_dict
+
+
+def build_pipeline(config, workdir):
+    """Scenes, models, stage A (the expert's prior) and stages B, C (pi_ref), each built once and cached:
+    `(envs, models, lm_params, pi_ref)`."""
+    envs = make_envs(config)
+    models = build_models(config, envs)
+    lm_params, a_metrics = build_stage_a(config, envs, models, workdir)
+    print(f"stage A done: {a_metrics}", flush=True)
+    pi_ref, v_metrics = build_vision(config, envs, models, lm_params, workdir)
+    print(f"stages B, C done: {v_metrics}", flush=True)
+    return envs, models, lm_params, pi_ref
+
+
 # ------------------------------------------------------------------------------------------------- stage A
 def build_stage_a(config, envs: Envs, models: Models, workdir) -> tuple[Any, dict]:
-    """The expert's prior: a corpus of the scripted TAMP expert (with random detours), then causal-LM training."""
+    """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training."""
     a = config.stage_a
     t0 = time.perf_counter()
     key = cache_key({"env": config_to_dict(config.env), "stage_a": config_to_dict(a), "seed": config.seed,
@@ -94,7 +147,7 @@ def build_stage_a(config, envs: Envs, models: Models, workdir) -> tuple[Any, dic
         corpus = Corpus.load(path)
     else:
         text_only = _env(config, tuple(config.env.id_objects), render=False)  # the corpus needs no camera
-        corpus = tamp_corpus(text_only, envs.world, envs.espec, jax.random.key(config.seed + 11),
+        corpus = skill_corpus(text_only, envs.world, envs.espec, jax.random.key(config.seed + 11),
                              num_envs=a.num_envs, num_steps=a.num_steps, epsilon=a.epsilon)
         path.parent.mkdir(parents=True, exist_ok=True)
         corpus.save(path)
@@ -224,13 +277,17 @@ def params_of(state, i):
 
 
 def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bool = False) -> list[dict]:
-    """Per params: p1, p2 success (%) and q1-q4 accuracy (%) on in- and out-of-distribution scenes."""
+    """Per params: task success (%) per family (tamp: p1, p2; manipulation: skill) and VQA accuracy (%) per
+    question family of the domain (tamp: q1-q4; manipulation: affordance, failure_detection), as `{split}/{name}`
+    on in-distribution scenes ("id") and, when the config has them, out-of-distribution ones ("ood")."""
     ev = config.eval
     out = [dict() for _ in params_list]
     frames = {}
-    fams = vqa.DOMAIN_FAMILIES["tamp"]
+    domain = domain_of(config)
+    fams = vqa.DOMAIN_FAMILIES[domain]
     acc_fn = jax.jit(lambda p, b: vqa.batch_accuracy(models.vlm, p, envs.world.space, b, fams))
-    for split, senv in (("id", envs.train), ("ood", envs.ood)):
+    splits = (("id", envs.train),) + ((("ood", envs.ood),) if envs.ood is not None else ())
+    for split, senv in splits:
         vbatch = vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
         for i, p in enumerate(params_list):
             fam, won = [], []
@@ -243,14 +300,14 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
                 if r == 0:
                     first, fam0, won0 = t, fam[0], won[0]
             fam, won = np.concatenate(fam), np.concatenate(won)
-            for f, name in ((0, "p1"), (1, "p2")):
+            for f, name in enumerate(FAMILY_NAMES[domain]):
                 m = fam == f
                 out[i][f"{split}/{name}"] = float(100 * won[m].mean()) if m.any() else float("nan")
             acc = acc_fn(p, vbatch)
             for k, v in acc.items():
                 out[i][f"{split}/{k}"] = float(100 * v)
             if keep_frames and i == 0 and split == "id":
-                for f in (0, 1):
+                for f in range(len(FAMILY_NAMES[domain])):
                     idx = np.flatnonzero(fam0 == f)
                     if idx.size:
                         j = int(idx[0])

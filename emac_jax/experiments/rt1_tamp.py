@@ -14,7 +14,6 @@ scenes. The run directory holds `config.json`, `emac/metrics.jsonl` (+ TensorBoa
 
 from __future__ import annotations
 
-import json
 import pathlib
 import time
 
@@ -27,46 +26,13 @@ ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla)", "frozen_llm": "EMAC+ (froz
 COLUMNS = ("q1", "q2", "q3", "q4", "p1", "p2")
 
 
-def _compilation_cache() -> None:
-    """JAX's persistent compilation cache (`$EMAC_JAX_CACHE`, default ~/.cache/emac_jax/xla): a second run, a
-    `--resume` or another experiment over the same scenes reuses the compiled programs instead of compiling again."""
-    import os
-
-    import jax
-
-    path = os.environ.get("EMAC_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "emac_jax", "xla"))
-    if path and path != "0":
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-
-
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
-    import jax
-
     from emac_jax.experiments import _tabletop as tt
     from emac_jax.experiments import report
-    from emac_jax.train.checkpoint import config_to_dict
-    from emac_jax.train.emac import validate_config
 
-    validate_config(tt.emac_cfg(config))  # before anything compiles
-    _compilation_cache()
-    if config.seeds < 1:
-        raise ValueError(f"config.seeds={config.seeds} must be >= 1.")
-    workdir.mkdir(parents=True, exist_ok=True)
-    saved = workdir / "config.json"
-    cfg_dict = config_to_dict(config)
-    if saved.exists() and resume and json.loads(saved.read_text()) != json.loads(json.dumps(cfg_dict)):
-        raise ValueError(f"{workdir} was run with another config ({saved}); drop --resume or pick a new --workdir.")
-    saved.write_text(json.dumps(cfg_dict, indent=1) + "\n")
+    cfg_dict = tt.start_run("rt1_tamp", config, workdir, resume)
     t_start = time.perf_counter()
-    print(f"rt1_tamp: preset {config.preset}, devices {jax.devices()}, run directory {workdir}", flush=True)
-
-    envs = tt.make_envs(config)
-    models = tt.build_models(config, envs)
-    lm_params, a_metrics = tt.build_stage_a(config, envs, models, workdir)
-    print(f"stage A done: {a_metrics}", flush=True)
-    pi_ref, v_metrics = tt.build_vision(config, envs, models, lm_params, workdir)
-    print(f"stages B, C done: {v_metrics}", flush=True)
+    envs, models, lm_params, pi_ref = tt.build_pipeline(config, workdir)
     state, history, labels = tt.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
 
     print("evaluating ...", flush=True)

@@ -193,7 +193,6 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
 
     from emac_jax.experiments import _tabletop as tt
     from emac_jax.experiments import report
-    from emac_jax.experiments.rt1_tamp import _compilation_cache
     from emac_jax.train.checkpoint import config_to_dict
     from emac_jax.train.emac import validate_config
 
@@ -203,7 +202,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     groups = plan(grid, config, config.seeds)
     for g in groups:  # every group's config is checked before anything compiles
         validate_config(tt.emac_cfg(group_config(config, g["static"])))
-    _compilation_cache()
+    tt.compilation_cache()
     workdir.mkdir(parents=True, exist_ok=True)
     (workdir / "config.json").write_text(json.dumps(config_to_dict(config), indent=1) + "\n")
     t0 = time.perf_counter()

@@ -1,0 +1,38 @@
+"""Config of `python -m emac_jax.experiments.rt1_manipulation` (the paper's Table 4, RT-1 mobile manipulation).
+
+    python -m emac_jax.experiments.rt1_manipulation                          # preset "cpu": this 2-core CPU
+    python -m emac_jax.experiments.rt1_manipulation --config.preset=gpu      # one GPU
+    python -m emac_jax.experiments.rt1_manipulation --config.seeds=3
+
+The same keys as `rt1_tamp` (models, stages A-C, EMAC+, evaluation) over the manipulation scene: 3 blocks and 2
+cans, a bowl and a drawer; a task is one of the paper's seven RT-1 skills (pick, place into the bowl or the drawer,
+open / close the drawer, place upright, knock over). There is one scene distribution (`env.ood_objects` is None).
+"""
+
+from __future__ import annotations
+
+from emac_jax.experiments.configs import rt1_tamp
+
+PRESETS = rt1_tamp.PRESETS
+
+
+def get_config(preset: str = "cpu"):
+    if preset not in PRESETS:
+        raise ValueError(f"rt1_manipulation: unknown preset {preset!r}; valid: {', '.join(PRESETS)}.")
+    c = rt1_tamp.get_config(preset)
+    big = preset != "cpu"
+    with c.unlocked():
+        c.env.domain = "manipulation"
+        c.env.num_objects = 5
+        c.env.id_objects = (5, 5)
+        c.env.ood_objects = None
+        c.env.stack_prob = 0.15
+        # one skill per task: the attempt and up to two retries
+        c.env.max_skill_steps = 3
+        for stage in (c.stage_a, c.stage_b, c.stage_c):
+            stage.num_steps = 3
+        c.stage_a.steps = 2000 if big else 150
+        # Table 4's comparison: the full loop and the frozen LLM (pi_ref, the no-task-fine-tuning row, is always
+        # evaluated); add "abla" for the no-LM-pretraining row
+        c.rows = ("emac", "frozen_llm")
+    return c

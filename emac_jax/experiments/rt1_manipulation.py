@@ -1,0 +1,81 @@
+"""The paper's Table 4 (RT-1 mobile manipulation): failure detection and affordance prediction, for EMAC+.
+
+    python -m emac_jax.experiments.rt1_manipulation                          # CPU-scaled default (preset "cpu")
+    python -m emac_jax.experiments.rt1_manipulation --config.preset=gpu      # one GPU
+    python -m emac_jax.experiments.rt1_manipulation --workdir runs/x --resume
+
+The pipeline of `rt1_tamp` (stages A-C built once and cached, then EMAC+ rows x seeds as one vmapped program) on
+the manipulation scene (3 blocks, 2 cans, a bowl, a drawer), whose tasks are the paper's seven RT-1 skills. The
+VLM is then asked, about fresh scenes, the paper's two questions with labels from physics: affordance ("can the
+policy do <skill> here?") and failure detection ("was <skill> executed successfully?"); the table also gives the
+skill success of each agent. Rows: EMAC+ (pre-trained, fine-tuned on the task with the expert's feedback, LLM not
+frozen), EMAC+ (frozen LLM), and the BC start pi_ref (pre-trained, no task fine-tuning, frozen LLM: the setting of
+the paper's abla-1). The run directory holds `config.json`, `emac/metrics.jsonl`, `table.md` / `table.json`,
+`curves.png`, `skill.gif` and the checkpoints.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import time
+
+PAPER = {  # Table 4 of the paper, as %: failure detection, affordance (skill success is not reported there)
+    "EMAC+": (88.0, 94.0, None),
+    "EMAC+ (abla-1: pre-trained, no task fine-tuning, frozen LLM)": (70.0, 64.0, None),
+    "EMAC+ (abla-2: pre-trained, no task fine-tuning, LLM not frozen)": (72.0, 59.0, None),
+}
+ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla: no LM pretraining)", "frozen_llm": "EMAC+ (frozen LLM)",
+             "pi_ref": "BC start (pi_ref; the abla-1 setting)"}
+COLUMNS = ("failure_detection", "affordance", "skill")
+HEADERS = ("failure detection (%)", "affordance (%)", "skill success (%)")
+
+
+def main(config, workdir: pathlib.Path, resume: bool) -> dict:
+    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import report
+
+    if tt.domain_of(config) != "manipulation":
+        raise ValueError(f"rt1_manipulation: config.env.domain={tt.domain_of(config)!r}; this experiment is the "
+                         "manipulation domain's (use rt1_tamp for TAMP).")
+    cfg_dict = tt.start_run("rt1_manipulation", config, workdir, resume)
+    t_start = time.perf_counter()
+    envs, models, lm_params, pi_ref = tt.build_pipeline(config, workdir)
+    state, history, labels = tt.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
+
+    print("evaluating ...", flush=True)
+    params = [tt.params_of(state, i) for i in range(len(labels))] + [pi_ref]
+    evals, frames = tt.evaluate(config, envs, models, params, keep_frames=True)
+    results = {}
+    for (row, _), e in zip(labels + [("pi_ref", 0)], evals):
+        results.setdefault(ROW_NAMES[row], []).append(e)
+    cols = [f"id/{c}" for c in COLUMNS]
+    ours = report.table_rows(results, cols)
+    data = {"config": cfg_dict, "labels": labels, "results": results,
+            "id": {r: {c.split("/")[1]: v for c, v in vals.items()} for r, vals in ours.items()}}
+    md = report.markdown_table(ours, cols, HEADERS, paper=PAPER, title="RT-1 mobile manipulation (Table 4)")
+    wall = time.perf_counter() - t_start
+    note = (f"\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}), accuracy of the VLM's "
+            f"yes/no answers on fresh scenes (labels from physics) and the success of its own skill episodes. The "
+            f"paper's rows are its Table 4 (reported as fractions; shown here as %). Wall time {wall / 60:.1f} min.")
+    text = md + "\n" + note
+    report.write_table(workdir / "table", text, data)
+    report.plot_curves(workdir / "curves.png", history, labels,
+                       ["success", "expert_agreement", "dpo/accuracies", "replans/verified"],
+                       title="RT-1 manipulation: EMAC+ training")
+    if config.eval.gif and 0 in frames:
+        imgs, live, _ = frames[0]
+        report.write_gif(workdir / "skill.gif", imgs[: min(int(live.sum()) + 1, imgs.shape[0])])
+    print("\n" + text, flush=True)
+    print(f"\nwrote {workdir}/table.md, table.json, curves.png" + (", skill.gif" if frames else ""), flush=True)
+    return data
+
+
+def cli(argv=None) -> None:
+    from emac_jax.experiments._cli import run_cli
+    from emac_jax.experiments.configs import rt1_manipulation as configs
+
+    run_cli("rt1_manipulation", configs.get_config, main, argv, workdir="runs/rt1_manipulation")
+
+
+if __name__ == "__main__":
+    cli()
