@@ -80,6 +80,23 @@ def test_markdown_table_and_gif(tmp_path):
         report.write_gif(tmp_path / "y.gif", np.zeros((0, 4, 4, 3), np.uint8))
 
 
+def test_write_outputs_table_curves_and_cut_gifs(tmp_path, capsys):
+    from emac_jax.experiments import _tabletop as tt
+
+    keys = ("success", "expert_agreement", "dpo/accuracies", "replans/verified")
+    history = [{"iteration": i, **{k: np.array([0.1 * i, 0.2]) for k in keys}} for i in range(3)]
+    frames = (np.arange(5, dtype=np.uint8) * 40)[:, None, None, None] * np.ones((5, 4, 4, 3), np.uint8)
+    live = np.array([True, True, False, False, False])  # two live steps: the GIF keeps them and the last frame
+    tt.write_outputs(tmp_path, "| a |", {"x": 1}, history, [("emac", 0), ("emac", 1)], title="t",
+                     gifs={"p1": (frames, live)})
+    from PIL import Image
+
+    with Image.open(tmp_path / "p1.gif") as im:
+        assert im.n_frames == 3
+    assert (tmp_path / "table.md").read_text().startswith("| a |") and (tmp_path / "curves.png").stat().st_size
+    assert "table.md, table.json, curves.png, p1.gif" in capsys.readouterr().out
+
+
 # ---- sweep (no compilation: grid parsing, grouping, tables and the plot) -------------------------------------
 from emac_jax.experiments import sweep  # noqa: E402
 from emac_jax.experiments.configs import sweep as sweep_configs  # noqa: E402

@@ -135,6 +135,23 @@ def build_pipeline(config, workdir):
     return envs, models, lm_params, pi_ref
 
 
+def write_outputs(workdir, text: str, data: dict, history, labels, *, title: str, gifs: dict) -> None:
+    """What every tabletop experiment writes and prints at the end: `table.md` / `table.json`, `curves.png` (the
+    EMAC+ training curves of every row x seed), one GIF per `gifs` entry (`{name: (frames, live)}`: an evaluation
+    episode, cut after its last live step), then the table on the terminal."""
+    from emac_jax.experiments import report
+
+    workdir = pathlib.Path(workdir)
+    report.write_table(workdir / "table", text, data)
+    report.plot_curves(workdir / "curves.png", history, labels,
+                       ["success", "expert_agreement", "dpo/accuracies", "replans/verified"], title=title)
+    for name, (imgs, live) in gifs.items():
+        report.write_gif(workdir / f"{name}.gif", imgs[: min(int(live.sum()) + 1, imgs.shape[0])])
+    print("\n" + text, flush=True)
+    written = ["table.md", "table.json", "curves.png"] + [f"{n}.gif" for n in gifs]
+    print(f"\nwrote {workdir}/" + ", ".join(written), flush=True)
+
+
 # ------------------------------------------------------------------------------------------------- stage A
 def build_stage_a(config, envs: Envs, models: Models, workdir) -> tuple[Any, dict]:
     """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training."""

@@ -58,15 +58,8 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
             f"yes/no answers on fresh scenes (labels from physics) and the success of its own skill episodes. The "
             f"paper's rows are its Table 4 (reported as fractions; shown here as %). Wall time {wall / 60:.1f} min.")
     text = md + "\n" + note
-    report.write_table(workdir / "table", text, data)
-    report.plot_curves(workdir / "curves.png", history, labels,
-                       ["success", "expert_agreement", "dpo/accuracies", "replans/verified"],
-                       title="RT-1 manipulation: EMAC+ training")
-    if config.eval.gif and 0 in frames:
-        imgs, live, _ = frames[0]
-        report.write_gif(workdir / "skill.gif", imgs[: min(int(live.sum()) + 1, imgs.shape[0])])
-    print("\n" + text, flush=True)
-    print(f"\nwrote {workdir}/table.md, table.json, curves.png" + (", skill.gif" if frames else ""), flush=True)
+    gifs = {"skill": frames[0][:2]} if config.eval.gif and 0 in frames else {}
+    tt.write_outputs(workdir, text, data, history, labels, gifs=gifs, title="RT-1 manipulation: EMAC+ training")
     return data
 
 

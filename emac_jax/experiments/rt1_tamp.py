@@ -54,16 +54,9 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     note = (f"\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}); the paper's rows are the "
             f"numbers printed in its Table 2 (one setting, not split by distribution). Wall time {wall / 60:.1f} min.")
     text = "\n\n".join(md) + "\n" + note
-    report.write_table(workdir / "table", text, data)
-    report.plot_curves(workdir / "curves.png", history, labels,
-                       ["success", "expert_agreement", "dpo/accuracies", "replans/verified"],
-                       title="RT-1 TAMP: EMAC+ training (in-distribution scenes)")
-    if config.eval.gif:
-        for f, (imgs, live, won) in frames.items():
-            n = int(live.sum()) + 1
-            report.write_gif(workdir / f"p{f + 1}.gif", imgs[: min(n, imgs.shape[0])])
-    print("\n" + text, flush=True)
-    print(f"\nwrote {workdir}/table.md, table.json, curves.png" + (", p1.gif, p2.gif" if frames else ""), flush=True)
+    gifs = {f"p{f + 1}": (imgs, live) for f, (imgs, live, _) in frames.items()} if config.eval.gif else {}
+    tt.write_outputs(workdir, text, data, history, labels, gifs=gifs,
+                     title="RT-1 TAMP: EMAC+ training (in-distribution scenes)")
     return data
 
 
