@@ -1,6 +1,8 @@
 """The paper's experiments as one-command modules (`python -m emac_jax.experiments.<name>`).
 
     rt1_tamp          Table 2: embodied VQA q1-q4 and planning p1, p2 in the MJX TAMP domain (the main job)
+    rt1_manipulation  Table 4: failure detection, affordance and skill success in the MJX manipulation domain
+    sweep             grids of settings x seeds over the rt1_tamp pipeline, one vmapped program per shape group
 
 Each module reads an `ml_collections` config from `emac_jax/experiments/configs/` (also reachable as
 `experiments/configs/` at the repository's top level), overridable on the command line (`--config.key=value`),
