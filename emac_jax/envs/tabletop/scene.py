@@ -3,8 +3,8 @@
 A scene is built in code from a `SceneSpec` and compiled once with `mujoco.MjModel.from_xml_string`. It is
 written for MJX: only primitive geoms (plane, box, sphere, capsule, cylinder for looks), contact filtering by
 `contype`/`conaffinity` bits so that only object-object, object-table, object-gripper and
-object-receptacle pairs are ever tested, few solver iterations, Euler integration with `eulerdamp` off, and (tamp, push) MJX's `max_geom_pairs` broad
-phase so that each step collides only the nearest object pairs.
+object-receptacle pairs are ever tested, few solver iterations, Euler integration with `eulerdamp` off, and
+(tamp, push) MJX's `max_geom_pairs` broad phase so that each step collides only the nearest object pairs.
 
 Frame: the table top is the plane z = 0, x points to the right of the camera, y away from it; the table
 spans `[-TABLE_X, TABLE_X] x [-TABLE_Y, TABLE_Y]`.
