@@ -67,3 +67,22 @@ def test_cache_key_is_stable_and_sensitive():
     assert cache_key(a) == cache_key(get_preset("tiny"))
     assert cache_key(a) != cache_key(dataclasses.replace(a, lm=dataclasses.replace(a.lm, num_layers=3)))
     assert cache_key({"x": 1, "y": 2}) == cache_key({"y": 2, "x": 1})
+
+
+def test_restore_keeps_placement_and_typed_keys_so_the_step_does_not_recompile(tmp_path):
+    step = jax.jit(lambda s: {"w": s["w"] * 2.0, "key": jax.random.split(s["key"])[0]})
+    state = step({"w": jnp.ones(3), "key": jax.random.key(0)})  # outputs of a one-device jit: uncommitted
+    assert not state["w"].committed
+    ck = Checkpointer(tmp_path / "c")
+    ck.save(1, state)
+    ck.close()
+    restored = Checkpointer(tmp_path / "c").restore(state)
+    assert jax.dtypes.issubdtype(restored["key"].dtype, jax.dtypes.prng_key)
+    np.testing.assert_array_equal(jax.random.key_data(restored["key"]), jax.random.key_data(state["key"]))
+    assert [x.committed for x in jax.tree.leaves(restored)] == [x.committed for x in jax.tree.leaves(state)]
+    step(state)
+    n = step._cache_size()
+    step(restored)  # orbax returns committed arrays; jit would key a second compilation on that
+    assert step._cache_size() == n
+    committed = jax.device_put(state, jax.devices()[0])  # committed templates are left as orbax places them
+    assert all(x.committed for x in jax.tree.leaves(Checkpointer(tmp_path / "c").restore(committed)))

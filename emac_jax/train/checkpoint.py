@@ -94,16 +94,28 @@ class Checkpointer:
                 raise CheckpointMismatchError(
                     f"checkpoint {path} was written with another config ({diff}). Use a fresh run directory, or "
                     "pass the config it was written with.")
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), getattr(x, "dtype", np.asarray(x).dtype))
-                                if not isinstance(x, jax.ShapeDtypeStruct) else x, abstract_state)
+        abstract = jax.tree.map(lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else jax.ShapeDtypeStruct(
+            np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype), abstract_state)
         try:
             restored = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
         except (ValueError, KeyError, TypeError) as e:
             raise CheckpointMismatchError(f"checkpoint {path} does not fit the expected state: {e}") from e
-        return restored["state"]
+        return jax.tree.map(_placed_like, abstract_state, restored["state"])
 
     def close(self) -> None:
         self._manager.close()
+
+
+def _placed_like(template: Any, x: Any) -> Any:
+    """`x` placed as `template`: orbax hands back committed arrays, and `jax.jit` keys its compilation cache on
+    committedness, so a resumed state made from uncommitted outputs (a plain `jax.jit` on one device) would compile
+    the step a second time. Uncommitted templates get uncommitted arrays back; anything else is left as restored."""
+    if not isinstance(template, jax.Array) or not isinstance(x, jax.Array) or template.committed:
+        return x
+    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        data = jax.device_put(np.asarray(jax.random.key_data(x)))
+        return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+    return jax.device_put(np.asarray(x))
 
 
 def _diff(saved: Any, current: Any, prefix: str = "") -> str:
