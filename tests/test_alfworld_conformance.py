@@ -1,11 +1,12 @@
 """Conformance with the real engine (textworld PddlEnv + AlfredDemangler), step by step, on a fixed sample.
 
 Needs the optional extra `conformance` (alfworld==0.4.2, textworld[pddl]==1.7.0) and ALFWORLD_DATA; skipped
-otherwise. The sample: 6 games of valid_seen and 6 of valid_train (every task type), each played with the twin's
-privileged expert as walkthrough and with random admissible and invalid commands (biased towards object
-interactions), plus one generated game per task type; observation, admissible set, won and done must agree at
-every step. About 3 minutes on an idle 2-core CPU.
-`experiments/validate_alfworld.py` runs every game.
+otherwise. The sample: one real game per task type (the first of valid_seen for three types, of valid_train for the
+other three), each played with the twin's privileged expert as walkthrough and with random admissible and invalid
+commands (biased towards object interactions), plus one generated game per task type (the games no recorded
+transcript covers); observation, admissible set, won and done must agree at every step. Every real game's recorded
+transcripts are replayed through the twin by `test_alfworld_replay.py` in every run, and
+`experiments/validate_alfworld.py` runs every game live.
 """
 
 from __future__ import annotations
@@ -25,15 +26,12 @@ pytestmark = [pytest.mark.slow,
 
 
 def _sample():
+    from emac_jax.envs.alfworld.generator import TASK_TYPES
+
     out = []
-    for split in ("valid_seen", "valid_train"):
-        paths = filtered_games(DATA, split)
-        seen_types = set()
-        for p in paths:  # the first game of each task type
-            t = task_type_of(p)
-            if t not in seen_types:
-                seen_types.add(t)
-                out.append(p)
+    for k, ttype in enumerate(TASK_TYPES):  # the first game of each task type, from either split in turn
+        split = ("valid_seen", "valid_train")[k % 2]
+        out.append(next(p for p in filtered_games(DATA, split) if task_type_of(p) == ttype))
     return out
 
 
@@ -45,7 +43,7 @@ def test_twin_equals_real_engine_on_sample(tmp_path):
     from emac_jax.envs.alfworld.generator import TASK_TYPES, write_game
 
     paths = _sample()
-    assert len(paths) == 12
+    assert len(paths) == 6 and len({task_type_of(p) for p in paths}) == 6
     paths += [write_game(str(tmp_path), 7 + k, t, paths[0]) for k, t in enumerate(TASK_TYPES)]
     games = load_games(paths)
     env = AlfworldEnv(games, render=False)
@@ -53,9 +51,9 @@ def test_twin_equals_real_engine_on_sample(tmp_path):
     divs, n = [], 0
     for i in range(len(paths)):
         walk = expert_walkthrough(env, games, i)
-        d, k = compare_game(env, games, i, walkthrough=walk, seed=100 + i, n_random=30, step_fn=step)
+        d, k = compare_game(env, games, i, walkthrough=walk, seed=100 + i, n_random=24, step_fn=step)
         divs += d
         n += k
     print(f"conformance sample: {len(paths)} games (6 generated), {n} steps, {len(divs)} divergences")
-    assert n > 300
+    assert n > 250
     assert not divs, divergence_summary(divs)

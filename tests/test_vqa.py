@@ -319,7 +319,7 @@ def test_accuracy_by_family_counts():
 
 # --------------------------------------------------------------------------------------------- learning
 def test_tiny_vlm_fits_vqa_examples(senv):
-    """A tiny VLM trained for 200 steps on `vqa_dataset` examples: held-out q1 accuracy rises from the untrained
+    """A tiny VLM trained for 100 steps on `vqa_dataset` examples: held-out q1 accuracy rises from the untrained
     model's to at least the best constant answer's. (Grounding the answer in pixels takes far longer than a test:
     in 800 steps the tiny preset at 32 px stayed at the majority answer even with one block in the scene.)"""
     fams = ("q1",)
@@ -345,7 +345,7 @@ def test_tiny_vlm_fits_vqa_examples(senv):
     acc = jax.jit(lambda p: vqa.batch_accuracy(model, p, SPACE, test, fams)["q1"])
     before = float(acc(params))
     opt = tx.init(params)
-    for i in range(200):
+    for i in range(100):
         params, opt, _ = step(params, opt, jax.random.key(100 + i))
     after = float(acc(params))
     labels = np.asarray(test.questions.label)[np.asarray(test.questions.valid)]
