@@ -103,15 +103,17 @@ def compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
-def start_run(name: str, config, workdir, resume: bool) -> dict:
-    """Validates `config` (before anything compiles), turns on the compilation cache and writes
-    `workdir/config.json` (refusing `--resume` into a run made with another config). Returns the config as a dict."""
+def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
+    """Validates `config` (and every config in `check`, e.g. a sweep's groups: all before anything compiles), turns
+    on the compilation cache and writes `workdir/config.json` (refusing `--resume` into a run made with another
+    config). Returns the config as a dict."""
     import json
 
-    validate_config(emac_cfg(config))
-    compilation_cache()
     if config.seeds < 1:
         raise ValueError(f"config.seeds={config.seeds} must be >= 1.")
+    for c in (config,) if check is None else tuple(check):
+        validate_config(emac_cfg(c))
+    compilation_cache()
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     saved = workdir / "config.json"

@@ -16,7 +16,6 @@ group, the EMAC+ metrics and checkpoints (`group-<i>/`).
 from __future__ import annotations
 
 import itertools
-import json
 import pathlib
 import time
 
@@ -189,25 +188,16 @@ def plot(path, table: dict, metric: str, title: str = "") -> None:
 
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
-    import jax
-
     from emac_jax.experiments import _tabletop as tt
     from emac_jax.experiments import report
-    from emac_jax.train.checkpoint import config_to_dict
-    from emac_jax.train.emac import validate_config
 
-    if config.seeds < 1:
-        raise ValueError(f"config.seeds={config.seeds} must be >= 1.")
     grid = parse_grid(config.grid, config)
     groups = plan(grid, config, config.seeds)
-    for g in groups:  # every group's config is checked before anything compiles
-        validate_config(tt.emac_cfg(group_config(config, g["static"])))
-    tt.compilation_cache()
-    workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "config.json").write_text(json.dumps(config_to_dict(config), indent=1) + "\n")
+    # every group's config is checked before anything compiles; --resume into another sweep's directory is refused
+    tt.start_run("sweep", config, workdir, resume, check=[group_config(config, g["static"]) for g in groups])
     t0 = time.perf_counter()
     n_members = sum(len(g["members"]) for g in groups)
-    print(f"sweep: {len(groups)} group(s), {n_members} EMAC+ runs, grid {grid}, devices {jax.devices()}", flush=True)
+    print(f"sweep: {len(groups)} group(s), {n_members} EMAC+ runs, grid {grid}", flush=True)
     evals = []
     for i, g in enumerate(groups):
         gc = group_config(config, g["static"])
