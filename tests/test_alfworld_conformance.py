@@ -28,10 +28,11 @@ pytestmark = [pytest.mark.slow,
 def _sample():
     from emac_jax.envs.alfworld.generator import TASK_TYPES
 
+    games = {split: filtered_games(DATA, split) for split in ("valid_seen", "valid_train")}  # each read once
     out = []
     for k, ttype in enumerate(TASK_TYPES):  # the first game of each task type, from either split in turn
         split = ("valid_seen", "valid_train")[k % 2]
-        out.append(next(p for p in filtered_games(DATA, split) if task_type_of(p) == ttype))
+        out.append(next(p for p in games[split] if task_type_of(p) == ttype))
     return out
 
 
