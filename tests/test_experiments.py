@@ -23,6 +23,8 @@ def test_presets_share_one_rollout_shape(preset):
     # stages B, C and the in-distribution evaluation compile one rollout only if these agree
     assert c.stage_b.num_envs == c.stage_c.num_envs == c.eval.num_envs
     assert c.stage_b.num_steps == c.stage_c.num_steps == c.env.max_skill_steps
+    # and stage B's VQA pairs and the evaluation's questions one sampler (vqa_dataset chunks of min(256, scenes))
+    assert min(256, c.stage_b.vqa_scenes) == min(256, c.eval.vqa_scenes)
     assert set(c.rows) == {"emac", "abla", "frozen_llm"}
 
 
@@ -42,6 +44,7 @@ def test_rt1_manipulation_config_is_the_manipulation_scene(preset):
     assert c.env.domain == "manipulation" and c.env.ood_objects is None and tuple(c.env.id_objects) == (5, 5)
     assert c.stage_a.num_steps == c.stage_b.num_steps == c.stage_c.num_steps == c.env.max_skill_steps
     assert c.stage_b.num_envs == c.stage_c.num_envs == c.eval.num_envs
+    assert min(256, c.stage_b.vqa_scenes) == min(256, c.eval.vqa_scenes)
     assert set(c.rows) <= {"emac", "abla", "frozen_llm"} and "emac" in c.rows
 
 

@@ -114,7 +114,36 @@ def test_stage_c_raises_expert_likelihood_projection_only_and_caches(setup, demo
     for a, b in zip(jax.tree.leaves(again.params), jax.tree.leaves(res.params)):
         np.testing.assert_array_equal(a, b)
     # one compiled rollout served expert demos and both evaluations (mode is traced)
-    assert S.rollout._cache_size() == 1
+    assert S._rollout_from._cache_size() == 1
+
+
+def test_one_compiled_rollout_serves_committed_params_and_other_layouts(setup):
+    from emac_jax.envs import tabletop
+
+    env, model, params, spec = setup
+    key, mode = jax.random.key(5), jnp.int32(S.MODES["policy"])
+    kw = dict(num_envs=NUM_ENVS, num_steps=NUM_STEPS)
+    a = S.rollout(env, model, spec, params, key, mode, **kw)
+    n = S._rollout_from._cache_size()
+    # parameters committed to their device (a restored checkpoint, a step fed committed inputs): same program
+    b = S.rollout(env, model, spec, jax.device_put(params, jax.devices()[0]), key, mode, **kw)
+    np.testing.assert_array_equal(a.action, b.action)
+    # other starting layouts (fewer objects) run in the same compiled scan
+    few = tabletop.make_skill_env("tamp", num_objects=3, min_objects=1, max_objects=1, image_size=32,
+                                  max_skill_steps=NUM_STEPS)
+    assert env.same_dynamics(few) and few.same_dynamics(env)
+    c = S.rollout(env, model, spec, params, key, mode, init_env=few, **kw)
+    assert S._rollout_from._cache_size() == n
+    k_reset, _ = jax.random.split(key)
+    start = jax.jit(jax.vmap(few.reset))(jax.random.split(k_reset, NUM_ENVS))
+    np.testing.assert_array_equal(c.obs.text[:, 0], start.obs.text)
+    assert not np.array_equal(c.obs.text[:, 0], a.obs.text[:, 0])
+    # another camera is other dynamics (observations): refused, naming both
+    other = tabletop.make_skill_env("tamp", num_objects=3, min_objects=3, max_objects=3, image_size=16,
+                                    max_skill_steps=NUM_STEPS)
+    assert not env.same_dynamics(other)
+    with pytest.raises(ValueError, match="does not have the dynamics of env"):
+        S.rollout(env, model, spec, params, key, mode, init_env=other, **kw)
 
 
 def test_bc_step_donated_equals_undonated_and_does_not_retrace(setup, demos):

@@ -311,9 +311,10 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
         for i, p in enumerate(params_list):
             fam, won = [], []
             for r in range(ev.rounds):  # one compiled rollout (shared with stages B, C), several fresh batches
-                t = stages.rollout(senv, models.vlm, envs.spec, p, jax.random.key(config.seed + 41 + r),
+                # in envs.train's compiled rollout (shared with stages B, C): the ood scenes differ only in layout
+                t = stages.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41 + r),
                                    jnp.int32(stages.MODES["policy"]), num_envs=ev.num_envs,
-                                   num_steps=config.env.max_skill_steps)
+                                   num_steps=config.env.max_skill_steps, init_env=senv)
                 fam.append(task_families(senv, np.asarray(t.obs.task[:, 0])))
                 won.append(np.asarray(t.won))
                 if r == 0:

@@ -45,6 +45,7 @@ from emac_jax.envs.core import Observation
 from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.vlm import PROJECTION, VLM, vlm_sequence_logprobs
 from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict
+from emac_jax.train.sharding import commit
 
 __all__ = ["TrainState", "Trajectory", "StageResult", "with_lm_params", "expert_fn", "rollout", "collect_captions",
            "collect_demos", "evaluate_policy", "stage_b_config", "stage_c_config", "make_caption_step",
@@ -164,21 +165,43 @@ def expert_fn(env):
 
 
 # ----------------------------------------------------------------------------------------------- rollouts
-@functools.partial(jax.jit, static_argnames=("env", "model", "spec", "num_envs", "num_steps", "greedy", "fallback"))
 def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_envs: int, num_steps: int,
-            greedy: bool = True, fallback: str = "invalid") -> Trajectory:
+            greedy: bool = True, fallback: str = "invalid", init_env=None) -> Trajectory:
     """`num_envs` episodes (vmapped resets) of `num_steps` steps (`lax.scan`) under a policy chosen by `mode`.
 
     Args:
       mode: int32[] (traced, so one compilation serves all): 0 uniform over admissible commands, 1 the expert,
         2 pi_theta (`policy.act` with `params`, `greedy` or sampled).
       params: the VLM's params (used by mode 2; any tree of the right structure otherwise).
+      init_env: the environment whose `reset` starts the episodes (default `env`), e.g. the same scene with
+        out-of-distribution object counts. It must have `env`'s dynamics (tabletop: `SkillEnv.same_dynamics`);
+        the episodes then run in `env`'s compiled rollout, so evaluating on other layouts compiles only a reset.
 
-    Episodes freeze once done (their later steps are not `live`). Returns a `Trajectory`.
+    Episodes freeze once done (their later steps are not `live`). Returns a `Trajectory`. Two compiled programs
+    (the vmapped reset, then the scan) per (env, model, spec, num_envs, num_steps); `params` are committed to
+    their device first (`sharding.commit`), so parameters from any source share one compilation.
     """
-    expert = expert_fn(env)
+    if init_env is not None and init_env is not env:
+        same = getattr(env, "same_dynamics", None)
+        if same is None or not same(init_env):
+            raise ValueError(f"rollout: init_env {init_env!r} does not have the dynamics of env {env!r} (only the "
+                             "layout of the starting scenes may differ); roll out in init_env itself instead.")
     k_reset, k_run = jax.random.split(key)
-    state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+    state = _reset_batch(env if init_env is None else init_env, k_reset, num_envs=num_envs)
+    return _rollout_from(env, model, spec, commit(params), state, k_run, mode, num_steps=num_steps, greedy=greedy,
+                         fallback=fallback)
+
+
+@functools.partial(jax.jit, static_argnames=("env", "num_envs"))
+def _reset_batch(env, key, *, num_envs: int):
+    return jax.vmap(env.reset)(jax.random.split(key, num_envs))
+
+
+@functools.partial(jax.jit, static_argnames=("env", "model", "spec", "num_steps", "greedy", "fallback"))
+def _rollout_from(env, model: VLM, spec: pol.PolicySpec, params, state, k_run, mode, *, num_steps: int,
+                  greedy: bool, fallback: str) -> Trajectory:
+    expert = expert_fn(env)
+    num_envs = jax.tree.leaves(state)[0].shape[0]
     h, k = spec.history_len, spec.action_len
     table_fn = lambda s: pol.command_table(env, s)  # noqa: E731
 

@@ -30,6 +30,11 @@ __all__ = ["SkillEnv"]
 FEEDBACK_LEN = 16
 
 
+# Config keys that only change how `reset` lays out a scene (see `SkillEnv.same_dynamics`).
+LAYOUT_KEYS = ("min_objects", "max_objects", "stack_prob", "max_stack", "upright_prob", "in_bowl_prob",
+               "drawer_open_prob")
+
+
 class SkillEnv:
     """Skill-level environment over a `TabletopEnv`.
 
@@ -58,6 +63,15 @@ class SkillEnv:
     @property
     def num_actions(self) -> int:
         return self.dictionary.size
+
+    def same_dynamics(self, other) -> bool:
+        """Whether `other` steps exactly as this environment does: the same domain, scene, camera, skills and
+        reward, so that only how `reset` lays out the scene may differ (`LAYOUT_KEYS` of the config, e.g. how many
+        objects an episode places). A rollout compiled for this environment can then run `other`'s resets."""
+        if not isinstance(other, SkillEnv):
+            return False
+        strip = lambda c: {k: v for k, v in c.to_dict().items() if k not in LAYOUT_KEYS}  # noqa: E731
+        return strip(self.config) == strip(other.config) and self.reward_cfg.to_dict() == other.reward_cfg.to_dict()
 
     # ------------------------------------------------------------------------------------------ observation
     def _image(self, data) -> jax.Array:
