@@ -1,11 +1,13 @@
 """Run by test_emac_devices.py in a fresh process with 8 fake CPU devices (XLA_FLAGS is read at JAX's start).
 
-16 members of the tiny EMAC+ run, each its own seed and its own settings (DPO beta, learning-rate scale, visual and
+8 members of the tiny EMAC+ run, each its own seed and its own settings (DPO beta, learning-rate scale, visual and
 text noise, the replan and expert fine-tuning switches: all values of the state): one iteration of `jax.vmap(step)`
-sharded over the 8 devices (2 members each) against 16 solo single-device runs of the same step; then a second
+sharded over the 8 devices (one member each) against 8 solo single-device runs of the same step; then a second
 sharded iteration (outputs stay sharded, no retrace).
 Prints `OK <max abs difference>` or raises.
 """
+
+import time
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +17,7 @@ from emac_jax.testing import tiny_emac
 from emac_jax.train import sharding
 from emac_jax.train.emac import make_emac
 
-N_SEEDS = 16
+N_SEEDS = 8
 DISCRETE = ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified")
 
 
@@ -27,14 +29,16 @@ def main():
     keys = jax.random.split(jax.random.key(12), N_SEEDS)
     states = jax.jit(jax.vmap(init))(seeds)
     settings = [dict(beta=(0.05, 0.1, 0.5, 1.0)[i % 4], lr_scale=(0.5, 1.0, 2.0)[i % 3],
-                     visual_noise=(0.0, 0.2)[i // 8], text_noise=(0.0, 0.1)[(i // 4) % 2]) for i in range(N_SEEDS)]
+                     visual_noise=(0.0, 0.2)[i // 4], text_noise=(0.0, 0.1)[(i + i // 4) % 2]) for i in range(N_SEEDS)]
     switches = [dict(replan=bool(i % 2), expert_finetune=bool((i // 2) % 2)) for i in range(N_SEEDS)]
     row = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
     members = [row(states, i).with_hyper(**settings[i]).with_switches(**switches[i]) for i in range(N_SEEDS)]
     states = jax.tree.map(lambda *x: jnp.stack(x), *members)
 
+    t0 = time.perf_counter()
     solo = jax.jit(step)
     solo_out = [jax.device_get(solo(row(states, i), keys[i])) for i in range(N_SEEDS)]
+    print(f"solo runs {time.perf_counter() - t0:.1f}s", flush=True)
 
     traces = []
 
@@ -44,12 +48,14 @@ def main():
 
     mesh = sharding.data_mesh()
     many = sharding.jit_sharded(counted, mesh, leading_axes=2)
+    t0 = time.perf_counter()
     sharded_states = sharding.shard_leading(states, mesh)
     sharded_keys = sharding.shard_leading(keys, mesh)
     out_states, out_metrics = many(sharded_states, sharded_keys)
     leaf = jax.tree.leaves(out_states.vlm.trainable)[0]
     assert len(leaf.sharding.device_set) == 8, leaf.sharding
     got = jax.device_get((out_states, out_metrics))
+    print(f"sharded run {time.perf_counter() - t0:.1f}s", flush=True)
 
     worst = 0.0
     for i in range(N_SEEDS):

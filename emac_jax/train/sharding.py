@@ -2,7 +2,7 @@
 
     from emac_jax.train import sharding
     mesh = sharding.data_mesh()                                   # every device on one "data" axis
-    states = sharding.shard_leading(jax.vmap(init)(keys), mesh)   # seeds (or sweep members) across devices
+    states = sharding.shard_leading(jax.jit(jax.vmap(init))(keys), mesh)   # seeds (or sweep members) across devices
     step_n = sharding.jit_sharded(jax.vmap(step), mesh, leading_axes=2)  # donated, outputs stay sharded
     states, metrics = step_n(states, sharding.shard_leading(keys, mesh))
 
