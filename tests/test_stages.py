@@ -117,7 +117,7 @@ def test_stage_c_raises_expert_likelihood_projection_only_and_caches(setup, demo
     assert S._rollout_from._cache_size() == 1
 
 
-def test_one_compiled_rollout_serves_committed_params_and_other_layouts(setup):
+def test_one_compiled_rollout_serves_other_starting_layouts(setup):
     from emac_jax.envs import tabletop
 
     env, model, params, spec = setup
@@ -125,9 +125,6 @@ def test_one_compiled_rollout_serves_committed_params_and_other_layouts(setup):
     kw = dict(num_envs=NUM_ENVS, num_steps=NUM_STEPS)
     a = S.rollout(env, model, spec, params, key, mode, **kw)
     n = S._rollout_from._cache_size()
-    # parameters committed to their device (a restored checkpoint, a step fed committed inputs): same program
-    b = S.rollout(env, model, spec, jax.device_put(params, jax.devices()[0]), key, mode, **kw)
-    np.testing.assert_array_equal(a.action, b.action)
     # other starting layouts (fewer objects) run in the same compiled scan
     few = tabletop.make_skill_env("tamp", num_objects=3, min_objects=1, max_objects=1, image_size=32,
                                   max_skill_steps=NUM_STEPS)

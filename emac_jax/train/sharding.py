@@ -21,7 +21,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["DATA", "data_mesh", "shard_leading", "replicate", "jit_sharded", "commit"]
+__all__ = ["DATA", "data_mesh", "shard_leading", "replicate", "jit_sharded"]
 
 DATA = "data"
 
@@ -51,24 +51,6 @@ def shard_leading(tree, mesh: Mesh, axis: str = DATA):
             raise ValueError(f"shard_leading: leaf {jax.tree_util.keystr(path)} has shape {shape}; its leading axis "
                              f"must be a multiple of the {n} devices on mesh axis {axis!r}.")
     return jax.device_put(tree, _leading(mesh, axis))
-
-
-def commit(tree):
-    """Every uncommitted array of `tree` committed to the device it is on (the same buffer: no copy); anything else
-    as it is.
-
-    `jax.jit` keys its compilation cache on committedness as well as on shapes, so the same parameters reaching one
-    jitted function partly committed (outputs of a step fed committed inputs, restored checkpoints) and partly not
-    (fresh initialisations) would compile it again. Entry points that take trees from several sources (e.g.
-    `stages.rollout`) pass them through this first."""
-    def one(x):
-        if isinstance(x, jax.core.Tracer) or not isinstance(x, jax.Array):
-            return x
-        if not x.committed:
-            return jax.device_put(x, x.sharding)
-        return x
-
-    return jax.tree.map(one, tree)
 
 
 def replicate(tree, mesh: Mesh):

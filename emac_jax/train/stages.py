@@ -45,7 +45,6 @@ from emac_jax.envs.core import Observation
 from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.vlm import PROJECTION, VLM, vlm_sequence_logprobs
 from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict
-from emac_jax.train.sharding import commit
 
 __all__ = ["TrainState", "Trajectory", "StageResult", "with_lm_params", "expert_fn", "rollout", "collect_captions",
            "collect_demos", "evaluate_policy", "stage_b_config", "stage_c_config", "make_caption_step",
@@ -178,8 +177,7 @@ def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_env
         the episodes then run in `env`'s compiled rollout, so evaluating on other layouts compiles only a reset.
 
     Episodes freeze once done (their later steps are not `live`). Returns a `Trajectory`. Two compiled programs
-    (the vmapped reset, then the scan) per (env, model, spec, num_envs, num_steps); `params` are committed to
-    their device first (`sharding.commit`), so parameters from any source share one compilation.
+    (the vmapped reset, then the scan) per (env, model, spec, num_envs, num_steps).
     """
     if init_env is not None and init_env is not env:
         same = getattr(env, "same_dynamics", None)
@@ -188,7 +186,7 @@ def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_env
                              "layout of the starting scenes may differ); roll out in init_env itself instead.")
     k_reset, k_run = jax.random.split(key)
     state = _reset_batch(env if init_env is None else init_env, k_reset, num_envs=num_envs)
-    return _rollout_from(env, model, spec, commit(params), state, k_run, mode, num_steps=num_steps, greedy=greedy,
+    return _rollout_from(env, model, spec, params, state, k_run, mode, num_steps=num_steps, greedy=greedy,
                          fallback=fallback)
 
 
