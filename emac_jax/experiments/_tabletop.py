@@ -310,8 +310,9 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
         vbatch = vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
         for i, p in enumerate(params_list):
             fam, won = [], []
-            for r in range(ev.rounds):  # one compiled rollout (shared with stages B, C), several fresh batches
-                # in envs.train's compiled rollout (shared with stages B, C): the ood scenes differ only in layout
+            # several fresh batches through envs.train's compiled rollout (the one stages B, C use); the ood
+            # scenes differ only in layout, so they start from senv's resets (init_env) in that same rollout
+            for r in range(ev.rounds):
                 t = stages.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41 + r),
                                    jnp.int32(stages.MODES["policy"]), num_envs=ev.num_envs,
                                    num_steps=config.env.max_skill_steps, init_env=senv)

@@ -17,10 +17,10 @@ parameters restores the finished stage instead of training; an interrupted one r
     b = build_stage_b(env, model, params, space, stage_b_config(), workdir)
     c = build_stage_c(env, model, b.params, spec, stage_c_config(), workdir)     # c.params: pi_ref
 
-Rollouts (`rollout`): one compiled program per (env, model, spec, num_envs, num_steps) serves random play,
+Rollouts (`rollout`): one compiled scan per (env, model, spec, num_envs, num_steps) serves random play,
 expert play and the VLM policy (a traced `mode`, a real branch under vmap), recording per step the observation,
-the agent's history and the expert's action (its DAgger label). `collect_captions`, `collect_demos` and
-`evaluate_policy` are views of it.
+the agent's history and the expert's action (its DAgger label), from resets compiled apart (so other starting
+layouts, `init_env`, reuse the scan). `collect_captions`, `collect_demos` and `evaluate_policy` are views of it.
 """
 
 from __future__ import annotations

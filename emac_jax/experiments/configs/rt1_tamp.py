@@ -56,7 +56,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         history_len=2, lora_steps=4, lora_lr=1e-3,
     ))
     # Evaluation: fresh scenes per planning family (p1, p2) and distribution; VQA questions per family.
-    # (vqa_scenes: as stage B's, or a multiple of 256, so that both share one compiled question sampler)
+    # (vqa_scenes: as stage B's, or both >= 256, so that both share one compiled question sampler: vqa_dataset
+    # samples in chunks of min(256, scenes))
     c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 8, rounds=4 if big else 2,
                                             vqa_scenes=256 if big else 32, vqa_per_scene=4, gif=True))
     c.rows = ("emac", "abla", "frozen_llm")
