@@ -62,7 +62,8 @@ from emac_jax.nn.vlm import VLM, vlm_sequence_logprobs
 
 __all__ = ["FAMILIES", "DOMAIN_FAMILIES", "TEMPLATES", "Questions", "VQABatch", "VQASpec", "vqa_spec",
            "sample_questions", "vqa_prompt", "vqa_example", "vqa_examples", "candidate_scores", "answer",
-           "accuracy_by_family", "batch_accuracy", "vqa_batch", "vqa_accuracy", "vqa_dataset", "decode_questions"]
+           "accuracy_by_family", "batch_accuracy", "vqa_batch", "vqa_accuracy", "vqa_dataset", "compile_vqa_dataset",
+           "decode_questions"]
 
 FAMILIES = ("q1", "q2", "q3", "q4", "affordance", "failure_detection")
 DOMAIN_FAMILIES = {"tamp": FAMILIES[:4], "manipulation": FAMILIES[4:]}
@@ -560,14 +561,28 @@ def vqa_dataset(senv, key: jax.Array, num_scenes: int, per_scene: int, *, famili
     jitted `vqa_batch` over chunks of at most `chunk` scenes (one compile; the last chunk is cut)."""
     if not isinstance(num_scenes, int) or num_scenes < 1:
         raise ValueError(f"vqa_dataset: num_scenes={num_scenes!r} must be a positive int.")
-    fams = _families(senv, families)
     size = min(chunk, num_scenes)
+    sampler = _sampler(senv, size, per_scene, _families(senv, families), balance)
+    parts = [sampler(jax.random.fold_in(key, i)) for i in range(-(-num_scenes // size))]
+    return jax.tree.map(lambda *x: jnp.concatenate(x)[:num_scenes], *parts)
+
+
+def _sampler(senv, size: int, per_scene: int, fams, balance: bool):
+    """The jitted `vqa_batch` of `size` scenes that `vqa_dataset` calls per chunk (one per signature, kept on the
+    env)."""
     cache = senv.__dict__.setdefault("_vqa_batch_fns", {})
     sig = (size, per_scene, fams, balance)
     if sig not in cache:
         cache[sig] = jax.jit(lambda k: vqa_batch(senv, k, size, per_scene, families=fams, balance=balance))
-    parts = [cache[sig](jax.random.fold_in(key, i)) for i in range(-(-num_scenes // size))]
-    return jax.tree.map(lambda *x: jnp.concatenate(x)[:num_scenes], *parts)
+    return cache[sig]
+
+
+def compile_vqa_dataset(senv, num_scenes: int, per_scene: int, *, families=None, balance: bool = True,
+                        chunk: int = 256) -> None:
+    """Compiles the program `vqa_dataset(senv, key, num_scenes, per_scene, ...)` runs, without running it (with
+    JAX's persistent compilation cache on, a later `vqa_dataset` call then loads it instead of compiling)."""
+    size = min(chunk, num_scenes)
+    _sampler(senv, size, per_scene, _families(senv, families), balance).lower(jax.random.key(0)).compile()
 
 
 def decode_questions(questions: Questions) -> list[dict]:

@@ -27,6 +27,7 @@ from emac_jax.agents import vqa
 from emac_jax.agents.corpus import Corpus, skill_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
+from emac_jax.experiments._ahead import CompileAhead
 from emac_jax.nn import DecoderLM, get_preset, init_vlm
 from emac_jax.nn.config import VLMConfig
 from emac_jax.nn.vlm import VLM
@@ -130,6 +131,7 @@ def build_pipeline(config, workdir):
     `(envs, models, lm_params, pi_ref)`."""
     envs = make_envs(config)
     models = build_models(config, envs)
+    compile_ahead(config, envs, models)
     lm_params, a_metrics = build_stage_a(config, envs, models, workdir)
     print(f"stage A done: {a_metrics}", flush=True)
     pi_ref, v_metrics = build_vision(config, envs, models, lm_params, workdir)
@@ -180,6 +182,7 @@ def build_stage_a(config, envs: Envs, models: Models, workdir) -> tuple[Any, dic
 def _vqa_tuning(config, envs: Envs, models: Models, params, workdir):
     """Embodied-VQA question-answer pairs (labels from physics) through the frozen LM, vision side trainable."""
     b = config.stage_b
+    _AHEAD.wait(_vqa_job("id", b.vqa_scenes, b.vqa_per_scene))
     data = vqa.vqa_dataset(envs.train, jax.random.key(config.seed + 21), b.vqa_scenes, b.vqa_per_scene)
     examples, valid = vqa.vqa_examples(envs.world.space, data)
     n = examples.tokens.shape[0]
@@ -208,11 +211,13 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tupl
     params = stages.with_lm_params(params, lm_params)
     b, c = config.stage_b, config.stage_c
     root = pathlib.Path(workdir) / "stages"
+    _AHEAD.wait(_rollout_job(b.num_envs, b.num_steps))
     sb = stages.build_stage_b(envs.train, models.vlm, params, envs.spec,
                               stages.stage_b_config(steps=b.steps, batch_size=b.batch_size, num_envs=b.num_envs,
                                                     num_steps=b.num_steps, learning_rate=b.learning_rate,
                                                     warmup_steps=b.steps // 10, seed=config.seed), root)
     params, vqa_metrics = _vqa_tuning(config, envs, models, sb.params, workdir)
+    _AHEAD.wait(_rollout_job(c.num_envs, c.num_steps))
     sc = stages.build_stage_c(envs.train, models.vlm, params, envs.spec,
                               stages.stage_c_config(steps=c.steps, batch_size=c.batch_size, num_envs=c.num_envs,
                                                     num_steps=c.num_steps, learning_rate=c.learning_rate,
@@ -235,7 +240,7 @@ def emac_cfg(config):
 
 def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, resume: bool = False):
     """EMAC+ for every row x seed as one vmapped program; returns (stacked EmacState [R * S], history, labels)."""
-    members = [dict(label=r, row=r, seed=s, hyper={}) for r in tuple(config.rows) for s in range(config.seeds)]
+    members = row_members(config)
     state, history = run_members(config, envs, models, lm_params, pi_ref, workdir, members, resume=resume)
     return state, history, [(m["row"], m["seed"]) for m in members]
 
@@ -246,25 +251,24 @@ def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, 
 
     A member is `dict(label=str, row=one of ROWS, seed=int, hyper={EmacState.with_hyper keys})`: rows, seeds and
     value hyperparameters are values of the state, so any mix of them is the same compiled step."""
-    for m in members:
-        if m["row"] not in ROWS:
-            raise ValueError(f"unknown row {m['row']!r}; valid: {', '.join(ROWS)}.")
-    init, step = make_emac(emac_cfg(config), envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
-                           world=envs.world, expert_spec=envs.espec)
-    random_lm = models.lm.init(jax.random.key(config.seed + 99), jnp.ones((1, 8), jnp.int32))["params"]
-    states = []
-    for m in members:
-        spec = ROWS[m["row"]]
-        st = init(jax.random.key(1000 * m["seed"] + config.seed), lm_params if spec["pretrained"] else random_lm)
-        st = st.with_switches(replan=spec["replan"], expert_finetune=spec["expert_finetune"])
-        states.append(st.with_hyper(**m.get("hyper", {})))
-    stacked = jax.tree.map(lambda *x: jnp.stack(x), *states)
-    n = len(members)
-    vstep = jax.vmap(step)
+    jstep, make_state = members_program(config, envs, models, lm_params, pi_ref, members)
+    stacked = make_state()
     names = list(dict.fromkeys(m["label"] for m in members))
+    ahead_for = (config_to_dict(config), members)  # the program compiled ahead is this config's and members'
+    aot = _AHEAD.results.pop("emac", None) if _AHEAD.wait("emac") and _AHEAD.emac_for == ahead_for else None
 
-    def batched(state, key):
-        return vstep(state, jax.random.split(key, n))
+    def step_fn(state, key):
+        # the executable compiled ahead (no second trace of the step: that alone took ~50 s here); should the state
+        # not be what it was compiled for, the jitted step traces and compiles (or loads) its own
+        nonlocal aot
+        if aot is not None:
+            try:
+                return aot(state, key)
+            except (TypeError, ValueError) as e:
+                print(f"compile-ahead: the EMAC+ executable does not take this state ({e}); compiling it here.",
+                      flush=True)
+                aot = None
+        return jstep(state, key)
 
     def summary(it, mets):
         parts = []
@@ -275,9 +279,105 @@ def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, 
                  f"{np.sum(mets['replans/verified']):.0f}")
         return f"iteration {it + 1}: train success " + ", ".join(parts) + f" | {extra} | {mets['time_s']:.1f}s"
 
-    return run(batched, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
+    return run(step_fn, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
                workdir=pathlib.Path(workdir) / subdir, config=config_to_dict(config), resume=resume, desc="EMAC+",
-               summary=summary)
+               summary=summary, jit=False)
+
+
+def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, members):
+    """`(step, make_state)`: the jitted EMAC+ iteration of all `members` at once (`step(state, key)`, the stacked
+    state donated) and `make_state(lm=lm_params, vlm=pi_ref) -> stacked EmacState [M]`. The step uses `lm_params`
+    and `pi_ref` only through the state, so they may be abstract: `jax.eval_shape(make_state, lm, vlm)` then gives
+    the state's shapes."""
+    for m in members:
+        if m["row"] not in ROWS:
+            raise ValueError(f"unknown row {m['row']!r}; valid: {', '.join(ROWS)}.")
+    init, step = make_emac(emac_cfg(config), envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
+                           world=envs.world, expert_spec=envs.espec)
+    n = len(members)
+    vstep = jax.vmap(step)
+
+    def make_state(lm=lm_params, vlm=pi_ref):
+        random_lm = models.lm.init(jax.random.key(config.seed + 99), jnp.ones((1, 8), jnp.int32))["params"]
+        states = []
+        for m in members:
+            spec = ROWS[m["row"]]
+            st = init(jax.random.key(1000 * m["seed"] + config.seed), lm if spec["pretrained"] else random_lm,
+                      vlm_params=vlm)
+            st = st.with_switches(replan=spec["replan"], expert_finetune=spec["expert_finetune"])
+            states.append(st.with_hyper(**m.get("hyper", {})))
+        return jax.tree.map(lambda *x: jnp.stack(x), *states)
+
+    def batched(state, key):
+        return vstep(state, jax.random.split(key, n))
+
+    return jax.jit(batched, donate_argnums=0), make_state
+
+
+# ------------------------------------------------------------------------------------------ compiling ahead
+_AHEAD = CompileAhead(enabled=False)  # the jobs of the last build_pipeline (see compile_ahead)
+_AHEAD.emac_for = None
+
+
+def close_ahead() -> None:
+    """Ends the compile-ahead worker of the last `build_pipeline` (its jobs not started are dropped) and prints
+    how long its jobs compiled."""
+    if _AHEAD.seconds:
+        done = ", ".join(f"{k} {v:.0f} s" for k, v in _AHEAD.seconds.items())
+        print(f"compiled ahead on a background thread: {done}", flush=True)
+    _AHEAD.close()
+
+
+def _rollout_job(num_envs: int, num_steps: int) -> str:
+    return f"rollout {num_envs}x{num_steps}"
+
+
+def _vqa_job(split: str, scenes: int, per_scene: int) -> str:
+    return f"vqa {split} {min(256, scenes)}x{per_scene}"
+
+
+def row_members(config) -> list[dict]:
+    """The EMAC+ members of `run_rows`: every row of `config.rows` x `config.seeds` seeds."""
+    return [dict(label=r, row=r, seed=s, hyper={}) for r in tuple(config.rows) for s in range(config.seeds)]
+
+
+def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
+    """Queues the compilation of the programs stages B, C, EMAC+ and the evaluation will run, in the order they are
+    needed, on a background thread (`_ahead.CompileAhead`): they compile while stage A runs. The stages wait for
+    their program's job before its first call, which then loads it from the persistent compilation cache.
+    `config.compile_ahead=False` (or `EMAC_JAX_CACHE=0`) turns it off."""
+    global _AHEAD
+    _AHEAD.close()
+    _AHEAD = ahead = CompileAhead.start(bool(config.get("compile_ahead", True)))
+    ahead.emac_for = None
+    if not ahead.enabled:
+        return ahead
+    key = jax.random.key(0)
+    lm = jax.eval_shape(lambda k: models.lm.init(k, jnp.ones((1, 8), jnp.int32))["params"], key)
+    vlm = jax.eval_shape(lambda k, p: stages.with_lm_params(init_vlm(models.vlm_config, k)[1], p), key, lm)
+    b, c, ev = config.stage_b, config.stage_c, config.eval
+    shapes = dict.fromkeys([(b.num_envs, b.num_steps), (c.num_envs, c.num_steps),
+                            (ev.num_envs, config.env.max_skill_steps)])
+    for n, t in shapes:
+        ahead.submit(_rollout_job(n, t), lambda n=n, t=t: stages.compile_rollout(
+            envs.train, models.vlm, envs.spec, vlm, num_envs=n, num_steps=t))
+    ahead.submit(_vqa_job("id", b.vqa_scenes, b.vqa_per_scene),
+                 lambda: vqa.compile_vqa_dataset(envs.train, b.vqa_scenes, b.vqa_per_scene))
+
+    def emac_job():
+        jstep, make_state = members_program(config, envs, models, lm, vlm, row_members(config))
+        return jstep.lower(jax.eval_shape(make_state, lm, vlm), key).compile()
+
+    ahead.emac_for = (config_to_dict(config), row_members(config))
+    ahead.submit("emac", emac_job)
+    if _vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene) not in ahead:
+        ahead.submit(_vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene),
+                     lambda: vqa.compile_vqa_dataset(envs.train, ev.vqa_scenes, ev.vqa_per_scene))
+    if envs.ood is not None:
+        ahead.submit("reset ood", lambda: stages._reset_batch.lower(envs.ood, key, num_envs=ev.num_envs).compile())
+        ahead.submit(_vqa_job("ood", ev.vqa_scenes, ev.vqa_per_scene),
+                     lambda: vqa.compile_vqa_dataset(envs.ood, ev.vqa_scenes, ev.vqa_per_scene))
+    return ahead
 
 
 # ------------------------------------------------------------------------------------------------ evaluation
@@ -306,13 +406,23 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
     fams = vqa.DOMAIN_FAMILIES[domain]
     acc_fn = jax.jit(lambda p, b: vqa.batch_accuracy(models.vlm, p, envs.world.space, b, fams))
     splits = (("id", envs.train),) + ((("ood", envs.ood),) if envs.ood is not None else ())
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(splits) * len(params_list) * ev.rounds, desc="evaluation", unit="rollout",
+               dynamic_ncols=True)
     for split, senv in splits:
+        bar.set_postfix(split=split)
+        _AHEAD.wait(_vqa_job(split, ev.vqa_scenes, ev.vqa_per_scene))
         vbatch = vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
+        _AHEAD.wait(_rollout_job(ev.num_envs, config.env.max_skill_steps))
+        if split == "ood":
+            _AHEAD.wait("reset ood")
         for i, p in enumerate(params_list):
             fam, won = [], []
             # several fresh batches through envs.train's compiled rollout (the one stages B, C use); the ood
             # scenes differ only in layout, so they start from senv's resets (init_env) in that same rollout
             for r in range(ev.rounds):
+                bar.update(1)
                 t = stages.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41 + r),
                                    jnp.int32(stages.MODES["policy"]), num_envs=ev.num_envs,
                                    num_steps=config.env.max_skill_steps, init_env=senv)
@@ -333,5 +443,6 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
                     if idx.size:
                         j = int(idx[0])
                         frames[f] = (np.asarray(first.obs.image[j]), np.asarray(first.live[j]), bool(won0[j]))
+    bar.close()
     return (out, frames) if keep_frames else out
 

@@ -35,10 +35,10 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     envs, models, lm_params, pi_ref = tt.build_pipeline(config, workdir)
     state, history, labels = tt.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
 
-    print("evaluating ...", flush=True)
-    params = [tt.params_of(state, i) for i in range(len(labels))]
+    params = [tt.params_of(state, i) for i in range(len(labels))] + [pi_ref]
     evals, frames = tt.evaluate(config, envs, models, params, keep_frames=True)
-    ref_eval = tt.evaluate(config, envs, models, [pi_ref])[0]
+    evals, ref_eval = evals[:-1], evals[-1]
+    tt.close_ahead()
     results = {}
     for (row, _), e in zip(labels, evals):
         results.setdefault(ROW_NAMES[row], []).append(e)

@@ -46,10 +46,10 @@ from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.vlm import PROJECTION, VLM, vlm_sequence_logprobs
 from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict
 
-__all__ = ["TrainState", "Trajectory", "StageResult", "with_lm_params", "expert_fn", "rollout", "collect_captions",
-           "collect_demos", "evaluate_policy", "stage_b_config", "stage_c_config", "make_caption_step",
-           "make_bc_step", "build_stage_b", "build_stage_c", "demo_logprob", "caption_loss", "params_fingerprint",
-           "MODES", "TRAINABLE"]
+__all__ = ["TrainState", "Trajectory", "StageResult", "with_lm_params", "expert_fn", "rollout", "compile_rollout",
+           "collect_captions", "collect_demos", "evaluate_policy", "stage_b_config", "stage_c_config",
+           "make_caption_step", "make_bc_step", "build_stage_b", "build_stage_c", "demo_logprob", "caption_loss",
+           "params_fingerprint", "MODES", "TRAINABLE"]
 
 MODES = {"random": 0, "expert": 1, "policy": 2}
 TRAINABLE = {"projection": PROJECTION, "projection+qformer": r"^(projection|qformer)/",
@@ -188,6 +188,20 @@ def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_env
     state = _reset_batch(env if init_env is None else init_env, k_reset, num_envs=num_envs)
     return _rollout_from(env, model, spec, params, state, k_run, mode, num_steps=num_steps, greedy=greedy,
                          fallback=fallback)
+
+
+def compile_rollout(env, model: VLM, spec: pol.PolicySpec, params, *, num_envs: int, num_steps: int,
+                    greedy: bool = True, fallback: str = "invalid", init_env=None) -> None:
+    """Compiles `rollout`'s two programs for these arguments without running them; `params` may be abstract
+    (`jax.ShapeDtypeStruct`s, e.g. from `jax.eval_shape`). With JAX's persistent compilation cache on, a later
+    `rollout` with the same arguments then loads them instead of compiling (what `experiments._ahead` does in a
+    background thread)."""
+    start = env if init_env is None else init_env
+    key = jax.random.key(0)
+    state = jax.eval_shape(lambda k: _reset_batch(start, k, num_envs=num_envs), key)
+    _reset_batch.lower(start, key, num_envs=num_envs).compile()
+    _rollout_from.lower(env, model, spec, params, state, key, jnp.int32(0), num_steps=num_steps, greedy=greedy,
+                        fallback=fallback).compile()
 
 
 @functools.partial(jax.jit, static_argnames=("env", "num_envs"))

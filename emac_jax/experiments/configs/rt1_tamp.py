@@ -22,6 +22,9 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.preset = preset
     c.seed = 0
     c.seeds = 3 if big else 1  # EMAC+ runs per row, vmapped in one program
+    # compile the programs of stages B, C, EMAC+ and the evaluation on a background thread while stage A runs
+    # (through the persistent compilation cache: EMAC_JAX_CACHE=0 turns both off)
+    c.compile_ahead = True
 
     # The scenes: one MJX model of 8 blocks; an episode places 3-5 (in distribution) or 6-8 (out of distribution).
     c.env = ml_collections.ConfigDict(dict(
