@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import os
+
 import ml_collections
 
 PRESETS = ("cpu", "gpu", "paper")
@@ -23,8 +25,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.seed = 0
     c.seeds = 3 if big else 1  # EMAC+ runs per row, vmapped in one program
     # compile the programs of stages B, C, EMAC+ and the evaluation on a background thread while stage A runs
-    # (through the persistent compilation cache: EMAC_JAX_CACHE=0 turns both off)
-    c.compile_ahead = True
+    # (through the persistent compilation cache: EMAC_JAX_CACHE=0 turns both off). On by default only with more
+    # than 2 cores: on this project's 2-core CPU the compiling thread slowed the other stages as much as it saved
+    # (main job 19.0 / 21.0 min with it, 20.6 without; experiments/results/rt1_tamp.md, Run 5)
+    c.compile_ahead = (os.cpu_count() or 1) > 2
 
     # The scenes: one MJX model of 8 blocks; an episode places 3-5 (in distribution) or 6-8 (out of distribution).
     c.env = ml_collections.ConfigDict(dict(
