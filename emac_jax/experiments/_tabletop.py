@@ -344,11 +344,12 @@ def row_members(config) -> list[dict]:
 def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
     """Queues the compilation of the programs stages B, C, EMAC+ and the evaluation will run, in the order they are
     needed, on a background thread (`_ahead.CompileAhead`): they compile while stage A runs. The stages wait for
-    their program's job before its first call, which then loads it from the persistent compilation cache.
-    `config.compile_ahead=False` (or `EMAC_JAX_CACHE=0`) turns it off."""
+    their program's job before its first call, which then loads it from the persistent compilation cache (the
+    EMAC+ step: calls the job's executable). Only with `config.compile_ahead` (the configs' default: more than 2
+    cores) and the cache on (`EMAC_JAX_CACHE=0` turns both off)."""
     global _AHEAD
     _AHEAD.close()
-    _AHEAD = ahead = CompileAhead.start(bool(config.get("compile_ahead", True)))
+    _AHEAD = ahead = CompileAhead.start(bool(config.get("compile_ahead", False)))
     ahead.emac_for = None
     if not ahead.enabled:
         return ahead
@@ -399,6 +400,8 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
     """Per params: task success (%) per family (tamp: p1, p2; manipulation: skill) and VQA accuracy (%) per
     question family of the domain (tamp: q1-q4; manipulation: affordance, failure_detection), as `{split}/{name}`
     on in-distribution scenes ("id") and, when the config has them, out-of-distribution ones ("ood")."""
+    from tqdm.auto import tqdm
+
     ev = config.eval
     out = [dict() for _ in params_list]
     frames = {}
@@ -406,8 +409,6 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
     fams = vqa.DOMAIN_FAMILIES[domain]
     acc_fn = jax.jit(lambda p, b: vqa.batch_accuracy(models.vlm, p, envs.world.space, b, fams))
     splits = (("id", envs.train),) + ((("ood", envs.ood),) if envs.ood is not None else ())
-    from tqdm.auto import tqdm
-
     bar = tqdm(total=len(splits) * len(params_list) * ev.rounds, desc="evaluation", unit="rollout",
                dynamic_ncols=True)
     for split, senv in splits:
@@ -422,10 +423,10 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
             # several fresh batches through envs.train's compiled rollout (the one stages B, C use); the ood
             # scenes differ only in layout, so they start from senv's resets (init_env) in that same rollout
             for r in range(ev.rounds):
-                bar.update(1)
                 t = stages.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41 + r),
                                    jnp.int32(stages.MODES["policy"]), num_envs=ev.num_envs,
                                    num_steps=config.env.max_skill_steps, init_env=senv)
+                bar.update(1)
                 fam.append(task_families(senv, np.asarray(t.obs.task[:, 0])))
                 won.append(np.asarray(t.won))
                 if r == 0:
