@@ -7,21 +7,6 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
-# One persistent XLA compilation cache for the whole run, fresh per run: the two xdist workers (and the subprocesses
-# tests start) inherit it from the controller, so a program that several files compile (the same MJX scene, the
-# same model step) compiles once per run. It changes no result: the cache is keyed by the program itself. The
-# trace-counting tests count Python traces, which a cache hit does not skip. `EMAC_TEST_XLA_CACHE=0` turns it off.
-if "EMAC_TEST_XLA_CACHE" not in os.environ:
-    import tempfile
-
-    os.environ["EMAC_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="emac-test-xla-")
-    _OWN_CACHE = os.environ["EMAC_TEST_XLA_CACHE"]  # made by this process (the controller): removed at its end
-else:
-    _OWN_CACHE = None
-if os.environ["EMAC_TEST_XLA_CACHE"] != "0":
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["EMAC_TEST_XLA_CACHE"])
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-
 # The suite runs as `pytest -n 2 --dist loadfile`: each file goes whole to one of two workers, in the order below.
 # Longest first (longest-processing-time scheduling), so that no long file starts last and leaves the other worker
 # idle; the rest follow in alphabetical order. The order is that of the files' summed `--durations` in a full run
@@ -57,10 +42,3 @@ def pytest_configure(config):
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order
-
-
-def pytest_unconfigure(config):
-    if _OWN_CACHE is not None and not hasattr(config, "workerinput"):
-        import shutil
-
-        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
