@@ -7,29 +7,40 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
+# The suite is compile-bound (XLA's backend compile was 46% of the summed test time, tracing and lowering 20% more):
+# it compiles with LLVM's optimisations off. On this 2-core CPU the whole suite took 1,830 s this way against 2,450 s
+# at XLA's default; run-heavy tests run up to ~1.7x slower, and results may differ in the last bits. Tests check
+# semantics; benchmarks and experiments keep XLA's defaults. `EMAC_TEST_XLA_OPT=<level>` picks another level (XLA's default
+# is 2); a level already in XLA_FLAGS wins.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    _level = os.environ.get("EMAC_TEST_XLA_OPT", "0")
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={_level}".strip()
+
 # The suite runs as `pytest -n 2 --dist loadfile`: each file goes whole to one of two workers, in the order below.
 # Longest first (longest-processing-time scheduling), so that no long file starts last and leaves the other worker
-# idle; the rest follow in alphabetical order. The order is that of the files' summed `--durations` in a full run
-# on this 2-core machine (2026-12-16; each took 150-500 s); update it when a file's cost changes a lot.
+# idle; the rest follow in alphabetical order. The order is that of the files' summed test times in a full run on
+# this 2-core machine (2026-12-17, optimisation level 0: 75-430 s each); update it when a file's cost changes a lot.
 LONGEST_FIRST = (
     "test_emac_devices.py",  # a fresh 8-fake-device process: the solo and the sharded EMAC+ step
-    "test_vqa.py",
-    "test_vlm.py",
-    "test_emac.py",
     "test_stages.py",
-    "test_expert.py",
-    "test_readme.py",
-    "test_decoder.py",
-    "test_lora.py",
-    "test_tabletop_env.py",
     "test_tabletop_skills.py",
-    "test_alfworld_twin.py",
-    "test_corpus.py",
-    "test_policy.py",
-    "test_tabletop_ppo.py",  # Brax's PPO trainer
+    "test_vqa.py",
+    "test_emac.py",
+    "test_expert.py",
     "test_alfworld_conformance.py",  # the real engine (textworld's PddlEnv)
+    "test_tabletop_ppo.py",  # Brax's PPO trainer
+    "test_vlm.py",
+    "test_tabletop_env.py",
+    "test_readme.py",
+    "test_alfworld_twin.py",
+    "test_alfworld_replay.py",
+    "test_decoder.py",
+    "test_corpus.py",
+    "test_alfworld_expert.py",
     "test_emac_alfworld.py",
     "test_hub_parity.py",
+    "test_policy.py",
+    "test_pretrain_lm.py",
 )
 
 

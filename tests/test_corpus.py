@@ -66,11 +66,70 @@ def test_save_load_and_batch(built, tmp_path):
     push = tabletop.make_skill_env("push", render=False)
     with pytest.raises(ValueError, match="domain 'push'"):
         cp.tamp_corpus(push, None, None, jax.random.key(0))
-    with pytest.raises(ValueError, match="no plan labels for domain 'push'; corpora exist for tamp, manipulation"):
-        cp.skill_corpus(push, None, None, jax.random.key(0))
+    kitchen = type("Env", (), {"domain": "kitchen"})()
+    with pytest.raises(ValueError, match="no plan labels for domain 'kitchen'; corpora exist for tamp, push, manip"):
+        cp.skill_corpus(kitchen, None, None, jax.random.key(0))
 
 
 def test_manipulation_plan_is_the_task_skill_then_nothing():
     row = jnp.array([0, 5, 0], jnp.int32)  # family 0 (one RT-1 skill), action-dictionary id 5
     plan = cp.manipulation_plan(None, None, None, row, 4)
     np.testing.assert_array_equal(np.asarray(plan), [5, -1, -1, -1])
+
+
+def _push_data(senv, xy):
+    """mjx.Data of the push scene with object i at xy[i] (resting, upright)."""
+    import mujoco
+    from mujoco import mjx
+
+    m, info = senv.env.mj_model, senv.info
+    d = mujoco.MjData(m)
+    for i, (x, y) in enumerate(xy):
+        a = info.obj_qadr[i]
+        d.qpos[a: a + 7] = (x, y, 0.03, 1.0, 0.0, 0.0, 0.0)
+    mujoco.mj_forward(m, d)
+    return mjx.put_data(m, d)
+
+
+def test_push_plan_rolls_the_pushing_rule_forward():
+    from emac_jax.envs import tabletop
+    from emac_jax.envs.tabletop import experts, skills, tasks
+
+    senv = tabletop.make_skill_env("push", render=False)
+    texts = senv.dictionary.texts
+    names = [o.name for o in senv.info.spec.objects]  # colour pairs: red 0 1, blue 2 3, green 4 5, yellow 6 7
+    lut = jnp.asarray(experts.id_lookup(senv))
+    rows = np.asarray(senv.tasks.rows)
+    plan = jax.jit(lambda data, row, start: cp.push_plan(senv, lut, data, row, 6, start))
+    c = skills._CORNER_XY
+
+    def words(acts):
+        return [texts[a] for a in np.asarray(acts) if a >= 0], int(np.sum(np.asarray(acts) < 0))
+
+    # task 2: red and blue already in their corners; green and yellow in the middle, farthest from its corner first
+    xy = [c[0] * 0.85, c[0] * 0.7, c[1] * 0.85, c[1] * 0.7, (0.05, 0.05), (0.1, -0.1), (-0.1, 0.1), (0.0, 0.0)]
+    data = _push_data(senv, xy)
+    t2 = jnp.asarray(rows[[i for i, r in enumerate(rows) if r[0] == 1][0]])
+    order = sorted(range(4, 8), key=lambda i: -np.linalg.norm(np.asarray(xy[i]) - c[i // 2]))
+    corner = ("top left", "top right", "bottom left", "bottom right")
+    want = [f"push the {names[i]} to the {corner[i // 2]} corner" for i in order]
+    assert words(plan(data, t2, None)) == (want, 2)
+
+    # task 3, left side: the left block nearest the left blocks' centroid is the anchor; the others go to it,
+    # farthest first; no right-side block moves
+    xy = [(-0.25, 0.15), (0.2, 0.1), (-0.1, 0.0), (0.15, -0.1), (-0.2, -0.15), (0.25, 0.0), (0.1, 0.15), (0.2, -0.15)]
+    data = _push_data(senv, xy)
+    t3 = jnp.asarray(rows[[i for i, r in enumerate(rows) if r[0] == 2 and r[1] == 0][0]])
+    left = [0, 2, 4]
+    cen = np.mean([xy[i] for i in left], 0)
+    anchor = min(left, key=lambda i: np.linalg.norm(np.asarray(xy[i]) - cen))
+    rest = sorted((i for i in left if i != anchor), key=lambda i: -np.linalg.norm(np.subtract(xy[i], xy[anchor])))
+    assert words(plan(data, t3, None)) == ([f"push the {names[i]} to the {names[anchor]}" for i in rest], 4)
+    # the episode's start decides the side: with start positions all on the right, the left task has no block
+    start = (jnp.zeros(4, jnp.int32), jnp.asarray(np.c_[np.full(8, 0.2), np.zeros(8), np.zeros(8)], jnp.float32))
+    assert words(plan(data, t3, start)) == ([], 6)
+
+    # task 1: the block closest to the corner goes to its partner, once
+    t1 = jnp.asarray(rows[[i for i, r in enumerate(rows) if r[0] == 0][0]])
+    a, b = np.asarray(tasks.task_args(data, senv.info, t1))[:2]
+    assert words(plan(data, t1, None)) == ([f"push the {names[a]} to the {names[b]}"], 5)

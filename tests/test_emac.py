@@ -72,9 +72,11 @@ def test_value_hyperparameters_take_effect_in_the_same_compiled_step(setup):
     assert any(np.any(d != 0) for d in delta(base))
     for d1, d2 in zip(delta(base), delta(doubled)):
         np.testing.assert_allclose(d2, 2.0 * d1, rtol=1e-3, atol=1e-6)
-    _, m_beta = setup["step"](s0.with_hyper(beta=1.0), key)
-    _, m_base = setup["step"](s0, key)
-    assert float(m_beta["policy/loss"]) != float(m_base["policy/loss"])  # beta is in the loss
+    # beta scales the DPO margins, which are 0 while the policy equals its reference (s0's step: the loss is log 2
+    # whatever beta); one update on (`base`), they are not, and beta changes the loss
+    _, m_beta = setup["step"](base.with_hyper(beta=1.0), jax.random.key(5))
+    _, m_base = setup["step"](base, jax.random.key(5))
+    assert abs(float(m_beta["policy/loss"]) - float(m_base["policy/loss"])) > 1e-6, (m_beta, m_base)
     assert len(setup["traces"]) == 1
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['gamma'\]"):
         s0.with_hyper(gamma=1.0)

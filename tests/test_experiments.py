@@ -6,8 +6,9 @@ import pathlib
 import numpy as np
 import pytest
 
-from emac_jax.experiments import report, rt1_manipulation, rt1_tamp
+from emac_jax.experiments import report, rt1_manipulation, rt1_planning, rt1_tamp
 from emac_jax.experiments.configs import rt1_manipulation as manip_configs
+from emac_jax.experiments.configs import rt1_planning as planning_configs
 from emac_jax.experiments.configs import rt1_tamp as configs
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -46,6 +47,30 @@ def test_rt1_manipulation_config_is_the_manipulation_scene(preset):
     assert c.stage_b.num_envs == c.stage_c.num_envs == c.eval.num_envs
     assert min(256, c.stage_b.vqa_scenes) == min(256, c.eval.vqa_scenes)
     assert set(c.rows) <= {"emac", "abla", "frozen_llm"} and "emac" in c.rows
+
+
+@pytest.mark.parametrize("preset", planning_configs.PRESETS)
+def test_rt1_planning_config_is_the_few_shot_pushing_scene(preset):
+    from emac_jax.experiments import _tabletop as tt
+
+    c = planning_configs.get_config(preset)
+    assert c.env.domain == "push" and c.env.ood_objects is None and c.env.stack_prob == 0.0
+    assert tuple(c.env.id_objects) == (c.env.num_objects,) * 2  # every block placed: the tasks pair the colours
+    assert c.env.num_objects % 2 == 0
+    assert c.stage_a.num_steps == c.stage_b.num_steps == c.stage_c.num_steps == c.env.max_skill_steps
+    assert c.stage_b.num_envs == c.stage_c.num_envs == c.eval.num_envs == 30  # ~10 demonstrations per task
+    assert set(c.rows) <= {"emac", "abla", "frozen_llm"} and "emac" in c.rows
+    assert tt.vqa_families(c) == () and tt.FAMILY_NAMES["push"] == rt1_planning.COLUMNS
+
+
+def test_rt1_planning_bad_input_fails_before_compiling(tmp_path):
+    with pytest.raises(ValueError, match=r"emac config: num_envs=0 must be a positive int"):
+        rt1_planning.cli(["rt1_planning", "--config.emac.num_envs=0", f"--workdir={tmp_path}"])
+    with pytest.raises(ValueError, match=r"rt1_planning: unknown preset 'huge'"):
+        rt1_planning.cli(["rt1_planning", "--config.preset=huge"])
+    with pytest.raises(ValueError, match=r"config.env.domain='tamp'; this experiment is the pushing"):
+        rt1_planning.main(configs.get_config("cpu"), tmp_path, False)
+    assert not (tmp_path / "stages").exists()
 
 
 def test_rt1_manipulation_bad_input_fails_before_compiling(tmp_path):

@@ -121,3 +121,33 @@ def test_push_task_success():
                                               float(data.xpos[info.obj_body[a[0]], 1]), 0.02), UP)}
     _, _, data3 = _state("push", together)
     assert bool(f(data3, pos0, t1, jnp.asarray(a)))
+
+
+def test_push_task_2_sorts_colours_into_corners():
+    h = 0.02
+    d = skills.make_dictionary(scene.build_scene(domains.scene_spec("push"))[1], "push")
+
+    def at(corners):  # colour c's two blocks (objects 2c, 2c + 1) just inside corner corners[c]
+        out = {}
+        for c, k in enumerate(corners):
+            x, y = skills._CORNER_XY[k]
+            out[2 * c] = ((x * 0.9, y * 0.85, h), UP)
+            out[2 * c + 1] = ((x * 0.75, y * 0.8, h), UP)
+        return out
+
+    def success(setup):
+        _, info, data = _state("push", setup)
+        tt = tasks.make_tasks(info, "push", d)
+        row = jnp.asarray(tt.rows[[i for i, r in enumerate(tt.rows) if r[0] == 1][0]])
+        return bool(tasks.task_success(data, jnp.asarray(data.xpos[info.obj_body]), skills.containment(data, info),
+                                       info, "push", row, jnp.zeros(4, jnp.int32), jnp.asarray(d.table)))
+
+    assert success(at((0, 1, 2, 3)))  # each colour in its own corner
+    assert success(at((3, 2, 1, 0)))  # any one-to-one assignment of colours to corners
+    assert not success(at((0, 0, 2, 3)))  # two colours share the top-left corner
+    split = at((0, 1, 2, 3))
+    split[1] = ((0.2, -0.12, h), UP)  # one red block in the bottom-right quadrant
+    assert not success(split)
+    far = at((0, 1, 2, 3))
+    far[5] = ((-0.05, -0.03, h), UP)  # green's second block in its quadrant but 0.27 m from the corner
+    assert not success(far)

@@ -9,14 +9,17 @@ learns to read memory P.
     corpus = tamp_corpus(senv, world, spec, jax.random.key(0), num_envs=32, num_steps=6)
     batch = corpus.batch(np.arange(16))            # an agents.finetune.PlanBatch
 
-TAMP (`tamp_corpus`, or `skill_corpus` for any domain in `CORPUS_DOMAINS`): vmapped physics rollouts of `envs.tabletop.experts.expert_action` in which, with probability
-`epsilon`, a random admissible skill is taken instead (so states off the expert's path appear, and the prior is good
-but imperfect); at every visited state the label is the expert's plan from that state for the episode's task and for
-`extra_tasks` other tasks valid in the scene. The plan is the privileged expert's decision rule rolled forward on the
-symbolic relations read from physics (`tamp_plan`; its first step equals `expert_action`). Failure rows: skills
-that failed physically in the rollouts, and, at every state, one impossible skill (the environment answers
-`nothing happens .`, the state is unchanged) followed by the replan. Manipulation (`skill_corpus` of a
-"manipulation" env): the same rollouts; a task is one RT-1 skill, so its plan is that skill (`manipulation_plan`).
+TAMP (`tamp_corpus`, or `skill_corpus` for any domain in `CORPUS_DOMAINS`): vmapped physics rollouts of
+`envs.tabletop.experts.expert_action` in which, with probability `epsilon`, a random admissible skill is taken instead
+(so states off the expert's path appear, and the prior is good but imperfect); at every visited state the label is
+the expert's plan from that state for the episode's task and for `extra_tasks` other tasks valid in the scene. The
+plan is the privileged expert's decision rule rolled forward on the symbolic relations read from physics
+(`tamp_plan`; its first step equals `expert_action`). Failure rows: skills that failed physically in the rollouts,
+and, at every state, one impossible skill (the environment answers `nothing happens .`, the state is unchanged)
+followed by the replan. Manipulation (`skill_corpus` of a "manipulation" env): the same rollouts; a task is one RT-1
+skill, so its plan is that skill (`manipulation_plan`). Pushing (`skill_corpus` of a "push" env, the paper's three
+long-horizon tasks): the pushing expert's rule rolled forward on block positions, each push taken to reach its aim
+(`push_plan`; its first step equals `expert_action`).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from emac_jax.agents import textworld as tw
 from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import MemoryEntries
 
-__all__ = ["Corpus", "tamp_plan", "manipulation_plan", "skill_corpus", "tamp_corpus", "CORPUS_DOMAINS"]
+__all__ = ["Corpus", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus", "tamp_corpus", "CORPUS_DOMAINS"]
 
 
 @struct.dataclass
@@ -86,11 +89,14 @@ def _finish(rows, valid, kind, multiple: int = 16) -> Corpus:
 
 
 # ---------------------------------------------------------------------------------------------------- TAMP
-def tamp_plan(senv, lut, data, row, num_steps: int):
+def tamp_plan(senv, lut, data, row, num_steps: int, start=None):
     """int32[S]: the privileged TAMP expert's plan from `data` for task row (family, x, y) (-1 after the task is
     achieved), by its decision rule (`experts._tamp`) applied to symbolic relations read from physics: pick a
-    clears the hand and a's top, place a on b / on the table releases it."""
+    clears the hand and a's top, place a on b / on the table releases it. (`start` is unused: TAMP tasks do not
+    depend on the episode's start.)"""
     from emac_jax.envs.tabletop import physics, skills
+
+    del start
 
     info = senv.info
     K = skills.K
@@ -134,14 +140,79 @@ def tamp_plan(senv, lut, data, row, num_steps: int):
     return acts
 
 
-def manipulation_plan(senv, lut, data, row, num_steps: int):
+def manipulation_plan(senv, lut, data, row, num_steps: int, start=None):
     """int32[S]: the plan of a manipulation task (one RT-1 skill, task row (0, k, 0)): skill k, then nothing. After
     a failed attempt the replan is the same skill again (the retry the environment's dynamics may need)."""
-    del senv, lut, data
+    del senv, lut, data, start
     return jnp.full((num_steps,), -1, jnp.int32).at[0].set(row[1])
 
 
-_PLANS = {"tamp": tamp_plan, "manipulation": manipulation_plan}
+# push plans: a pushed block is taken to end where the push aims (task 1 / task 3: at the block pushed to, within
+# `_TOUCH` of it; task 2: at its corner); the plan ends when `tasks.task_success`'s test holds on those positions
+_TOUCH, _CORNER_R = 0.1, 0.16
+
+
+def push_plan(senv, lut, data, row, num_steps: int, start=None):
+    """int32[S]: the privileged pushing expert's plan (`experts._push`'s rule: task 1, push the block to its partner;
+    task 2, push the block farthest from its colour's corner to that corner; task 3, push the side's block farthest
+    from the block nearest the side's centroid (the anchor, chosen once) to that block), rolled forward on block
+    positions read from physics, a pushed block ending where its push aims; -1 once the task's success test holds.
+
+    Args:
+      row: int32[3] the task row (family, side, 0) of `tasks.make_tasks("push")`.
+      start: `(task_args int32[4], pos0 float32[N, 3])` of the episode whose task this is (`state.info`); None for a
+        task posed at `data` itself (its arguments and start positions are then `data`'s, as at a reset).
+    """
+    from emac_jax.envs.tabletop import physics, skills, tasks
+
+    info = senv.info
+    K = skills.K
+    n = info.num_objects
+    fam, side = row[0], row[1]
+    pos = physics.object_pos(data, info)
+    args, pos0 = (tasks.task_args(data, info, row), pos) if start is None else start
+    pres = physics.present(data, info)
+    col = jnp.asarray(tasks._colour_ids(info)) % 4
+    corner = jnp.asarray(skills._CORNER_XY)[col]
+    mine = pres & ((pos0[:, 0] > 0) == (side == 1))
+    a, b = args[0], args[1]
+    idx = jnp.arange(n)
+
+    def dist(p, q):
+        return jnp.linalg.norm(p - q, axis=-1)
+
+    def centroid(p):
+        return jnp.sum(jnp.where(mine[:, None], p, 0.0), 0) / jnp.maximum(jnp.sum(mine), 1)
+
+    # task 3's anchor: the side's block nearest the side's centroid now (kept for the whole plan)
+    anchor = jnp.argmin(jnp.where(mine, dist(pos[:, :2], centroid(pos[:, :2])), jnp.inf))
+
+    def body(carry, _):
+        p, done = carry
+        # task 1: the closest block to its partner
+        t1_done = dist(p[a], p[b]) < _TOUCH
+        # task 2: the block farthest from its corner
+        dc = jnp.where(pres, dist(p, corner), -1.0)
+        worst = jnp.argmax(dc)
+        t2_done = jnp.all(dc < _CORNER_R)
+        # task 3: the side's block farthest from the anchor
+        cen = centroid(p)
+        da = jnp.where(mine & (idx != anchor), dist(p, p[anchor]), -1.0)
+        far = jnp.argmax(da)
+        t3_done = jnp.all(jnp.where(mine, dist(p, cen) < _TOUCH, True))
+        done = done | jnp.select([fam == 0, fam == 1], [t1_done, t2_done], t3_done)
+        act = jnp.select([fam == 0, fam == 1], [lut[K["push_to"], a, b], lut[K["push_corner"], worst, col[worst]]],
+                         lut[K["push_to"], far, anchor])
+        moved = jnp.select([fam == 0, fam == 1], [a, worst], far)
+        goal = jnp.select([fam == 0, fam == 1], [p[b], corner[worst]], p[anchor])
+        p = jnp.where(done, p, p.at[moved].set(goal))
+        return (p, done), jnp.where(done, -1, jnp.maximum(act, 0)).astype(jnp.int32)
+
+    _, acts = jax.lax.scan(body, (pos[:, :2], jnp.bool_(False)), None, length=num_steps)
+    return acts
+
+
+_PLANS = {"tamp": tamp_plan, "push": push_plan, "manipulation": manipulation_plan}
 CORPUS_DOMAINS = tuple(_PLANS)
 
 
@@ -159,14 +230,17 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
     rows_tab = jnp.asarray(senv.tasks.rows)
     L = spec.row_len
 
-    def plan_row(obs, data, task, entries):
-        acts = plan_of(senv, lut, data, rows_tab[task], plan_steps)
+    def start_of(state):
+        return state.info["task_args"], state.info["pos0"]
+
+    def plan_row(obs, data, task, entries, start):
+        acts = plan_of(senv, lut, data, rows_tab[task], plan_steps, start)
         target, tn, kept = tw.plan_tokens(world, acts, 1, spec.plan_len)
         p, pn = ex.expert_prompt(spec, obs, entries)
         return ex.make_row(p, pn, target, tn, L), kept > 0, acts
 
-    def replan_row(obs_after, data_after, task, failed, t):
-        acts = plan_of(senv, lut, data_after, rows_tab[task], plan_steps)
+    def replan_row(obs_after, data_after, task, failed, t, start):
+        acts = plan_of(senv, lut, data_after, rows_tab[task], plan_steps, start)
         target, tn, kept = tw.plan_tokens(world, acts, t + 1, spec.plan_len)
         ct, cl = world.commands()
         p, pn = ex.replan_prompt(spec, obs_after, ct[failed], cl[failed], t, None)
@@ -183,7 +257,7 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
     s0 = senv.reset(k_reset)
     # the memory entry every later row may show: an impossible skill at step 0 and the plan from s0
     a0, obs_f0, _ = impossible(k_mem, s0)
-    acts0 = plan_of(senv, lut, s0.pipeline_state, rows_tab[s0.info["task"]], plan_steps)
+    acts0 = plan_of(senv, lut, s0.pipeline_state, rows_tab[s0.info["task"]], plan_steps, start_of(s0))
     mem_plan, _, _ = tw.plan_tokens(world, acts0, 1, spec.memory_plan_len, eos=False)
     c = spec.capacity
     entries = MemoryEntries(
@@ -201,25 +275,26 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
         use_mem = (t > 0) & (jax.random.uniform(ks[0]) < memory_prob)
         mem = jax.tree.map(lambda m: jnp.where(use_mem, m, jnp.zeros_like(m)), entries)
         out, ok = [], []
-        r, v, _ = plan_row(obs, data, task, mem)
+        r, v, _ = plan_row(obs, data, task, mem, start_of(state))
         out.append(r), ok.append(live & v)
         kinds = [jnp.where(use_mem, 1, 0)]
         for j in range(extra_tasks):
-            tj = tasks.sample_task(ks[5 + j], data, senv.info, senv.tasks, senv.domain, jnp.asarray(senv.dictionary.table))
-            r, v, _ = plan_row(_with_task(senv, obs, tj), data, tj, None)
+            tj = tasks.sample_task(ks[5 + j], data, senv.info, senv.tasks, senv.domain,
+                                   jnp.asarray(senv.dictionary.table))
+            r, v, _ = plan_row(_with_task(senv, obs, tj), data, tj, None, None)  # a task posed now
             out.append(r), ok.append(live & v), kinds.append(jnp.int32(0))
         a_bad, obs_bad, any_bad = impossible(ks[1], state)
-        r, v = replan_row(obs_bad, data, task, a_bad, t)
+        r, v = replan_row(obs_bad, data, task, a_bad, t, start_of(state))
         out.append(r), ok.append(live & v & any_bad), kinds.append(jnp.int32(2))
         # act: the expert, or with probability epsilon a random admissible skill
         rand = jax.random.categorical(ks[2], jnp.where(obs.admissible, 0.0, -jnp.inf)).astype(jnp.int32)
         e_act = experts.expert_action(senv, state)
-        own = plan_of(senv, lut, data, rows_tab[task], 1)[0]
+        own = plan_of(senv, lut, data, rows_tab[task], 1, start_of(state))[0]
         agree = ~live | (own == e_act) | (own < 0)
         act = jnp.where(jax.random.uniform(ks[3]) < epsilon, rand, e_act)
         nxt = senv.step(state, act)
         failed = live & ~nxt.info["skill_success"]
-        r, v = replan_row(nxt.obs, nxt.pipeline_state, task, act, t)
+        r, v = replan_row(nxt.obs, nxt.pipeline_state, task, act, t, start_of(state))
         out.append(r), ok.append(failed & v & (nxt.done == 0)), kinds.append(jnp.int32(2))
         state = jax.tree.map(lambda a, b: jnp.where(live, a, b), nxt, state)
         stack = lambda *xs: jnp.stack(xs)  # noqa: E731
@@ -234,7 +309,7 @@ def skill_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_env
                  return_stats: bool = False):
     """A corpus from `num_envs` vmapped episodes of `num_steps` skills (see the module docstring) of a tabletop
     `SkillEnv` of a domain in `CORPUS_DOMAINS` (`render=False` saves the camera's cost): TAMP plans from `tamp_plan`,
-    manipulation plans (one skill per task) from `manipulation_plan`.
+    pushing plans from `push_plan`, manipulation plans (one skill per task) from `manipulation_plan`.
 
     Rows per visited live state: 1 + extra_tasks plan rows, 1 impossible-skill replan, and 1 replan after a
     physically failed skill. Deterministic in `key`. With `return_stats`, returns `(corpus, stats)`;
@@ -243,7 +318,7 @@ def skill_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_env
     """
     if senv.domain not in _PLANS:
         raise ValueError(f"skill_corpus: no plan labels for domain {senv.domain!r}; corpora exist for "
-                         f"{', '.join(CORPUS_DOMAINS)} (make_skill_env('tamp') or ('manipulation')).")
+                         f"{', '.join(CORPUS_DOMAINS)} (make_skill_env(domain) with one of them).")
     if world.command_tokens is None or world.num_actions != senv.num_actions:
         raise ValueError("skill_corpus: `world` is not this env's TextWorld; use TextWorld.for_tabletop(senv).")
     ck = (id(senv), world, spec, num_steps, epsilon, extra_tasks, memory_prob, plan_steps)

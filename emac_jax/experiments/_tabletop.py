@@ -44,7 +44,14 @@ ROWS = {
 }
 
 
-FAMILY_NAMES = {"tamp": ("p1", "p2"), "manipulation": ("skill",)}  # task families (tasks.make_tasks), as columns
+# task families (tasks.make_tasks), as columns
+FAMILY_NAMES = {"tamp": ("p1", "p2"), "push": ("task1", "task2", "task3"), "manipulation": ("skill",)}
+
+
+def vqa_families(config) -> tuple[str, ...]:
+    """The embodied-VQA question families of the config's domain (`vqa.DOMAIN_FAMILIES`); () for pushing, which the
+    paper evaluates on task success only (Table 3): no VQA stage, no questions in the evaluation."""
+    return vqa.DOMAIN_FAMILIES.get(domain_of(config), ())
 
 
 def domain_of(config) -> str:
@@ -180,8 +187,11 @@ def build_stage_a(config, envs: Envs, models: Models, workdir) -> tuple[Any, dic
 
 # -------------------------------------------------------------------------------------- stages B (+VQA), C
 def _vqa_tuning(config, envs: Envs, models: Models, params, workdir):
-    """Embodied-VQA question-answer pairs (labels from physics) through the frozen LM, vision side trainable."""
+    """Embodied-VQA question-answer pairs (labels from physics) through the frozen LM, vision side trainable (none
+    for a domain without questions: `params` unchanged)."""
     b = config.stage_b
+    if not vqa_families(config):
+        return params, {}
     _AHEAD.wait(_vqa_job("id", b.vqa_scenes, b.vqa_per_scene))
     data = vqa.vqa_dataset(envs.train, jax.random.key(config.seed + 21), b.vqa_scenes, b.vqa_per_scene)
     examples, valid = vqa.vqa_examples(envs.world.space, data)
@@ -362,8 +372,10 @@ def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
     for n, t in shapes:
         ahead.submit(_rollout_job(n, t), lambda n=n, t=t: stages.compile_rollout(
             envs.train, models.vlm, envs.spec, vlm, num_envs=n, num_steps=t))
-    ahead.submit(_vqa_job("id", b.vqa_scenes, b.vqa_per_scene),
-                 lambda: vqa.compile_vqa_dataset(envs.train, b.vqa_scenes, b.vqa_per_scene))
+    questions = bool(vqa_families(config))
+    if questions:
+        ahead.submit(_vqa_job("id", b.vqa_scenes, b.vqa_per_scene),
+                     lambda: vqa.compile_vqa_dataset(envs.train, b.vqa_scenes, b.vqa_per_scene))
 
     def emac_job():
         jstep, make_state = members_program(config, envs, models, lm, vlm, row_members(config))
@@ -371,19 +383,21 @@ def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
 
     ahead.emac_for = (config_to_dict(config), row_members(config))
     ahead.submit("emac", emac_job)
-    if _vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene) not in ahead:
+    if questions and _vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene) not in ahead:
         ahead.submit(_vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene),
                      lambda: vqa.compile_vqa_dataset(envs.train, ev.vqa_scenes, ev.vqa_per_scene))
     if envs.ood is not None:
         ahead.submit("reset ood", lambda: stages._reset_batch.lower(envs.ood, key, num_envs=ev.num_envs).compile())
-        ahead.submit(_vqa_job("ood", ev.vqa_scenes, ev.vqa_per_scene),
-                     lambda: vqa.compile_vqa_dataset(envs.ood, ev.vqa_scenes, ev.vqa_per_scene))
+        if questions:
+            ahead.submit(_vqa_job("ood", ev.vqa_scenes, ev.vqa_per_scene),
+                         lambda: vqa.compile_vqa_dataset(envs.ood, ev.vqa_scenes, ev.vqa_per_scene))
     return ahead
 
 
 # ------------------------------------------------------------------------------------------------ evaluation
 def task_families(senv, obs_task: jax.Array) -> np.ndarray:
-    """int[...]: the task family (0 p1, 1 p2) of each task token row `int32[..., TASK_LEN]`."""
+    """int[...]: the task family (`FAMILY_NAMES` order: tamp 0 p1, 1 p2; push 0-2 tasks 1-3) of each task token row
+    `int32[..., TASK_LEN]`."""
     table = np.asarray(senv.tasks.tokens)
     flat = np.asarray(obs_task).reshape(-1, table.shape[1])
     ids = np.array([int(np.flatnonzero((table == row).all(1))[0]) for row in flat])
@@ -397,24 +411,27 @@ def params_of(state, i):
 
 
 def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bool = False) -> list[dict]:
-    """Per params: task success (%) per family (tamp: p1, p2; manipulation: skill) and VQA accuracy (%) per
-    question family of the domain (tamp: q1-q4; manipulation: affordance, failure_detection), as `{split}/{name}`
-    on in-distribution scenes ("id") and, when the config has them, out-of-distribution ones ("ood")."""
+    """Per params: task success (%) per family (tamp: p1, p2; push: task1-task3; manipulation: skill) and VQA
+    accuracy (%) per question family of the domain (tamp: q1-q4; manipulation: affordance, failure_detection; push:
+    none), as `{split}/{name}` on in-distribution scenes ("id") and, when the config has them, out-of-distribution
+    ones ("ood")."""
     from tqdm.auto import tqdm
 
     ev = config.eval
     out = [dict() for _ in params_list]
     frames = {}
     domain = domain_of(config)
-    fams = vqa.DOMAIN_FAMILIES[domain]
+    fams = vqa_families(config)
     acc_fn = jax.jit(lambda p, b: vqa.batch_accuracy(models.vlm, p, envs.world.space, b, fams))
     splits = (("id", envs.train),) + ((("ood", envs.ood),) if envs.ood is not None else ())
     bar = tqdm(total=len(splits) * len(params_list) * ev.rounds, desc="evaluation", unit="rollout",
                dynamic_ncols=True)
     for split, senv in splits:
         bar.set_postfix(split=split)
-        _AHEAD.wait(_vqa_job(split, ev.vqa_scenes, ev.vqa_per_scene))
-        vbatch = vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
+        vbatch = None
+        if fams:
+            _AHEAD.wait(_vqa_job(split, ev.vqa_scenes, ev.vqa_per_scene))
+            vbatch = vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
         _AHEAD.wait(_rollout_job(ev.num_envs, config.env.max_skill_steps))
         if split == "ood":
             _AHEAD.wait("reset ood")
@@ -435,7 +452,7 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
             for f, name in enumerate(FAMILY_NAMES[domain]):
                 m = fam == f
                 out[i][f"{split}/{name}"] = float(100 * won[m].mean()) if m.any() else float("nan")
-            acc = acc_fn(p, vbatch)
+            acc = acc_fn(p, vbatch) if fams else {}
             for k, v in acc.items():
                 out[i][f"{split}/{k}"] = float(100 * v)
             if keep_frames and i == 0 and split == "id":

@@ -182,7 +182,14 @@ def sample_task(rng: jax.Array, data: mjx.Data, info: SceneInfo, tasks: TaskTabl
                       1.0 / jnp.maximum(jnp.sum(ok & (fam == 1)), 1))
         logits = jnp.where(ok, jnp.log(w), -jnp.inf)
     elif domain == "push":
-        logits = jnp.zeros(rows.shape[0])
+        # the three tasks equally often (task 1 has a row per corner, task 3 one per side), rows uniform within,
+        # none already achieved in this layout (e.g. task 3 on a side with one block), unless all are
+        pos, cont = physics.object_pos(data, info), skills.containment(data, info)
+        achieved = jax.vmap(lambda r: task_success(data, pos, cont, info, domain, r, task_args(data, info, r),
+                                                   table))(rows)
+        ok = ~achieved | jnp.all(achieved)
+        per_family = jnp.zeros(3).at[fam].add(ok.astype(jnp.float32))  # open rows per family
+        logits = jnp.where(ok, -jnp.log(jnp.maximum(per_family[fam], 1.0)), -jnp.inf)
     else:
         aff = affordance(data, info, table)
         logits = jnp.where(aff[a], 0.0, -jnp.inf)
@@ -224,8 +231,9 @@ def task_success(data: mjx.Data, data0_pos: jax.Array, cont0: jax.Array, info: S
         col = jnp.asarray(_colour_ids(info))
         # task 1: the two blocks of the colour touch (within 0.1 m centre to centre).
         t1 = jnp.linalg.norm(pos[args[0], :2] - pos[args[1], :2]) < 0.1
-        # task 2: each colour's blocks together in one quadrant, colours in distinct quadrants.
-        quad = (pos[:, 0] > 0).astype(jnp.int32) + 2 * (pos[:, 1] > 0).astype(jnp.int32)
+        # task 2: each colour's blocks together in one quadrant, colours in distinct quadrants; a quadrant's index
+        # is its corner's in `skills._CORNER_XY` (0 top left, 1 top right, 2 bottom left, 3 bottom right)
+        quad = (pos[:, 0] > 0).astype(jnp.int32) + 2 * (pos[:, 1] < 0).astype(jnp.int32)
         same = col[:, None] == col[None, :]
         both = pres[:, None] & pres[None, :]
         t2 = jnp.all(jnp.where(same & both, quad[:, None] == quad[None, :], True))
