@@ -151,3 +151,21 @@ def test_push_task_2_sorts_colours_into_corners():
     far = at((0, 1, 2, 3))
     far[5] = ((-0.05, -0.03, h), UP)  # green's second block in its quadrant but 0.27 m from the corner
     assert not success(far)
+
+
+def test_push_tasks_are_drawn_equally_often_and_never_already_achieved():
+    h = 0.02
+    # the left side's three blocks are already together (task 3 "left" is achieved), the right side's spread out;
+    # no colour pair touches and no colour sits in a corner (tasks 1 and 2 are open)
+    setup = {0: ((-0.2, 0.0, h), UP), 2: ((-0.15, 0.02, h), UP), 4: ((-0.18, -0.05, 0.016), UP),
+             1: ((0.2, 0.1, 0.016), UP), 3: ((0.15, -0.1, h), UP), 5: ((0.25, 0.0, 0.018), UP),
+             6: ((0.1, 0.15, h), UP), 7: ((0.2, -0.15, 0.018), UP)}
+    _, info, data = _state("push", setup)
+    d = skills.make_dictionary(info, "push")
+    tt = tasks.make_tasks(info, "push", d)
+    draw = jax.jit(jax.vmap(lambda k: tasks.sample_task(k, data, info, tt, "push", jnp.asarray(d.table))))
+    ids = np.asarray(draw(jax.random.split(jax.random.key(0), 3000)))
+    left = [i for i, r in enumerate(tt.rows) if tuple(r) == (2, 0, 0)][0]
+    assert left not in ids
+    share = np.bincount(tt.rows[ids, 0], minlength=3) / len(ids)
+    np.testing.assert_allclose(share, 1 / 3, atol=0.04)  # task 1 (4 rows), task 2 (1), task 3 (1 open of 2)
