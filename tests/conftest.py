@@ -10,8 +10,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 # The suite is compile-bound (XLA's backend compile was 46% of the summed test time, tracing and lowering 20% more):
 # it compiles with LLVM's optimisations off. On this 2-core CPU the whole suite took 1,830 s this way against 2,450 s
 # at XLA's default; run-heavy tests run up to ~1.7x slower, and results may differ in the last bits. Tests check
-# semantics; benchmarks and experiments keep XLA's defaults. `EMAC_TEST_XLA_OPT=<level>` picks another level (XLA's default
-# is 2); a level already in XLA_FLAGS wins.
+# semantics; benchmarks and experiments keep XLA's defaults. `EMAC_TEST_XLA_OPT=<level>` picks another level
+# (XLA's default is 2); a level already in XLA_FLAGS wins.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     _level = os.environ.get("EMAC_TEST_XLA_OPT", "0")
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={_level}".strip()

@@ -216,3 +216,25 @@ def test_sweep_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
         sweep.cli(["sweep", "--config.grid=emac.beta=0.1,0.5;emac.epochs=1,2", "--config.seeds=3",
                    f"--workdir={tmp_path}", "--resume"])
     assert len(calls) == 2  # refused before anything ran
+
+
+def test_rt1_planning_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
+    """rt1_planning.main (tt.run_one_table) end to end with the compiled pipeline replaced by stand-ins: rows and
+    pi_ref in the table, the paper's rows beside them, the files written."""
+    from emac_jax.experiments import _tabletop as tt
+
+    monkeypatch.setattr(tt, "build_pipeline", lambda c, w: ("envs", "models", "lm", "pi_ref"))
+    monkeypatch.setattr(tt, "run_rows", lambda c, e, m, lm, pi, w, resume: (
+        [10.0, 20.0], [], [("emac", 0), ("frozen_llm", 0)]))
+    monkeypatch.setattr(tt, "params_of", lambda state, j: state[j])
+    frames = {f: (np.zeros((3, 8, 8, 3), np.uint8), np.array([True, True, False]), False) for f in range(3)}
+    monkeypatch.setattr(tt, "evaluate", lambda c, e, m, ps, keep_frames: (
+        [{"id/task1": 0.0 if p == "pi_ref" else p, "id/task2": 5.0, "id/task3": 50.0} for p in ps], frames))
+    monkeypatch.setenv("EMAC_JAX_CACHE", "0")
+    data = rt1_planning.main(planning_configs.get_config("cpu"), tmp_path, False)
+    assert data["id"]["EMAC+"]["task1"][0] == 10.0 and data["id"]["EMAC+ (frozen LLM)"]["task1"][0] == 20.0
+    assert data["id"][rt1_planning.ROW_NAMES["pi_ref"]]["task1"][0] == 0.0
+    table = (tmp_path / "table.md").read_text()
+    assert "| EMAC+ (paper) | 60.0 | 42.5 | 30.2 |" in table and "30 demonstrations for stage C" in table
+    for name in ("table.json", "curves.png", "task1.gif", "task2.gif", "task3.gif", "config.json"):
+        assert (tmp_path / name).exists(), name

@@ -163,6 +163,42 @@ def write_outputs(workdir, text: str, data: dict, history, labels, *, title: str
     print(f"\nwrote {workdir}/" + ", ".join(written), flush=True)
 
 
+def run_one_table(name: str, config, workdir, resume: bool, *, domain: str, row_names: dict, columns, headers,
+                  paper: dict, title: str, note, gifs, curves_title: str) -> dict:
+    """An experiment with one table over in-distribution scenes (rt1_planning, rt1_manipulation): checks the domain,
+    builds the pipeline, runs the rows, evaluates them and pi_ref, writes the outputs; returns the table's data.
+
+    `row_names` maps the rows (and "pi_ref") to table labels; `columns` are `evaluate`'s names (without "id/");
+    `note(wall_s) -> str` is the text under the table; `gifs(frames) -> {name: (frames, live)}`."""
+    from emac_jax.experiments import report
+
+    if domain_of(config) != domain:
+        words = {"tamp": "TAMP", "push": "pushing", "manipulation": "manipulation"}
+        runs = {"tamp": "rt1_tamp", "push": "rt1_planning", "manipulation": "rt1_manipulation"}
+        hint = " or ".join(f"{runs[d]} for {words[d]}" for d in runs if d != domain)
+        raise ValueError(f"{name}: config.env.domain={domain_of(config)!r}; this experiment is the {words[domain]} "
+                         f"domain's (use {hint}).")
+    cfg_dict = start_run(name, config, workdir, resume)
+    t_start = time.perf_counter()
+    envs, models, lm_params, pi_ref = build_pipeline(config, workdir)
+    state, history, labels = run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
+    params = [params_of(state, i) for i in range(len(labels))] + [pi_ref]
+    evals, frames = evaluate(config, envs, models, params, keep_frames=True)
+    close_ahead()
+    results = {}
+    for (row, _), e in zip(labels + [("pi_ref", 0)], evals):
+        results.setdefault(row_names[row], []).append(e)
+    cols = [f"id/{c}" for c in columns]
+    ours = report.table_rows(results, cols)
+    data = {"config": cfg_dict, "labels": labels, "results": results,
+            "id": {r: {c.split("/")[1]: v for c, v in vals.items()} for r, vals in ours.items()}}
+    md = report.markdown_table(ours, cols, headers, paper=paper, title=title)
+    text = md + "\n" + note(time.perf_counter() - t_start)
+    write_outputs(workdir, text, data, history, labels, gifs=gifs(frames) if config.eval.gif else {},
+                  title=curves_title)
+    return data
+
+
 # ------------------------------------------------------------------------------------------------- stage A
 def build_stage_a(config, envs: Envs, models: Models, workdir) -> tuple[Any, dict]:
     """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training."""

@@ -17,7 +17,6 @@ the paper's abla-1). The run directory holds `config.json`, `emac/metrics.jsonl`
 from __future__ import annotations
 
 import pathlib
-import time
 
 PAPER = {  # Table 4 of the paper, as %: failure detection, affordance (skill success is not reported there)
     "EMAC+": (88.0, 94.0, None),
@@ -32,35 +31,18 @@ HEADERS = ("failure detection (%)", "affordance (%)", "skill success (%)")
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     from emac_jax.experiments import _tabletop as tt
-    from emac_jax.experiments import report
 
-    if tt.domain_of(config) != "manipulation":
-        raise ValueError(f"rt1_manipulation: config.env.domain={tt.domain_of(config)!r}; this experiment is the "
-                         "manipulation domain's (use rt1_tamp for TAMP).")
-    cfg_dict = tt.start_run("rt1_manipulation", config, workdir, resume)
-    t_start = time.perf_counter()
-    envs, models, lm_params, pi_ref = tt.build_pipeline(config, workdir)
-    state, history, labels = tt.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
+    def note(wall):
+        return (f"\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}), accuracy of the VLM's "
+                f"yes/no answers on fresh scenes (labels from physics) and the success of its own skill episodes. "
+                f"The paper's rows are its Table 4 (reported as fractions; shown here as %). Wall time "
+                f"{wall / 60:.1f} min.")
 
-    params = [tt.params_of(state, i) for i in range(len(labels))] + [pi_ref]
-    evals, frames = tt.evaluate(config, envs, models, params, keep_frames=True)
-    tt.close_ahead()
-    results = {}
-    for (row, _), e in zip(labels + [("pi_ref", 0)], evals):
-        results.setdefault(ROW_NAMES[row], []).append(e)
-    cols = [f"id/{c}" for c in COLUMNS]
-    ours = report.table_rows(results, cols)
-    data = {"config": cfg_dict, "labels": labels, "results": results,
-            "id": {r: {c.split("/")[1]: v for c, v in vals.items()} for r, vals in ours.items()}}
-    md = report.markdown_table(ours, cols, HEADERS, paper=PAPER, title="RT-1 mobile manipulation (Table 4)")
-    wall = time.perf_counter() - t_start
-    note = (f"\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}), accuracy of the VLM's "
-            f"yes/no answers on fresh scenes (labels from physics) and the success of its own skill episodes. The "
-            f"paper's rows are its Table 4 (reported as fractions; shown here as %). Wall time {wall / 60:.1f} min.")
-    text = md + "\n" + note
-    gifs = {"skill": frames[0][:2]} if config.eval.gif and 0 in frames else {}
-    tt.write_outputs(workdir, text, data, history, labels, gifs=gifs, title="RT-1 manipulation: EMAC+ training")
-    return data
+    return tt.run_one_table(
+        "rt1_manipulation", config, workdir, resume, domain="manipulation", row_names=ROW_NAMES, columns=COLUMNS,
+        headers=HEADERS, paper=PAPER, title="RT-1 mobile manipulation (Table 4)", note=note,
+        gifs=lambda frames: {"skill": frames[0][:2]} if 0 in frames else {},
+        curves_title="RT-1 manipulation: EMAC+ training")
 
 
 def cli(argv=None) -> None:

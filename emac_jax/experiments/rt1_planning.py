@@ -17,7 +17,6 @@ evaluation episode of EMAC+ per task) and the checkpoints.
 from __future__ import annotations
 
 import pathlib
-import time
 
 PAPER = {  # Table 3 of the paper: success (%) on tasks 1, 2, 3
     "EMAC+": (60.0, 42.5, 30.2),
@@ -32,38 +31,20 @@ HEADERS = ("task 1 (%)", "task 2 (%)", "task 3 (%)")
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     from emac_jax.experiments import _tabletop as tt
-    from emac_jax.experiments import report
 
-    if tt.domain_of(config) != "push":
-        raise ValueError(f"rt1_planning: config.env.domain={tt.domain_of(config)!r}; this experiment is the "
-                         "pushing domain's (use rt1_tamp for TAMP, rt1_manipulation for manipulation).")
-    cfg_dict = tt.start_run("rt1_planning", config, workdir, resume)
-    t_start = time.perf_counter()
-    envs, models, lm_params, pi_ref = tt.build_pipeline(config, workdir)
-    state, history, labels = tt.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
+    def note(wall):
+        e = config.env
+        return (f"\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}: {e.num_objects} blocks, "
+                f"episodes of {e.max_skill_steps} skills, {config.stage_c.num_envs} demonstrations for stage C), "
+                f"success of the VLM's own episodes on {config.eval.num_envs * config.eval.rounds} fresh scenes, the "
+                f"tasks drawn equally often. The paper's rows are its Table 3 (Language-Table scenes, 10 "
+                f"demonstrations per task). Wall time {wall / 60:.1f} min.")
 
-    params = [tt.params_of(state, i) for i in range(len(labels))] + [pi_ref]
-    evals, frames = tt.evaluate(config, envs, models, params, keep_frames=True)
-    tt.close_ahead()
-    results = {}
-    for (row, _), e in zip(labels + [("pi_ref", 0)], evals):
-        results.setdefault(ROW_NAMES[row], []).append(e)
-    cols = [f"id/{c}" for c in COLUMNS]
-    ours = report.table_rows(results, cols)
-    data = {"config": cfg_dict, "labels": labels, "results": results,
-            "id": {r: {c.split("/")[1]: v for c, v in vals.items()} for r, vals in ours.items()}}
-    md = report.markdown_table(ours, cols, HEADERS, paper=PAPER, title="RT-1 planning, long-horizon pushing (Table 3)")
-    wall = time.perf_counter() - t_start
-    e = config.env
-    note = (f"\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}: {e.num_objects} blocks, "
-            f"episodes of {e.max_skill_steps} skills, {config.stage_c.num_envs} demonstrations for stage C), success "
-            f"of the VLM's own episodes on {config.eval.num_envs * config.eval.rounds} fresh scenes, the tasks drawn "
-            f"equally often. The paper's rows are its Table 3 (Language-Table scenes, 10 demonstrations per task). "
-            f"Wall time {wall / 60:.1f} min.")
-    text = md + "\n" + note
-    gifs = {f"task{f + 1}": (imgs, live) for f, (imgs, live, _) in frames.items()} if config.eval.gif else {}
-    tt.write_outputs(workdir, text, data, history, labels, gifs=gifs, title="RT-1 planning: EMAC+ training")
-    return data
+    return tt.run_one_table(
+        "rt1_planning", config, workdir, resume, domain="push", row_names=ROW_NAMES, columns=COLUMNS,
+        headers=HEADERS, paper=PAPER, title="RT-1 planning, long-horizon pushing (Table 3)", note=note,
+        gifs=lambda frames: {f"task{f + 1}": (imgs, live) for f, (imgs, live, _) in frames.items()},
+        curves_title="RT-1 planning: EMAC+ training")
 
 
 def cli(argv=None) -> None:
