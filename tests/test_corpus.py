@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _scenes import UP, scene_state  # noqa: I001
 
 from emac_jax.agents import corpus as cp
 from emac_jax.agents import expert as ex
@@ -77,18 +78,9 @@ def test_manipulation_plan_is_the_task_skill_then_nothing():
     np.testing.assert_array_equal(np.asarray(plan), [5, -1, -1, -1])
 
 
-def _push_data(senv, xy):
-    """mjx.Data of the push scene with object i at xy[i] (resting, upright)."""
-    import mujoco
-    from mujoco import mjx
-
-    m, info = senv.env.mj_model, senv.info
-    d = mujoco.MjData(m)
-    for i, (x, y) in enumerate(xy):
-        a = info.obj_qadr[i]
-        d.qpos[a: a + 7] = (x, y, 0.03, 1.0, 0.0, 0.0, 0.0)
-    mujoco.mj_forward(m, d)
-    return mjx.put_data(m, d)
+def _push_data(xy):
+    """mjx.Data of the push scene with object i resting upright at xy[i]."""
+    return scene_state("push", {i: ((x, y, 0.03), UP) for i, (x, y) in enumerate(xy)})[2]
 
 
 def test_push_plan_rolls_the_pushing_rule_forward():
@@ -108,7 +100,7 @@ def test_push_plan_rolls_the_pushing_rule_forward():
 
     # task 2: red and blue already in their corners; green and yellow in the middle, farthest from its corner first
     xy = [c[0] * 0.85, c[0] * 0.7, c[1] * 0.85, c[1] * 0.7, (0.05, 0.05), (0.1, -0.1), (-0.1, 0.1), (0.0, 0.0)]
-    data = _push_data(senv, xy)
+    data = _push_data(xy)
     t2 = jnp.asarray(rows[[i for i, r in enumerate(rows) if r[0] == 1][0]])
     order = sorted(range(4, 8), key=lambda i: -np.linalg.norm(np.asarray(xy[i]) - c[i // 2]))
     corner = ("top left", "top right", "bottom left", "bottom right")
@@ -118,7 +110,7 @@ def test_push_plan_rolls_the_pushing_rule_forward():
     # task 3, left side: the left block nearest the left blocks' centroid is the anchor; the others go to it,
     # farthest first; no right-side block moves
     xy = [(-0.25, 0.15), (0.2, 0.1), (-0.1, 0.0), (0.15, -0.1), (-0.2, -0.15), (0.25, 0.0), (0.1, 0.15), (0.2, -0.15)]
-    data = _push_data(senv, xy)
+    data = _push_data(xy)
     t3 = jnp.asarray(rows[[i for i, r in enumerate(rows) if r[0] == 2 and r[1] == 0][0]])
     left = [0, 2, 4]
     cen = np.mean([xy[i] for i in left], 0)

@@ -63,23 +63,15 @@ def test_rt1_planning_config_is_the_few_shot_pushing_scene(preset):
     assert tt.vqa_families(c) == () and tt.FAMILY_NAMES["push"] == rt1_planning.COLUMNS
 
 
-def test_rt1_planning_bad_input_fails_before_compiling(tmp_path):
+@pytest.mark.parametrize("module,domain", [(rt1_planning, "pushing"), (rt1_manipulation, "manipulation")])
+def test_one_table_experiments_bad_input_fails_before_compiling(tmp_path, module, domain):
+    name = module.__name__.rsplit(".", 1)[1]
     with pytest.raises(ValueError, match=r"emac config: num_envs=0 must be a positive int"):
-        rt1_planning.cli(["rt1_planning", "--config.emac.num_envs=0", f"--workdir={tmp_path}"])
-    with pytest.raises(ValueError, match=r"rt1_planning: unknown preset 'huge'"):
-        rt1_planning.cli(["rt1_planning", "--config.preset=huge"])
-    with pytest.raises(ValueError, match=r"config.env.domain='tamp'; this experiment is the pushing"):
-        rt1_planning.main(configs.get_config("cpu"), tmp_path, False)
-    assert not (tmp_path / "stages").exists()
-
-
-def test_rt1_manipulation_bad_input_fails_before_compiling(tmp_path):
-    with pytest.raises(ValueError, match=r"emac config: num_envs=0 must be a positive int"):
-        rt1_manipulation.cli(["rt1_manipulation", "--config.emac.num_envs=0", f"--workdir={tmp_path}"])
-    with pytest.raises(ValueError, match=r"rt1_manipulation: unknown preset 'huge'"):
-        rt1_manipulation.cli(["rt1_manipulation", "--config.preset=huge"])
-    with pytest.raises(ValueError, match=r"config.env.domain='tamp'; this experiment is the manipulation"):
-        rt1_manipulation.main(configs.get_config("cpu"), tmp_path, False)
+        module.cli([name, "--config.emac.num_envs=0", f"--workdir={tmp_path}"])
+    with pytest.raises(ValueError, match=rf"{name}: unknown preset 'huge'"):
+        module.cli([name, "--config.preset=huge"])
+    with pytest.raises(ValueError, match=rf"config.env.domain='tamp'; this experiment is the {domain}"):
+        module.main(configs.get_config("cpu"), tmp_path, False)
     assert not (tmp_path / "stages").exists()
 
 

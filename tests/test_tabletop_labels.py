@@ -3,32 +3,15 @@
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
+from _scenes import UP, scene_state as _state  # noqa: I001
 
 from emac_jax.envs.tabletop import domains, layout, scene, skills, tasks
 
 _LYING = layout._Q_LYING
 
 
-def _state(domain, setup, bowl=(0.0, -0.15, 0.0), drawer=0.0):
-    model, info = scene.build_scene(domains.scene_spec(domain))
-    d = mujoco.MjData(model)
-    for i, (p, q) in setup.items():
-        a = info.obj_qadr[i]
-        d.qpos[a : a + 3] = p
-        d.qpos[a + 3 : a + 7] = q
-    if len(info.bowl_mocap):
-        d.mocap_pos[info.bowl_mocap[0]] = bowl
-    if info.drawer_qadr >= 0:
-        d.qpos[info.drawer_qadr] = drawer
-    mujoco.mj_forward(model, d)
-    return model, info, mjx.put_data(model, d)
-
-
-UP = (1.0, 0.0, 0.0, 0.0)
 
 
 @pytest.fixture(scope="module")

@@ -147,64 +147,41 @@ def manipulation_plan(senv, lut, data, row, num_steps: int, start=None):
     return jnp.full((num_steps,), -1, jnp.int32).at[0].set(row[1])
 
 
-# push plans: a pushed block is taken to end where the push aims (task 1 / task 3: at the block pushed to, within
-# `_TOUCH` of it; task 2: at its corner); the plan ends when `tasks.task_success`'s test holds on those positions
-_TOUCH, _CORNER_R = 0.1, 0.16
-
-
 def push_plan(senv, lut, data, row, num_steps: int, start=None):
-    """int32[S]: the privileged pushing expert's plan (`experts._push`'s rule: task 1, push the block to its partner;
+    """int32[S]: the privileged pushing expert's plan (`experts.push_rule`: task 1, push the block to its partner;
     task 2, push the block farthest from its colour's corner to that corner; task 3, push the side's block farthest
     from the block nearest the side's centroid (the anchor, chosen once) to that block), rolled forward on block
-    positions read from physics, a pushed block ending where its push aims; -1 once the task's success test holds.
+    positions read from physics, a pushed block ending where its push aims; -1 once the task's success test
+    (`tasks.task_success`'s thresholds) holds on those positions.
 
     Args:
       row: int32[3] the task row (family, side, 0) of `tasks.make_tasks("push")`.
       start: `(task_args int32[4], pos0 float32[N, 3])` of the episode whose task this is (`state.info`); None for a
         task posed at `data` itself (its arguments and start positions are then `data`'s, as at a reset).
     """
-    from emac_jax.envs.tabletop import physics, skills, tasks
+    from emac_jax.envs.tabletop import experts, physics, skills, tasks
 
     info = senv.info
-    K = skills.K
-    n = info.num_objects
     fam, side = row[0], row[1]
     pos = physics.object_pos(data, info)
     args, pos0 = (tasks.task_args(data, info, row), pos) if start is None else start
     pres = physics.present(data, info)
-    col = jnp.asarray(tasks._colour_ids(info)) % 4
-    corner = jnp.asarray(skills._CORNER_XY)[col]
+    corner = jnp.asarray(skills._CORNER_XY)[jnp.asarray(tasks._colour_ids(info)) % 4]
     mine = pres & ((pos0[:, 0] > 0) == (side == 1))
     a, b = args[0], args[1]
-    idx = jnp.arange(n)
+    anchor = experts.push_anchor(pos[:, :2], mine)  # kept for the whole plan
 
     def dist(p, q):
         return jnp.linalg.norm(p - q, axis=-1)
 
-    def centroid(p):
-        return jnp.sum(jnp.where(mine[:, None], p, 0.0), 0) / jnp.maximum(jnp.sum(mine), 1)
-
-    # task 3's anchor: the side's block nearest the side's centroid now (kept for the whole plan)
-    anchor = jnp.argmin(jnp.where(mine, dist(pos[:, :2], centroid(pos[:, :2])), jnp.inf))
-
     def body(carry, _):
         p, done = carry
-        # task 1: the closest block to its partner
-        t1_done = dist(p[a], p[b]) < _TOUCH
-        # task 2: the block farthest from its corner
-        dc = jnp.where(pres, dist(p, corner), -1.0)
-        worst = jnp.argmax(dc)
-        t2_done = jnp.all(dc < _CORNER_R)
-        # task 3: the side's block farthest from the anchor
-        cen = centroid(p)
-        da = jnp.where(mine & (idx != anchor), dist(p, p[anchor]), -1.0)
-        far = jnp.argmax(da)
-        t3_done = jnp.all(jnp.where(mine, dist(p, cen) < _TOUCH, True))
+        cen = jnp.sum(jnp.where(mine[:, None], p, 0.0), 0) / jnp.maximum(jnp.sum(mine), 1)
+        t1_done = dist(p[a], p[b]) < tasks.PUSH_TOUCH
+        t2_done = jnp.all(jnp.where(pres, dist(p, corner), -1.0) < tasks.PUSH_CORNER)
+        t3_done = jnp.all(jnp.where(mine, dist(p, cen) < tasks.PUSH_TOUCH, True))
         done = done | jnp.select([fam == 0, fam == 1], [t1_done, t2_done], t3_done)
-        act = jnp.select([fam == 0, fam == 1], [lut[K["push_to"], a, b], lut[K["push_corner"], worst, col[worst]]],
-                         lut[K["push_to"], far, anchor])
-        moved = jnp.select([fam == 0, fam == 1], [a, worst], far)
-        goal = jnp.select([fam == 0, fam == 1], [p[b], corner[worst]], p[anchor])
+        act, moved, goal = experts.push_rule(senv, lut, fam, args, p, pres, mine, anchor)
         p = jnp.where(done, p, p.at[moved].set(goal))
         return (p, done), jnp.where(done, -1, jnp.maximum(act, 0)).astype(jnp.int32)
 

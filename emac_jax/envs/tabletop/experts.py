@@ -19,7 +19,7 @@ from brax.envs.base import State
 from emac_jax.envs.tabletop import physics, skills, tasks
 from emac_jax.envs.tabletop.skill_env import SkillEnv
 
-__all__ = ["expert_action", "id_lookup"]
+__all__ = ["expert_action", "id_lookup", "push_rule", "push_anchor"]
 
 
 def id_lookup(senv: SkillEnv) -> np.ndarray:
@@ -57,32 +57,42 @@ def _tamp(senv: SkillEnv, state: State, lut: jax.Array) -> jax.Array:
     return jnp.where(fam == 0, p1, p2)
 
 
+def push_anchor(xy: jax.Array, mine: jax.Array) -> jax.Array:
+    """int32[]: task 3's anchor, the side's block (`mine` bool[N]) nearest the side's centroid (xy float32[N, 2])."""
+    cen = jnp.sum(jnp.where(mine[:, None], xy, 0.0), 0) / jnp.maximum(jnp.sum(mine), 1)
+    return jnp.argmin(jnp.where(mine, jnp.linalg.norm(xy - cen, axis=-1), jnp.inf))
+
+
+def push_rule(senv: SkillEnv, lut: jax.Array, fam, args, xy, pres, mine, anchor):
+    """The pushing expert's choice for task family `fam` given block positions xy float32[N, 2]: `(action, moved,
+    goal)`, the dictionary id (-1 if absent), the block it pushes and where the push aims (float32[2]).
+
+    Task 1: push block args[0] to its partner args[1]. Task 2: colour c goes to corner c; push the block farthest
+    from its corner. Task 3: push the side's (`mine`) block farthest from `anchor` to the anchor."""
+    K = skills.K
+    col = jnp.asarray(tasks._colour_ids(senv.info)) % 4
+    corner = jnp.asarray(skills._CORNER_XY)[col]
+    a, b = args[0], args[1]
+    worst = jnp.argmax(jnp.where(pres, jnp.linalg.norm(xy - corner, axis=-1), -1.0))
+    others = mine & (jnp.arange(senv.info.num_objects) != anchor)
+    far = jnp.argmax(jnp.where(others, jnp.linalg.norm(xy - xy[anchor], axis=-1), -1.0))
+    first, second = fam == 0, fam == 1
+    act = jnp.select([first, second], [lut[K["push_to"], a, b], lut[K["push_corner"], worst, col[worst]]],
+                     lut[K["push_to"], far, anchor])
+    moved = jnp.select([first, second], [a, worst], far)
+    goal = jnp.select([first, second], [xy[b], corner[worst]], xy[anchor])
+    return act, moved, goal
+
+
 def _push(senv: SkillEnv, state: State, lut: jax.Array) -> jax.Array:
     data = state.pipeline_state
     info = senv.info
     row = jnp.asarray(senv.tasks.rows)[state.info["task"]]
-    fam, side = row[0], row[1]
-    pos = physics.object_pos(data, info)
+    xy = physics.object_pos(data, info)[:, :2]
     pres = physics.present(data, info)
-    args = state.info["task_args"]
-    K = skills.K
-    t1 = lut[K["push_to"], args[0], args[1]]
-    # Task 2: colour c goes to corner c; push the block farthest from its corner.
-    col = jnp.asarray(tasks._colour_ids(info)) % 4
-    corner = jnp.asarray(skills._CORNER_XY)[col]
-    dist = jnp.where(pres, jnp.linalg.norm(pos[:, :2] - corner, axis=-1), -1.0)
-    worst = jnp.argmax(dist)
-    t2 = lut[K["push_corner"], worst, col[worst]]
-    # Task 3: the side's blocks go to the one nearest their centroid.
-    mine = pres & ((state.info["pos0"][:, 0] > 0) == (side == 1))
-    cen = jnp.sum(jnp.where(mine[:, None], pos[:, :2], 0.0), 0) / jnp.maximum(jnp.sum(mine), 1)
-    dc = jnp.linalg.norm(pos[:, :2] - cen, axis=-1)
-    anchor = jnp.argmin(jnp.where(mine, dc, jnp.inf))
-    da = jnp.where(mine & (jnp.arange(info.num_objects) != anchor),
-                   jnp.linalg.norm(pos[:, :2] - pos[anchor, :2], axis=-1), -1.0)
-    far = jnp.argmax(da)
-    t3 = lut[K["push_to"], far, anchor]
-    return jnp.select([fam == 0, fam == 1], [t1, t2], t3)
+    mine = pres & ((state.info["pos0"][:, 0] > 0) == (row[1] == 1))
+    act, _, _ = push_rule(senv, lut, row[0], state.info["task_args"], xy, pres, mine, push_anchor(xy, mine))
+    return act
 
 
 def expert_action(senv: SkillEnv, state: State) -> jax.Array:

@@ -27,6 +27,9 @@ __all__ = ["TaskTable", "make_tasks", "sample_task", "task_success", "q1_region"
 
 TASK_LEN = 40
 CORNER_NAMES = ("top left", "top right", "bottom left", "bottom right")
+# pushing success: blocks "together" within PUSH_TOUCH m centre to centre (tasks 1, 3), "in the corner" within
+# PUSH_CORNER m of it (task 2)
+PUSH_TOUCH, PUSH_CORNER = 0.1, 0.16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,8 +232,8 @@ def task_success(data: mjx.Data, data0_pos: jax.Array, cont0: jax.Array, info: S
         return jnp.where(fam == 0, grasped, stacked)
     if domain == "push":
         col = jnp.asarray(_colour_ids(info))
-        # task 1: the two blocks of the colour touch (within 0.1 m centre to centre).
-        t1 = jnp.linalg.norm(pos[args[0], :2] - pos[args[1], :2]) < 0.1
+        # task 1: the two blocks of the colour touch (within PUSH_TOUCH m centre to centre).
+        t1 = jnp.linalg.norm(pos[args[0], :2] - pos[args[1], :2]) < PUSH_TOUCH
         # task 2: each colour's blocks together in one quadrant, colours in distinct quadrants; a quadrant's index
         # is its corner's in `skills._CORNER_XY` (0 top left, 1 top right, 2 bottom left, 3 bottom right)
         quad = (pos[:, 0] > 0).astype(jnp.int32) + 2 * (pos[:, 1] < 0).astype(jnp.int32)
@@ -239,12 +242,12 @@ def task_success(data: mjx.Data, data0_pos: jax.Array, cont0: jax.Array, info: S
         t2 = jnp.all(jnp.where(same & both, quad[:, None] == quad[None, :], True))
         t2 &= jnp.all(jnp.where(~same & both, quad[:, None] != quad[None, :], True))
         t2 &= jnp.all(jnp.where(pres, jnp.linalg.norm(pos[:, :2] - jnp.asarray(skills._CORNER_XY)[quad], axis=-1)
-                                < 0.16, True))
-        # task 3: the side's blocks within 0.1 m of their centroid; no block changed side.
+                                < PUSH_CORNER, True))
+        # task 3: the side's blocks within PUSH_TOUCH m of their centroid; no block changed side.
         side0 = data0_pos[:, 0] > 0
         mine = pres & (side0 == (a == 1))
         cen = jnp.sum(jnp.where(mine[:, None], pos[:, :2], 0.0), 0) / jnp.maximum(jnp.sum(mine), 1)
-        together = jnp.all(jnp.where(mine, jnp.linalg.norm(pos[:, :2] - cen, axis=-1) < 0.1, True))
+        together = jnp.all(jnp.where(mine, jnp.linalg.norm(pos[:, :2] - cen, axis=-1) < PUSH_TOUCH, True))
         kept = jnp.all(jnp.where(pres, (pos[:, 0] > 0) == side0, True))
         t3 = together & kept
         return jnp.select([fam == 0, fam == 1], [t1, t2], t3)
