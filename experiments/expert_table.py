@@ -6,9 +6,10 @@ environment's feedback, execute it, keep the verified ones in memory P) and LoRA
 verified replans, and replay the same episodes (trial 2, with memory P in the prompt). Per task type: errors
 (failed episodes) and trials (episodes), before -> after.
 
-    python experiments/expert_table.py --quick               # this CPU; tabletop only unless --alfworld
-    python experiments/expert_table.py --alfworld            # also ALFWorld (generated games; valid_seen when
-                                                             # $ALFWORLD_DATA is set)
+    python experiments/expert_table.py --quick               # this CPU (the TAMP text world)
+
+(ALFWorld: not here yet. `python -m emac_jax.experiments.alfworld` reports the stage-A expert acting in the text
+world, per task type, as its "text-only expert" row; the second trial with feedback and LoRA is not run there.)
 
 TAMP: the training env places 3-5 blocks (the corpus); the evaluation env places 3-8, and episodes with 6-8 blocks
 are the out-of-distribution rows. Built corpora and LMs are cached under --workdir by their configs.

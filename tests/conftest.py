@@ -36,6 +36,7 @@ LONGEST_FIRST = (
     "test_alfworld_replay.py",
     "test_decoder.py",
     "test_corpus.py",
+    "test_alfworld_experiment.py",  # one compiled corpus program on real games
     "test_alfworld_expert.py",
     "test_emac_alfworld.py",
     "test_hub_parity.py",

@@ -242,3 +242,17 @@ def test_bad_input(setup):
         spec.check(bad_vocab)
     text = ex.plan_text(model, params, None, spec, world, "go to room 1", "you are in room 0 . door 0 is open .")
     assert isinstance(text, str)
+
+
+def test_fallback_candidates_rank_admissible_commands_by_what_the_lm_said():
+    """With many admissible commands the fallback scores those most like the LM's words, not the first ids."""
+    # ids: 0 look, 1-3 "go to r", 4 "take apple 1 from desk 1", 5 "take cup 1 from desk 1" (inadmissible)
+    ct = jnp.array([[7, 0, 0, 0, 0, 0], [8, 9, 21, 0, 0, 0], [8, 9, 22, 0, 0, 0], [8, 9, 23, 0, 0, 0],
+                    [10, 30, 1, 11, 23, 1], [10, 31, 1, 11, 23, 1]], jnp.int32)
+    cl = jnp.array([1, 3, 3, 3, 6, 6], jnp.int32)
+    adm = jnp.array([True, True, True, True, True, False])
+    said = jnp.array([10, 30, 2, 11, 23, 2], jnp.int32)  # "take apple 2 from desk 2": no exact match
+    cand = np.asarray(ex.fallback_candidates(said, jnp.int32(6), ct, cl, adm, 3))
+    assert cand[0] == 4 and 5 not in cand  # the take it meant first; the inadmissible one never before the rest
+    cand = np.asarray(ex.fallback_candidates(said, jnp.int32(0), ct, cl, adm, 6))
+    assert cand.tolist() == [0, 1, 2, 3, 4, 5]  # nothing said: admissible by id, then the rest

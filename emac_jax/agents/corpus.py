@@ -20,6 +20,14 @@ followed by the replan. Manipulation (`skill_corpus` of a "manipulation" env): t
 skill, so its plan is that skill (`manipulation_plan`). Pushing (`skill_corpus` of a "push" env, the paper's three
 long-horizon tasks): the pushing expert's rule rolled forward on block positions, each push taken to reach its aim
 (`push_plan`; its first step equals `expert_action`).
+
+ALFWorld (`alfworld_corpus`, on the twin's real or generated games): vmapped episodes of the partially observable
+searching expert (`envs.alfworld.expert.searching_policy`: it must go to, open and look into receptacles to find the
+object, so its plans search), with probability `epsilon` a random admissible command instead. The label at every
+visited state is the searching expert's plan from there (its knowledge so far included), rolled forward in the twin
+until the game is won or `plan_steps` commands, each command spelled with the command table of the state it is
+taken in. Failure rows: at every state one inadmissible command (the twin answers `Nothing happens.`, the state is
+unchanged) followed by the replan.
 """
 
 from __future__ import annotations
@@ -36,7 +44,8 @@ from emac_jax.agents import textworld as tw
 from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import MemoryEntries
 
-__all__ = ["Corpus", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus", "tamp_corpus", "CORPUS_DOMAINS"]
+__all__ = ["Corpus", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus", "tamp_corpus", "alfworld_corpus",
+           "alfworld_plan", "CORPUS_DOMAINS"]
 
 
 @struct.dataclass
@@ -318,3 +327,130 @@ def tamp_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, **kwargs):
 
 
 _JIT: dict = {}
+
+
+# ------------------------------------------------------------------------------------------------ ALFWorld
+def alfworld_plan(env, world: tw.TextWorld, state, carry, num_steps: int):
+    """Jittable, one game: the searching expert's next `num_steps` commands from `state` (its `SearchCarry` so far),
+    rolled forward in the twin `env` (an `AlfworldEnv`; `render=False` saves the pixels) until won. Returns
+    (command tokens int32[S, K], lengths int32[S], action ids int32[S]; -1 after the game is won), each command
+    spelled with the command table of the state it is taken in."""
+    from emac_jax.envs.alfworld.expert import searching_policy
+
+    def body(c, _):
+        st, car = c
+        ps = st.pipeline_state
+        car, a = searching_policy(car, ps.scene, ps.game, env.layout)
+        ct, cl = tw.alfworld_command_tokens(world, ps.scene, ps.game, env.layout)
+        live = ~ps.game.won
+        nxt = env.step(st, a)
+        nxt = jax.tree.map(lambda x, y: jnp.where(live, x, y), nxt, st)
+        return (nxt, car), (ct[a], jnp.where(live, cl[a], 0), jnp.where(live, a, -1))
+
+    _, (toks, lens, acts) = jax.lax.scan(body, (state, carry), None, length=num_steps)
+    return toks, lens, acts
+
+
+def _alf_plan_tokens(world, toks, lens, start_step, length, eos=True):
+    """plan_tokens over per-step command texts (int32[S, K], int32[S]; 0 = no step)."""
+    s = lens.shape[0]
+    return tw.plan_tokens(world, jnp.where(lens > 0, jnp.arange(s), -1), start_step, length, commands=(toks, lens),
+                          eos=eos)
+
+
+def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int, epsilon: float,
+                 memory_prob: float, plan_steps: int):
+    from emac_jax.envs.alfworld.expert import init_search, searching_policy
+
+    L = spec.row_len
+    layout = env.layout
+
+    def commands(state):
+        ps = state.pipeline_state
+        return tw.alfworld_command_tokens(world, ps.scene, ps.game, layout)
+
+    def impossible(k, state):
+        """A random inadmissible command that names something, and the observation the twin returns."""
+        _, cl = commands(state)
+        bad = ~state.obs.admissible & (cl > 0)
+        a = jax.random.categorical(k, jnp.where(bad, 0.0, -jnp.inf)).astype(jnp.int32)
+        return a, env.step(state, a).obs, jnp.any(bad)
+
+    k_reset, k_run = jax.random.split(key)
+    s0 = env.reset(k_reset)
+    c0 = init_search(s0.pipeline_state.scene)
+    c = spec.capacity
+    # the memory entry later rows may show: step 0's inadmissible command and the plan from s0 (set at t = 0)
+    entries0 = MemoryEntries(fail_step=jnp.zeros((c,), jnp.int32),
+                             feedback=jnp.zeros((c, spec.feedback_len), jnp.int32),
+                             plan=jnp.zeros((c, spec.memory_plan_len), jnp.int32), mask=jnp.arange(c) == 0)
+
+    def body(carry, xs):
+        state, search, entries = carry
+        t, k = xs
+        ks = jax.random.split(k, 4)
+        live = state.done == 0
+        use_mem = (t > 0) & (jax.random.uniform(ks[0]) < memory_prob)
+        mem = jax.tree.map(lambda m: jnp.where(use_mem, m, jnp.zeros_like(m)), entries)
+        toks, lens, _ = alfworld_plan(env, world, state, search, plan_steps)
+        target, tn, kept = _alf_plan_tokens(world, toks, lens, 1, spec.plan_len)
+        p, pn = ex.expert_prompt(spec, state.obs, mem)
+        plan_r = ex.make_row(p, pn, target, tn, L)
+        # an inadmissible command: the twin says "Nothing happens.", the state (and so the plan) is unchanged
+        a_bad, obs_bad, any_bad = impossible(ks[1], state)
+        ct, cl = commands(state)
+        target_r, tn_r, kept_r = _alf_plan_tokens(world, toks, lens, t + 1, spec.plan_len)
+        p, pn = ex.replan_prompt(spec, obs_bad, ct[a_bad], cl[a_bad], t, None)
+        replan_r = ex.make_row(p, pn, target_r, tn_r, L)
+        first = entries.replace(
+            feedback=entries.feedback.at[0].set(tw.feedback_tokens(world, obs_bad.text, obs_bad.text_len,
+                                                                   spec.feedback_len)),
+            plan=entries.plan.at[0].set(_alf_plan_tokens(world, toks, lens, 1, spec.memory_plan_len, eos=False)[0]))
+        entries = jax.tree.map(lambda a, b: jnp.where(t == 0, a, b), first, entries)
+        # act: the searching expert, or with probability epsilon a random admissible command
+        ps = state.pipeline_state
+        search, e_act = searching_policy(search, ps.scene, ps.game, layout)
+        ok = state.obs.admissible & (cl > 0)
+        rand = jax.random.categorical(ks[2], jnp.where(ok, 0.0, -jnp.inf)).astype(jnp.int32)
+        act = jnp.where((jax.random.uniform(ks[3]) < epsilon) & jnp.any(ok), rand, e_act)
+        nxt = env.step(state, act)
+        state = jax.tree.map(lambda a, b: jnp.where(live, a, b), nxt, state)
+        rows = jax.tree.map(lambda *x: jnp.stack(x), plan_r, replan_r)
+        valid = jnp.stack([live & (kept > 0), live & any_bad & (kept_r > 0)])
+        kinds = jnp.stack([jnp.where(use_mem, 1, 0), jnp.int32(2)])
+        return (state, search, entries), (rows, valid, kinds, state.done > 0)
+
+    _, (rows, ok, kinds, won) = jax.lax.scan(body, (s0, c0, entries0), (jnp.arange(num_steps),
+                                                                          jax.random.split(k_run, num_steps)))
+    return rows, ok, kinds, (won[-1], s0.info["game"])
+
+
+def alfworld_corpus(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_envs: int = 32, num_steps: int = 24,
+                    epsilon: float = 0.2, memory_prob: float = 0.3, plan_steps: int = 12,
+                    return_stats: bool = False):
+    """A corpus from `num_envs` vmapped episodes of `num_steps` commands in the ALFWorld twin `env` (an
+    `AlfworldEnv`; each episode a random game of its set; see the module docstring). Rows per visited live state:
+    one plan row and one inadmissible-command replan. Deterministic in `key`. With `return_stats`, returns
+    `(corpus, stats)`: `stats["episodes_won"]`, the fraction of episodes the (epsilon-perturbed) expert won;
+    `stats["games"]`, each episode's game (its index in `env.games`)."""
+    from emac_jax.agents.policy import _is_alfworld
+    from emac_jax.envs.alfworld import AlfworldEnv
+
+    if not _is_alfworld(env):
+        raise ValueError("alfworld_corpus: `env` is not an ALFWorld twin (AlfworldEnv(load_games(paths))); for the "
+                         "tabletop domains use skill_corpus.")
+    if world.templates is None:
+        raise ValueError("alfworld_corpus: `world` has no ALFWorld command templates; build it with "
+                         "TextWorld.for_alfworld(games) of the same games.")
+    text_only = AlfworldEnv(env.games, render=False)  # the corpus needs no pixels
+    ck = ("alfworld", id(env.games), world, spec, num_steps, epsilon, memory_prob, plan_steps)
+    fn = _JIT.get(ck)
+    if fn is None:
+        fn = _JIT[ck] = jax.jit(jax.vmap(lambda k: _alf_episode(text_only, world, spec, k, num_steps, epsilon,
+                                                                memory_prob, plan_steps)))
+    rows, ok, kinds, (won, game) = fn(jax.random.split(key, num_envs))
+    corpus = _finish(rows, ok, kinds)
+    if return_stats:
+        return corpus, {"episodes_won": float(np.mean(np.asarray(won))), "games": np.asarray(game).tolist()}
+    return corpus
+

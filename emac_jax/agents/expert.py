@@ -20,11 +20,12 @@ step carries the environment's feedback line and the state.) Functions:
 
 Decisions: `next_action` decodes only the first step (K + 2 tokens), matches it exactly against the command
 table, and when that text names no admissible command it takes the admissible command the LM scores highest
-(`sum log p(cmd | prompt, step 1:)` plus the probability that the step ends there), over the first
-`max_candidates` admissible ids, so the expert's action is always admissible. A trajectory's first failing step
-is the first live step whose action did not execute (`world.ok_key`); a failed episode without one (it ran out of
-steps) is replanned from its last state. A replan is executed open loop from the state after the failing step
-(`replan_steps` steps at most) and verified when the task succeeds with every executed step matching a command.
+(`sum log p(cmd | prompt, step 1:)` plus the probability that the step ends there), over the `max_candidates`
+admissible ids whose text shares the most tokens with what it said (`fallback_candidates`), so the expert's action
+is always admissible. A trajectory's first failing step is the first live step whose action did not execute
+(`world.ok_key`); a failed episode without one (it ran out of steps) is replanned from its last state. A replan
+is executed open loop from the state after the failing step (`replan_steps` steps at most) and verified when the
+task succeeds with every executed step matching a command.
 The Eq. 3 row of a verified replan is the plan prompt at that state (state s_t and goal g) with the executed
 steps, renumbered from 1, as the target.
 """
@@ -50,7 +51,7 @@ from emac_jax.nn.generate import beam_search, lm_prefill, sample
 
 __all__ = ["ExpertSpec", "expert_prompt", "replan_prompt", "memory_section", "make_row", "plan", "next_action",
            "score_commands", "Trajectory", "run_expert", "Retrospection", "retrospect", "push_retrospection",
-           "retro_batch", "empty_entries", "plan_text"]
+           "retro_batch", "empty_entries", "plan_text", "fallback_candidates"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,6 +208,19 @@ def score_commands(model: DecoderLM, params, adapters, spec: ExpertSpec, prompt,
     return lp_step + body + stop
 
 
+def fallback_candidates(step_tokens, step_len, ct, cl, admissible, m: int):
+    """int32[m]: the admissible command ids most like what the LM said (the most tokens of its first step found in
+    the command's text; ties, and any room left, by id; inadmissible ids last). With a large, state-dependent
+    command space (ALFWorld: look, inventory and the `go to`s come first by id) the first m admissible ids would
+    leave out the `take` or `put` the LM was trying to say."""
+    k = ct.shape[-1]
+    said = jnp.where(jnp.arange(step_tokens.shape[0]) < step_len, step_tokens, -1)
+    in_cmd = jnp.where(jnp.arange(k)[None] < cl[:, None], ct, -2)  # [A, K]
+    overlap = jnp.sum(jnp.any(in_cmd[:, :, None] == said[None, None, :], axis=2), axis=1)  # [A]
+    score = jnp.where(admissible, overlap, -1)
+    return jnp.argsort(-score, stable=True)[:m].astype(jnp.int32)
+
+
 def _act(model, params, adapters, spec, world, obs, memory_entries, key, commands, temperature):
     ct, cl = world.commands() if commands is None else commands
     k = ct.shape[-1]
@@ -218,7 +232,7 @@ def _act(model, params, adapters, spec, world, obs, memory_entries, key, command
     adm = obs.admissible & (cl > 0)
     matched &= adm[a]
     mc = min(spec.max_candidates, ct.shape[0])
-    cand = jnp.argsort(~adm, stable=True)[:mc]
+    cand = fallback_candidates(st, sl, ct, cl, adm, mc)
     scores = score_commands(model, params, adapters, spec, prompt, n, ct[cand], cl[cand])
     scores = jnp.where(adm[cand], scores, -jnp.inf)
     best = cand[jnp.argmax(scores)]

@@ -41,6 +41,9 @@ ROWS = {
     "emac": dict(pretrained=True, replan=True, expert_finetune=True),
     "abla": dict(pretrained=False, replan=True, expert_finetune=True),
     "frozen_llm": dict(pretrained=True, replan=True, expert_finetune=False),
+    # EMAC+ with token cross-entropy instead of DPO (the paper's "w/ CE loss"); the loss is static, so these rows
+    # are a second compiled program (run_rows groups the rows by loss)
+    "ce": dict(pretrained=True, replan=True, expert_finetune=True, loss="ce"),
 }
 
 
@@ -200,19 +203,24 @@ def run_one_table(name: str, config, workdir, resume: bool, *, domain: str, row_
 
 
 # ------------------------------------------------------------------------------------------------- stage A
-def build_stage_a(config, envs: Envs, models: Models, workdir) -> tuple[Any, dict]:
-    """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training."""
+def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None, data_key=None) -> tuple[Any, dict]:
+    """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training.
+
+    corpus_fn(key) -> Corpus builds another domain's corpus (default: the tabletop `skill_corpus` of config.env);
+    data_key: what else the corpus depends on (e.g. the game files), for its cache key."""
     a = config.stage_a
     t0 = time.perf_counter()
     key = cache_key({"env": config_to_dict(config.env), "stage_a": config_to_dict(a), "seed": config.seed,
-                     "espec": config_to_dict(envs.espec)})
+                     "espec": config_to_dict(envs.espec), **({} if data_key is None else {"data": data_key})})
     path = pathlib.Path(workdir) / "stages" / f"corpus-{key}.npz"
     if path.exists():  # the corpus is a function of the config: built once
         corpus = Corpus.load(path)
     else:
-        text_only = _env(config, tuple(config.env.id_objects), render=False)  # the corpus needs no camera
-        corpus = skill_corpus(text_only, envs.world, envs.espec, jax.random.key(config.seed + 11),
-                             num_envs=a.num_envs, num_steps=a.num_steps, epsilon=a.epsilon)
+        if corpus_fn is None:
+            text_only = _env(config, tuple(config.env.id_objects), render=False)  # the corpus needs no camera
+            corpus_fn = lambda k: skill_corpus(text_only, envs.world, envs.espec, k, num_envs=a.num_envs,  # noqa
+                                               num_steps=a.num_steps, epsilon=a.epsilon)
+        corpus = corpus_fn(jax.random.key(config.seed + 11))
         path.parent.mkdir(parents=True, exist_ok=True)
         corpus.save(path)
     pcfg = PretrainConfig(lm=models.lm.config, steps=a.steps, batch_size=a.batch_size,
@@ -276,28 +284,51 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tupl
 
 
 # ------------------------------------------------------------------------------------------------ EMAC+
-def emac_cfg(config):
+def emac_cfg(config, loss: str | None = None):
+    """The EMAC+ step's config (`train.emac.emac_config`) of an experiment config; `config.emac.horizon` (skills or
+    commands per episode) when set, else the env's own limit; `loss` (else `config.emac.loss`, else "dpo")."""
     e = config.emac
+    loss = loss or e.get("loss", "dpo")
+    extra = {"horizon": e.horizon} if e.get("horizon") is not None else {}
     return emac_config(num_envs=e.num_envs, iterations=e.iterations, epochs=e.epochs, batch_size=e.batch_size,
                        num_batches=e.num_batches, buffer_capacity=e.buffer_capacity, beta=e.beta,
                        learning_rate=e.learning_rate, warmup_steps=e.warmup_steps, history_len=e.history_len,
-                       lora_steps=e.lora_steps, lora_lr=e.lora_lr)
+                       lora_steps=e.lora_steps, lora_lr=e.lora_lr, loss=loss, **extra)
 
 
 def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, resume: bool = False):
-    """EMAC+ for every row x seed as one vmapped program; returns (stacked EmacState [R * S], history, labels)."""
+    """EMAC+ for every row x seed, one vmapped program per loss (`ROWS[row]["loss"]`: DPO unless "ce"); returns
+    (stacked EmacState [R * S] in row order, history, labels)."""
     members = row_members(config)
-    state, history = run_members(config, envs, models, lm_params, pi_ref, workdir, members, resume=resume)
+    losses = list(dict.fromkeys(ROWS[m["row"]].get("loss", "dpo") for m in members if m["row"] in ROWS))
+    if len(losses) <= 1:
+        extra = {"loss": losses[0]} if losses and losses[0] != "dpo" else {}
+        state, history = run_members(config, envs, models, lm_params, pi_ref, workdir, members, resume=resume,
+                                     **extra)
+        return state, history, [(m["row"], m["seed"]) for m in members]
+    states, histories, order = [], [], []
+    for loss in losses:
+        group = [m for m in members if ROWS[m["row"]].get("loss", "dpo") == loss]
+        st, hist = run_members(config, envs, models, lm_params, pi_ref, workdir, group, resume=resume, loss=loss,
+                               subdir="emac" if loss == "dpo" else f"emac_{loss}")
+        states.append(st)
+        histories.append(hist)
+        order += group
+    # back to the order of row_members: row-major, as one program would have stacked them
+    perm = np.asarray([order.index(m) for m in members])
+    state = jax.tree.map(lambda *x: jnp.concatenate(x)[perm], *states)
+    history = [{k: np.concatenate([np.atleast_1d(np.asarray(h[k])) for h in its])[perm]
+                if np.ndim(its[0][k]) else its[0][k] for k in its[0]} for its in zip(*histories)]
     return state, history, [(m["row"], m["seed"]) for m in members]
 
 
 def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, members, *, resume: bool = False,
-                subdir: str = "emac"):
+                subdir: str = "emac", loss: str | None = None):
     """EMAC+ for every member as one vmapped program: (stacked EmacState [M], history).
 
     A member is `dict(label=str, row=one of ROWS, seed=int, hyper={EmacState.with_hyper keys})`: rows, seeds and
     value hyperparameters are values of the state, so any mix of them is the same compiled step."""
-    jstep, make_state = members_program(config, envs, models, lm_params, pi_ref, members)
+    jstep, make_state = members_program(config, envs, models, lm_params, pi_ref, members, loss=loss)
     stacked = make_state()
     names = list(dict.fromkeys(m["label"] for m in members))
     ahead_for = (config_to_dict(config), members)  # the program compiled ahead is this config's and members'
@@ -330,7 +361,7 @@ def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, 
                summary=summary, jit=False)
 
 
-def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, members):
+def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, members, *, loss: str | None = None):
     """`(step, make_state)`: the jitted EMAC+ iteration of all `members` at once (`step(state, key)`, the stacked
     state donated) and `make_state(lm=lm_params, vlm=pi_ref) -> stacked EmacState [M]`. The step uses `lm_params`
     and `pi_ref` only through the state, so they may be abstract: `jax.eval_shape(make_state, lm, vlm)` then gives
@@ -338,7 +369,7 @@ def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, membe
     for m in members:
         if m["row"] not in ROWS:
             raise ValueError(f"unknown row {m['row']!r}; valid: {', '.join(ROWS)}.")
-    init, step = make_emac(emac_cfg(config), envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
+    init, step = make_emac(emac_cfg(config, loss), envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
                            world=envs.world, expert_spec=envs.espec)
     n = len(members)
     vstep = jax.vmap(step)

@@ -165,7 +165,7 @@ def expert_fn(env):
 
 # ----------------------------------------------------------------------------------------------- rollouts
 def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_envs: int, num_steps: int,
-            greedy: bool = True, fallback: str = "invalid", init_env=None) -> Trajectory:
+            greedy: bool = True, fallback: str = "invalid", init_env=None, init_state=None) -> Trajectory:
     """`num_envs` episodes (vmapped resets) of `num_steps` steps (`lax.scan`) under a policy chosen by `mode`.
 
     Args:
@@ -175,6 +175,8 @@ def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_env
       init_env: the environment whose `reset` starts the episodes (default `env`), e.g. the same scene with
         out-of-distribution object counts. It must have `env`'s dynamics (tabletop: `SkillEnv.same_dynamics`);
         the episodes then run in `env`'s compiled rollout, so evaluating on other layouts compiles only a reset.
+      init_state: a batch of start `State`s (leading axis num_envs) instead of resets, e.g. every ALFWorld game of
+        a set once: `jax.vmap(env.reset_to)(games.scenes)` (the twin's step reads the game from the state).
 
     Episodes freeze once done (their later steps are not `live`). Returns a `Trajectory`. Two compiled programs
     (the vmapped reset, then the scan) per (env, model, spec, num_envs, num_steps).
@@ -185,7 +187,13 @@ def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_env
             raise ValueError(f"rollout: init_env {init_env!r} does not have the dynamics of env {env!r} (only the "
                              "layout of the starting scenes may differ); roll out in init_env itself instead.")
     k_reset, k_run = jax.random.split(key)
-    state = _reset_batch(env if init_env is None else init_env, k_reset, num_envs=num_envs)
+    if init_state is not None:
+        n = int(jax.tree.leaves(init_state.obs)[0].shape[0])
+        if n != num_envs:
+            raise ValueError(f"rollout: init_state holds {n} environments but num_envs={num_envs}.")
+        state = init_state
+    else:
+        state = _reset_batch(env if init_env is None else init_env, k_reset, num_envs=num_envs)
     return _rollout_from(env, model, spec, params, state, k_run, mode, num_steps=num_steps, greedy=greedy,
                          fallback=fallback)
 

@@ -6,7 +6,7 @@ import glob
 import json
 import os
 
-__all__ = ["SPLITS", "data_root", "filtered_games", "task_type_of"]
+__all__ = ["SPLITS", "TASK_TYPES", "data_root", "filtered_games", "task_type_of", "balanced_games"]
 
 SPLITS = ("train", "valid_seen", "valid_unseen", "valid_train")
 
@@ -42,6 +42,34 @@ def filtered_games(root: str | None = None, splits=("valid_seen",)) -> list[str]
     return out
 
 
+TASK_TYPES = ("pick_and_place_simple", "look_at_obj_in_light", "pick_clean_then_place_in_recep",
+              "pick_heat_then_place_in_recep", "pick_cool_then_place_in_recep", "pick_two_obj_and_place")
+
+
 def task_type_of(path: str) -> str:
-    """The task type of a game path (its task folder's prefix, e.g. `pick_and_place_simple`)."""
-    return os.path.basename(os.path.dirname(os.path.dirname(path))).split("-")[0]
+    """The task type of a game path: the prefix of its task folder (`<split>/<type>-.../<trial>/game.tw-pddl`, e.g.
+    `pick_and_place_simple`) or, for the generator's games (`<folder>/<type>-gen-<seed>/game.tw-pddl`), of its
+    own folder."""
+    parent = os.path.dirname(path)
+    for folder in (os.path.dirname(parent), parent):
+        prefix = os.path.basename(folder).split("-")[0]
+        if prefix in TASK_TYPES:
+            return prefix
+    return os.path.basename(os.path.dirname(parent)).split("-")[0]
+
+
+def balanced_games(paths, n: int) -> list[str]:
+    """`n` of `paths` (all when n is 0 or at least len(paths)), the task types taking turns (round robin in the
+    order the types first appear), so that a cut of a sorted split is not all of one type. Deterministic."""
+    paths = list(paths)
+    if not n or n >= len(paths):
+        return paths
+    by_type: dict = {}
+    for p in paths:
+        by_type.setdefault(task_type_of(p), []).append(p)
+    out, queues = [], [list(v) for v in by_type.values()]
+    while len(out) < n:
+        for q in queues:
+            if q and len(out) < n:
+                out.append(q.pop(0))
+    return out

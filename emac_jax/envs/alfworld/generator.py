@@ -16,12 +16,10 @@ import os
 import random
 import re
 
+from .data import TASK_TYPES  # the six task types, in ALFWorld's order
 from .pddl import GameFormatError
 
 __all__ = ["TASK_TYPES", "ROOMS", "generate_problem", "generate_game", "write_game"]
-
-TASK_TYPES = ("pick_and_place_simple", "look_at_obj_in_light", "pick_clean_then_place_in_recep",
-              "pick_heat_then_place_in_recep", "pick_cool_then_place_in_recep", "pick_two_obj_and_place")
 
 # Receptacle types per room: (Type, openable, (min, max) count). Object types: (Type, properties, where it goes).
 _OPEN = True

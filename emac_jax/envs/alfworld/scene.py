@@ -312,6 +312,15 @@ class GameSet:
     def __len__(self) -> int:
         return len(self.infos)
 
+    def subset(self, idx) -> "GameSet":
+        """The games `idx` (ints, in that order) with this set's vocab, phrasing and limits: sets split from one
+        `load_games` call share one vocabulary (one LM) and one compiled step."""
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        if idx.size == 0 or idx.min() < 0 or idx.max() >= len(self):
+            raise ValueError(f"GameSet.subset: indices must be in [0, {len(self)}) and not empty; got {idx.tolist()}.")
+        return GameSet(scenes=jax.tree.map(lambda x: x[jnp.asarray(idx)], self.scenes), vocab=self.vocab,
+                       text=self.text, infos=tuple(self.infos[i] for i in idx), limits=self.limits)
+
 
 def _same_phrasing(a: Phrases, b: Phrases) -> bool:
     return dataclasses.replace(a, task="") == dataclasses.replace(b, task="")

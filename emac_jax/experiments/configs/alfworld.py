@@ -1,0 +1,74 @@
+"""Config of `python -m emac_jax.experiments.alfworld` (the paper's Table 1, ALFWorld, and its ablations).
+
+    python -m emac_jax.experiments.alfworld                              # preset "cpu": this 2-core CPU
+    python -m emac_jax.experiments.alfworld --config.preset=gpu          # larger models and batches, one GPU
+    python -m emac_jax.experiments.alfworld --config.data.max_eval_games=24 --config.emac.iterations=2
+
+Needs `ALFWORLD_DATA` (the folder holding `json_2.1.1/`). `--config.preset` picks the scale first; every other
+`--config.*` flag then overrides single values.
+"""
+
+from __future__ import annotations
+
+import os
+
+import ml_collections
+
+PRESETS = ("cpu", "gpu", "paper")
+
+
+def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
+    if preset not in PRESETS:
+        raise ValueError(f"alfworld: unknown preset {preset!r}; valid: {', '.join(PRESETS)}.")
+    big = preset != "cpu"
+    c = ml_collections.ConfigDict()
+    c.preset = preset
+    c.seed = 0
+    c.seeds = 3 if big else 1  # EMAC+ runs per row, vmapped in one program
+    c.compile_ahead = False  # (the tabletop experiments' background compiler; not used here)
+    # The games: EMAC+ trains on `train_split`; the table is on ALFWorld's 134 out-of-distribution games
+    # (valid_unseen) when $ALFWORLD_DATA has them, else on valid_seen; plus `generated_per_type` new games of each
+    # task type (envs.alfworld.generator), reported as their own table. 0 = every game of the split.
+    c.data = ml_collections.ConfigDict(dict(train_split="valid_train", eval_split="auto",
+                                            max_train_games=0, max_eval_games=0,
+                                            generated_per_type=2 if not big else 10))
+    c.env = ml_collections.ConfigDict(dict(domain="alfworld", image_size={"cpu": 64, "gpu": 64, "paper": 224}[preset],
+                                           max_steps=30))  # EMMA's 30-step episodes
+    c.model = ml_collections.ConfigDict(dict(vision={"cpu": "tiny", "gpu": "small", "paper": "paper"}[preset],
+                                             lm="small" if big else "expert"))
+    # The expert's prompt (agents.expert.ExpertSpec): the intro lists every receptacle, so ~150 tokens
+    c.expert = ml_collections.ConfigDict(dict(prompt_len=192, plan_len=96, memory_len=48, feedback_len=12,
+                                              memory_plan_len=32, max_candidates=8, replan_steps=12))
+    # Stage A: the expert's prior from the searching expert's plans (agents.corpus.alfworld_corpus).
+    c.stage_a = ml_collections.ConfigDict(dict(num_envs=512 if big else 64, num_steps=30, epsilon=0.2,
+                                               steps=3000 if big else 300, batch_size=64 if big else 16,
+                                               learning_rate=2e-3, warmup_steps=20))
+    # Stage B: captions of the egocentric image with the text observation; stage C: cloning the expert. (Stages B,
+    # C and the evaluation share one compiled rollout: keep num_envs equal and num_steps = env.max_steps.)
+    c.stage_b = ml_collections.ConfigDict(dict(steps=1000 if big else 60, batch_size=64 if big else 16,
+                                               num_envs=64 if big else 16, num_steps=30, learning_rate=1e-3,
+                                               vqa_scenes=0, vqa_per_scene=0, vqa_steps=0))
+    c.stage_c = ml_collections.ConfigDict(dict(steps=1000 if big else 100, batch_size=64 if big else 16,
+                                               num_envs=64 if big else 16, num_steps=30, learning_rate=1e-3,
+                                               trainable="projection"))
+    # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys; horizon: commands per training episode.
+    c.emac = ml_collections.ConfigDict(dict(
+        iterations=10 if big else 3, num_envs=64 if big else 4, horizon=30 if big else 12, epochs=2,
+        batch_size=64 if big else 16, num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1,
+        learning_rate=1e-3, warmup_steps=2, history_len=2, lora_steps=4, lora_lr=1e-3,
+    ))
+    c.eval = ml_collections.ConfigDict(dict(text_expert=True, gif=True))
+    # rows: EMAC+, w/ CE loss, w/o LLM re-planning (no Eq. 3 fine-tune); the BC start and the text-only expert are
+    # evaluated beside them
+    c.rows = ("emac", "ce", "frozen_llm")
+    return c
+
+
+def eval_split(config) -> str:
+    """The split the table is on: config.data.eval_split, or with "auto" valid_unseen when $ALFWORLD_DATA has it,
+    else valid_seen."""
+    s = config.data.eval_split
+    if s != "auto":
+        return s
+    root = os.environ.get("ALFWORLD_DATA", "")
+    return "valid_unseen" if os.path.isdir(os.path.join(root, "json_2.1.1", "valid_unseen")) else "valid_seen"

@@ -1,0 +1,209 @@
+"""The ALFWorld experiment's pieces: the stage-A corpus of the searching expert's plans, game sets split from one
+load, per-task-type scoring, rows grouped by loss, and `alfworld.main`'s glue with the compiled pipeline stubbed.
+
+The corpus test compiles one small vmapped program on real games (skipped without ALFWORLD_DATA); the rest compile
+nothing."""
+
+import dataclasses
+import json
+import os
+import re
+
+import jax
+import numpy as np
+import pytest
+
+DATA = os.environ.get("ALFWORLD_DATA")
+needs_data = pytest.mark.skipif(not DATA, reason="ALFWORLD_DATA is not set")
+
+
+@pytest.fixture(scope="module")
+def games():
+    from emac_jax.envs.alfworld import Limits, filtered_games, load_games
+    from emac_jax.envs.alfworld.data import balanced_games
+
+    return load_games(balanced_games(filtered_games(DATA, "valid_seen"), 6), Limits(image_size=64))
+
+
+@needs_data
+def test_alfworld_corpus_labels_are_the_searching_experts_plans(games):
+    from emac_jax.agents import expert as ex
+    from emac_jax.agents.corpus import alfworld_corpus
+    from emac_jax.agents.textworld import TextWorld
+    from emac_jax.envs.alfworld import AlfworldEnv
+    from emac_jax.envs.alfworld.reference import ReferenceGame
+
+    env = AlfworldEnv(games, render=False)
+    world = TextWorld.for_alfworld(games, max_steps=32)
+    spec = ex.ExpertSpec(world.space, prompt_len=160, plan_len=64, memory_len=32, feedback_len=8, memory_plan_len=24)
+    key = jax.random.key(3)
+    kw = dict(num_envs=3, num_steps=3, epsilon=0.0, plan_steps=6)
+    corpus, stats = alfworld_corpus(env, world, spec, key, return_stats=True, **kw)
+    again = alfworld_corpus(env, world, spec, key, **kw)
+    np.testing.assert_array_equal(corpus.tokens, again.tokens)  # deterministic by key
+    assert 0.0 <= stats["episodes_won"] <= 1.0
+    kinds = np.asarray(corpus.kind)
+    # every live state gives a plan row and an inadmissible-command replan row (epsilon 0: nothing else)
+    assert set(kinds.tolist()) <= {0, 1, 2} and (kinds == 2).sum() == (kinds < 2).sum() > 0
+    texts = []
+    for i in range(len(corpus)):
+        n = int(corpus.attention[i].sum())
+        m = np.asarray(corpus.loss_mask[i][:n])
+        prompt, target = world.decode(corpus.tokens[i][:n][~m]), world.decode(corpus.tokens[i][:n][m])
+        assert target.startswith("step ") and target.endswith("<eos>"), target
+        if kinds[i] == 2:
+            assert "Nothing happens." in prompt and prompt.endswith("<no> <replan>"), prompt
+        else:
+            assert prompt.endswith("<plan>") and target.startswith("step 1: "), (prompt, target)
+        texts.append((prompt, target))
+    # rows come per episode, per step: [plan, replan] (epsilon 0, no game is won in 3 commands)
+    assert kinds.tolist()[:2] == [0, 2] and len(corpus) == 2 * kw["num_envs"] * kw["num_steps"]
+    steps = lambda text: [c.strip() for c in re.split(r"step \d+: ", text.replace("<eos>", ""))[1:]]  # noqa: E731
+    # episode 0: its plans, played in the plain-Python engine (the twin's oracle), name admissible commands all
+    # the way, and the plan from step 1 is the plan from step 0 one command on (the expert follows its own plan)
+    ref = ReferenceGame(games.infos[stats["games"][0]])
+    ref.reset()
+    plan0 = steps(texts[0][1])
+    for cmd in plan0:
+        assert cmd in ref.admissible(), (cmd, ref.admissible())
+        ref.step(cmd)
+    assert len(plan0) == kw["plan_steps"] and steps(texts[2][1])[:-1] == plan0[1:]
+    # the replan after a bad command (the state unchanged) repeats the plan, numbered from the failed step
+    assert steps(texts[1][1]) == plan0 and texts[3][1].startswith("step 2: ")
+    for (prompt, _), k in zip(texts, kinds):
+        assert ("<fail> step 1:" in prompt) == (k == 1), prompt  # memory P's entry: step 0's bad command
+    with pytest.raises(ValueError, match="TextWorld.for_alfworld"):
+        alfworld_corpus(env, dataclasses.replace(world, templates=None), spec, key, **kw)
+
+
+@needs_data
+def test_game_subsets_share_the_vocab_and_match_the_full_set(games):
+    sub = games.subset([4, 1])
+    assert sub.vocab is games.vocab and sub.limits == games.limits and len(sub) == 2
+    assert [i.path for i in sub.infos] == [games.infos[4].path, games.infos[1].path]
+    for a, b in zip(jax.tree.leaves(sub.scenes), jax.tree.leaves(games.scenes)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[[4, 1]])
+    with pytest.raises(ValueError, match=r"indices must be in \[0, 6\)"):
+        games.subset([6])
+
+
+def test_balanced_cuts_and_task_types_of_generated_games():
+    from emac_jax.envs.alfworld.data import balanced_games, task_type_of
+
+    paths = [f"/d/valid_seen/{t}-Obj-{i}/trial_{i}/game.tw-pddl" for t in ("look_at_obj_in_light",
+                                                                            "pick_and_place_simple") for i in range(3)]
+    got = [task_type_of(p) for p in balanced_games(paths, 4)]
+    assert got == ["look_at_obj_in_light", "pick_and_place_simple"] * 2
+    assert balanced_games(paths, 0) == paths and balanced_games(paths, 99) == paths
+    assert task_type_of("/w/generated_games/pick_two_obj_and_place-gen-7/game.tw-pddl") == "pick_two_obj_and_place"
+
+
+def test_per_task_type_scores():
+    from emac_jax.experiments.alfworld import per_type
+
+    out = per_type(["Pick", "Pick", "Look"], np.array([True, False, True]), np.array([10, 30, 4]))
+    assert out["Pick"] == 50.0 and out["Look"] == 100.0 and out["avg"] == pytest.approx(200 / 3)
+    assert out["Pick/steps"] == 20.0 and out["avg/steps"] == pytest.approx(44 / 3)
+    assert np.isnan(out["Heat"]) and np.isnan(out["Heat/steps"])
+
+
+def test_run_rows_groups_rows_by_loss_and_keeps_row_order(monkeypatch):
+    """The CE row is a second compiled program (the loss is static): run_rows runs one group per loss and hands
+    back the state and history in row_members' order."""
+    import ml_collections
+
+    from emac_jax.experiments import _tabletop as tt
+
+    calls = []
+
+    def run_members(c, envs, models, lm, pi_ref, workdir, members, *, resume, subdir="emac", loss=None):
+        calls.append((loss, subdir, [m["label"] for m in members]))
+        vals = np.array([10.0 * len(calls) + i for i in range(len(members))])
+        return {"x": vals}, [{"iteration": 0, "success": vals, "time_s": 1.0}]
+
+    monkeypatch.setattr(tt, "run_members", run_members)
+    cfg = ml_collections.ConfigDict(dict(rows=("emac", "ce", "frozen_llm"), seeds=2))
+    state, history, labels = tt.run_rows(cfg, None, None, None, None, "w")
+    assert calls == [("dpo", "emac", ["emac", "emac", "frozen_llm", "frozen_llm"]), ("ce", "emac_ce", ["ce", "ce"])]
+    assert labels == [("emac", 0), ("emac", 1), ("ce", 0), ("ce", 1), ("frozen_llm", 0), ("frozen_llm", 1)]
+    np.testing.assert_array_equal(state["x"], [10, 11, 20, 21, 12, 13])
+    np.testing.assert_array_equal(history[0]["success"], [10, 11, 20, 21, 12, 13])
+    assert history[0]["time_s"] == 1.0
+
+
+@needs_data
+def test_alfworld_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
+    """alfworld.main end to end with the compiled stages replaced by stand-ins: the games loaded and split, the
+    rows, pi_ref and the text expert in both tables, the paper's rows beside ours, the files written."""
+    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import alfworld
+    from emac_jax.experiments.configs import alfworld as configs
+
+    seen = {}
+
+    def build_stage_a(c, envs, models, w, *, corpus_fn, data_key):
+        seen["train"] = len(data_key)
+        return "lm", {}
+
+    def evaluate(c, envs, models, ps, games, keep_frames):
+        seen["sets"] = {k: alfworld.task_types(g) for k, g in games.evals.items()}
+        res = [{f"{k}/{col}": (10.0 if p == "pi_ref" else float(p)) for k in games.evals for col in alfworld.COLUMNS}
+               for p in ps]
+        for r in res:
+            r.update({f"{k}/{col}/steps": 30.0 for k in games.evals for col in alfworld.COLUMNS})
+        return res, {"Pick": (np.zeros((3, 64, 64, 3), np.uint8), np.array([True, True, False]))}
+
+    monkeypatch.setattr(tt, "build_models", lambda c, e: "models")
+    monkeypatch.setattr(tt, "build_stage_a", build_stage_a)
+    monkeypatch.setattr(tt, "build_vision", lambda c, e, m, lm, w: ("pi_ref", {}))
+    monkeypatch.setattr(tt, "run_rows", lambda c, e, m, lm, pi, w, resume: (
+        [50.0, 60.0, 70.0], [], [("emac", 0), ("ce", 0), ("frozen_llm", 0)]))
+    monkeypatch.setattr(tt, "params_of", lambda state, j: state[j])
+    monkeypatch.setattr(alfworld, "evaluate", evaluate)
+    monkeypatch.setattr(alfworld, "evaluate_text_expert", lambda c, e, m, lm, g: {
+        f"{k}/{col}{s}": 5.0 for k in g.evals for col in alfworld.COLUMNS for s in ("", "/steps")})
+    monkeypatch.setenv("EMAC_JAX_CACHE", "0")
+    cfg = configs.get_config("cpu")
+    cfg.data.max_train_games, cfg.data.max_eval_games, cfg.data.generated_per_type = 6, 6, 1
+    data = alfworld.main(cfg, tmp_path, False)
+    split = configs.eval_split(cfg)
+    assert seen["train"] == 6 and data["games"] == {"train": 6, split: 6, "generated": 6}
+    assert sorted(seen["sets"]["generated"]) == sorted(alfworld.TYPES.values())  # one generated game per type
+    assert len(set(seen["sets"][split])) == 6  # the balanced cut: one game of each type
+    assert data["results"]["EMAC+ w/ CE loss"][0][f"{split}/avg"] == 60.0
+    table = (tmp_path / "table.md").read_text()
+    assert "| EMAC+ (paper) | 88.0 | 79.0 | 93.0 | 90.0 | 90.0 | 88.0 | 74.0 |" in table
+    assert "| text-only expert M_l (stage A) (ours) | 5.0 |" in table
+    assert "| BC-only VLM (pi_ref) (ours) | 10.0 |" in table
+    assert "generated games" in table and f"ours here are on {split}" in table or split == "valid_unseen"
+    for name in ("table.json", "curves.png", "episode_pick.gif", "config.json"):
+        assert (tmp_path / name).exists(), name
+    assert json.loads((tmp_path / "table.json").read_text())["eval_split"] == split
+
+
+def test_alfworld_bad_input_fails_before_anything_compiles(tmp_path, monkeypatch):
+    from emac_jax.experiments import alfworld
+    from emac_jax.experiments.configs import alfworld as configs
+
+    cfg = configs.get_config("cpu")
+    cfg.rows = ("emac", "bogus")
+    with pytest.raises(ValueError, match="unknown row 'bogus'"):
+        alfworld.main(cfg, tmp_path, False)
+    monkeypatch.delenv("ALFWORLD_DATA", raising=False)
+    with pytest.raises(ValueError, match="set ALFWORLD_DATA"):
+        alfworld.main(configs.get_config("cpu"), tmp_path, False)
+    with pytest.raises(ValueError, match="unknown preset"):
+        configs.get_config("laptop")
+
+
+def test_rollout_from_given_start_states_checks_their_count():
+    import types
+
+    import jax.numpy as jnp
+
+    from emac_jax.train import stages
+
+    states = types.SimpleNamespace(obs=jnp.zeros((2, 1)))
+    with pytest.raises(ValueError, match="init_state holds 2 environments but num_envs=3"):
+        stages.rollout(None, None, None, None, jax.random.key(0), jnp.int32(2), num_envs=3, num_steps=1,
+                       init_state=states)
