@@ -110,3 +110,16 @@ def test_off_without_the_persistent_cache():
     assert ahead.wait("f") is False and not ahead.errors
     ahead.close()
     assert not CompileAhead.start(enabled=False).enabled
+
+
+def test_take_hands_over_a_result_only_for_the_key_it_was_compiled_for(persistent_cache):
+    ahead = CompileAhead.start()
+    ahead.submit("a", lambda: "compiled a", key=("config", 1))
+    ahead.submit("b", lambda: "compiled b", key=("config", 1))
+    _finished(ahead, "a")
+    _finished(ahead, "b")
+    assert ahead.take("a", ("config", 1)) == "compiled a"
+    assert ahead.take("a", ("config", 1)) is None  # handed over once
+    assert ahead.take("b", ("config", 2)) is None and "b" not in ahead.results  # another config's program
+    assert ahead.take("never submitted") is None
+    ahead.close()

@@ -122,7 +122,7 @@ def test_run_rows_groups_rows_by_loss_and_keeps_row_order(monkeypatch):
         return {"x": vals}, [{"iteration": 0, "success": vals, "time_s": 1.0}]
 
     monkeypatch.setattr(tt, "run_members", run_members)
-    cfg = ml_collections.ConfigDict(dict(rows=("emac", "ce", "frozen_llm"), seeds=2))
+    cfg = ml_collections.ConfigDict(dict(rows=("emac", "ce", "frozen_llm"), seeds=2, emac=dict()))
     state, history, labels = tt.run_rows(cfg, None, None, None, None, "w")
     assert calls == [("dpo", "emac", ["emac", "emac", "frozen_llm", "frozen_llm"]), ("ce", "emac_ce", ["ce", "ce"])]
     assert labels == [("emac", 0), ("emac", 1), ("ce", 0), ("ce", 1), ("frozen_llm", 0), ("frozen_llm", 1)]

@@ -54,19 +54,21 @@ class CompileAhead:
         self._jobs: dict[str, concurrent.futures.Future] = {}
         self.seconds: dict[str, float] = {}  # compile time of each finished job
         self.errors: dict[str, BaseException] = {}
+        self.keys: dict[str, object] = {}  # what each job was submitted for (`submit(key=...)`)
 
     @classmethod
     def start(cls, enabled: bool = True) -> "CompileAhead":
         """A worker when `enabled` and the persistent cache is on; otherwise one whose jobs are never run."""
         return cls(enabled and cache_enabled())
 
-    def submit(self, name: str, job: Callable[[], object]) -> None:
+    def submit(self, name: str, job: Callable[[], object], *, key: object = None) -> None:
         """Queues `job()` (it should lower and compile, e.g. `jitted.lower(*shapes).compile()`) under `name`; what
-        it returns is kept in `results[name]`."""
+        it returns is kept in `results[name]`. `key`: what the program was compiled for (see `take`)."""
         if not self.enabled:
             return
         if name in self._jobs:
             raise ValueError(f"CompileAhead.submit: a job named {name!r} was already submitted.")
+        self.keys[name] = key
 
         fut: concurrent.futures.Future = concurrent.futures.Future()
         self._jobs[name] = fut
@@ -109,6 +111,14 @@ class CompileAhead:
                   file=sys.stderr, flush=True)
             return False
         return True
+
+    def take(self, name: str, key: object = None):
+        """What job `name` returned (e.g. its `Compiled`), once it is done, if it compiled and was submitted with this
+        `key`; else None (the caller compiles its program itself). The result is handed over once."""
+        if not self.wait(name):
+            return None
+        out = self.results.pop(name, None)
+        return out if self.keys.pop(name, None) == key else None
 
     def close(self) -> None:
         """Cancels the jobs not started and waits for the running one."""

@@ -296,19 +296,25 @@ def emac_cfg(config, loss: str | None = None):
                        lora_steps=e.lora_steps, lora_lr=e.lora_lr, loss=loss, **extra)
 
 
+def row_loss(config, row: str) -> str:
+    """The loss a row trains with: its own (`ROWS[row]["loss"]`, e.g. the CE row's), else `config.emac.loss`, else
+    DPO."""
+    return ROWS.get(row, {}).get("loss") or config.emac.get("loss", "dpo")
+
+
 def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, resume: bool = False):
     """EMAC+ for every row x seed, one vmapped program per loss (`ROWS[row]["loss"]`: DPO unless "ce"); returns
     (stacked EmacState [R * S] in row order, history, labels)."""
     members = row_members(config)
-    losses = list(dict.fromkeys(ROWS[m["row"]].get("loss", "dpo") for m in members if m["row"] in ROWS))
+    losses = list(dict.fromkeys(row_loss(config, m["row"]) for m in members))
     if len(losses) <= 1:
-        extra = {"loss": losses[0]} if losses and losses[0] != "dpo" else {}
+        extra = {"loss": losses[0]} if losses and losses[0] != config.emac.get("loss", "dpo") else {}
         state, history = run_members(config, envs, models, lm_params, pi_ref, workdir, members, resume=resume,
                                      **extra)
         return state, history, [(m["row"], m["seed"]) for m in members]
     states, histories, order = [], [], []
     for loss in losses:
-        group = [m for m in members if ROWS[m["row"]].get("loss", "dpo") == loss]
+        group = [m for m in members if row_loss(config, m["row"]) == loss]
         st, hist = run_members(config, envs, models, lm_params, pi_ref, workdir, group, resume=resume, loss=loss,
                                subdir="emac" if loss == "dpo" else f"emac_{loss}")
         states.append(st)
@@ -331,8 +337,8 @@ def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, 
     jstep, make_state = members_program(config, envs, models, lm_params, pi_ref, members, loss=loss)
     stacked = make_state()
     names = list(dict.fromkeys(m["label"] for m in members))
-    ahead_for = (config_to_dict(config), members)  # the program compiled ahead is this config's and members'
-    aot = _AHEAD.results.pop("emac", None) if _AHEAD.wait("emac") and _AHEAD.emac_for == ahead_for else None
+    # the program compiled ahead, if it is this config's, members' and loss's
+    aot = _AHEAD.take("emac", (config_to_dict(config), members, loss or config.emac.get("loss", "dpo")))
 
     def step_fn(state, key):
         # the executable compiled ahead (no second trace of the step: that alone took ~50 s here); should the state
@@ -393,7 +399,6 @@ def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, membe
 
 # ------------------------------------------------------------------------------------------ compiling ahead
 _AHEAD = CompileAhead(enabled=False)  # the jobs of the last build_pipeline (see compile_ahead)
-_AHEAD.emac_for = None
 
 
 def close_ahead() -> None:
@@ -427,7 +432,6 @@ def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
     global _AHEAD
     _AHEAD.close()
     _AHEAD = ahead = CompileAhead.start(bool(config.get("compile_ahead", False)))
-    ahead.emac_for = None
     if not ahead.enabled:
         return ahead
     key = jax.random.key(0)
@@ -444,17 +448,21 @@ def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
         ahead.submit(_vqa_job("id", b.vqa_scenes, b.vqa_per_scene),
                      lambda: vqa.compile_vqa_dataset(envs.train, b.vqa_scenes, b.vqa_per_scene))
 
+    # the EMAC+ program run_rows runs first: its first loss group's (all rows, unless one is trained with CE)
+    members = row_members(config)
+    loss = row_loss(config, members[0]["row"]) if members else config.emac.get("loss", "dpo")
+    members = [m for m in members if row_loss(config, m["row"]) == loss]
+
     def emac_job():
-        jstep, make_state = members_program(config, envs, models, lm, vlm, row_members(config))
+        jstep, make_state = members_program(config, envs, models, lm, vlm, members, loss=loss)
         return jstep.lower(jax.eval_shape(make_state, lm, vlm), key).compile()
 
-    ahead.emac_for = (config_to_dict(config), row_members(config))
-    ahead.submit("emac", emac_job)
+    ahead.submit("emac", emac_job, key=(config_to_dict(config), members, loss))
     if questions and _vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene) not in ahead:
         ahead.submit(_vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene),
                      lambda: vqa.compile_vqa_dataset(envs.train, ev.vqa_scenes, ev.vqa_per_scene))
     if envs.ood is not None:
-        ahead.submit("reset ood", lambda: stages._reset_batch.lower(envs.ood, key, num_envs=ev.num_envs).compile())
+        ahead.submit("reset ood", lambda: stages.compile_reset(envs.ood, num_envs=ev.num_envs))
         if questions:
             ahead.submit(_vqa_job("ood", ev.vqa_scenes, ev.vqa_per_scene),
                          lambda: vqa.compile_vqa_dataset(envs.ood, ev.vqa_scenes, ev.vqa_per_scene))

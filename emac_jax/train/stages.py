@@ -207,9 +207,15 @@ def compile_rollout(env, model: VLM, spec: pol.PolicySpec, params, *, num_envs: 
     start = env if init_env is None else init_env
     key = jax.random.key(0)
     state = jax.eval_shape(lambda k: _reset_batch(start, k, num_envs=num_envs), key)
-    _reset_batch.lower(start, key, num_envs=num_envs).compile()
+    compile_reset(start, num_envs=num_envs)
     _rollout_from.lower(env, model, spec, params, state, key, jnp.int32(0), num_steps=num_steps, greedy=greedy,
                         fallback=fallback).compile()
+
+
+def compile_reset(env, *, num_envs: int) -> None:
+    """Compiles the vmapped reset `rollout` starts from (e.g. of `init_env`) without running it (through the
+    persistent compilation cache, a later `rollout` then loads it)."""
+    _reset_batch.lower(env, jax.random.key(0), num_envs=num_envs).compile()
 
 
 @functools.partial(jax.jit, static_argnames=("env", "num_envs"))

@@ -14,17 +14,11 @@ import os
 
 import ml_collections
 
-PRESETS = ("cpu", "gpu", "paper")
+from emac_jax.experiments.configs import PRESETS, base_config  # noqa: F401 (PRESETS: the presets, re-exported)
 
 
 def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
-    if preset not in PRESETS:
-        raise ValueError(f"alfworld: unknown preset {preset!r}; valid: {', '.join(PRESETS)}.")
-    big = preset != "cpu"
-    c = ml_collections.ConfigDict()
-    c.preset = preset
-    c.seed = 0
-    c.seeds = 3 if big else 1  # EMAC+ runs per row, vmapped in one program
+    c, big = base_config("alfworld", preset)
     c.compile_ahead = False  # (the tabletop experiments' background compiler; not used here)
     # The games: EMAC+ trains on `train_split`; the table is on ALFWorld's 134 out-of-distribution games
     # (valid_unseen) when $ALFWORLD_DATA has them, else on valid_seen; plus `generated_per_type` new games of each

@@ -13,17 +13,11 @@ import os
 
 import ml_collections
 
-PRESETS = ("cpu", "gpu", "paper")
+from emac_jax.experiments.configs import PRESETS, base_config  # noqa: F401 (PRESETS: the presets, re-exported)
 
 
 def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
-    if preset not in PRESETS:
-        raise ValueError(f"rt1_tamp: unknown preset {preset!r}; valid: {', '.join(PRESETS)}.")
-    big = preset != "cpu"
-    c = ml_collections.ConfigDict()
-    c.preset = preset
-    c.seed = 0
-    c.seeds = 3 if big else 1  # EMAC+ runs per row, vmapped in one program
+    c, big = base_config("rt1_tamp", preset)
     # compile the programs of stages B, C, EMAC+ and the evaluation on a background thread while stage A runs
     # (through the persistent compilation cache: EMAC_JAX_CACHE=0 turns both off). On by default only with more
     # than 2 cores: on this project's 2-core CPU the compiling thread slowed the other stages as much as it saved
