@@ -179,16 +179,22 @@ def evaluate_text_expert(config, envs, models, lm_params, games: Games) -> dict:
                              commands_fn=lambda s: command_table(env, s))
         return traj.success, jnp.sum(traj.live).astype(jnp.int32)
 
+    from tqdm.auto import tqdm
+
     run = jax.jit(jax.vmap(one))
     out = {}
+    bar = tqdm(total=sum(-(-len(g) // size) for g in games.evals.values()), desc="text-only expert",
+               unit="rollout", dynamic_ncols=True)
     for name, gs in games.evals.items():
         won, steps = [], []
         for init, real in _chunks(env, gs, size):
             w, s = run(init, jax.random.split(jax.random.key(config.seed + 51), size))
             won.append(np.asarray(w)[:real]), steps.append(np.asarray(s)[:real])
+            bar.update(1)
         won, steps = np.concatenate(won), np.concatenate(steps)
         steps = np.where(won, steps, T)
         out.update({f"{name}/{k}": v for k, v in per_type(task_types(gs), won, steps).items()})
+    bar.close()
     return out
 
 
