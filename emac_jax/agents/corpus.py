@@ -369,9 +369,9 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
         ps = state.pipeline_state
         return tw.alfworld_command_tokens(world, ps.scene, ps.game, layout)
 
-    def impossible(k, state):
-        """A random inadmissible command that names something, and the observation the twin returns."""
-        _, cl = commands(state)
+    def impossible(k, state, cl):
+        """A random inadmissible command that names something (cl: the state's command lengths), and the
+        observation the twin returns."""
         bad = ~state.obs.admissible & (cl > 0)
         a = jax.random.categorical(k, jnp.where(bad, 0.0, -jnp.inf)).astype(jnp.int32)
         return a, env.step(state, a).obs, jnp.any(bad)
@@ -397,8 +397,8 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
         p, pn = ex.expert_prompt(spec, state.obs, mem)
         plan_r = ex.make_row(p, pn, target, tn, L)
         # an inadmissible command: the twin says "Nothing happens.", the state (and so the plan) is unchanged
-        a_bad, obs_bad, any_bad = impossible(ks[1], state)
         ct, cl = commands(state)
+        a_bad, obs_bad, any_bad = impossible(ks[1], state, cl)
         target_r, tn_r, kept_r = _alf_plan_tokens(world, toks, lens, t + 1, spec.plan_len)
         p, pn = ex.replan_prompt(spec, obs_bad, ct[a_bad], cl[a_bad], t, None)
         replan_r = ex.make_row(p, pn, target_r, tn_r, L)

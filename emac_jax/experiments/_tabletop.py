@@ -166,6 +166,15 @@ def write_outputs(workdir, text: str, data: dict, history, labels, *, title: str
     print(f"\nwrote {workdir}/" + ", ".join(written), flush=True)
 
 
+def results_by_row(labels, evals, row_names: dict) -> dict:
+    """`{table label: [one evaluation per seed]}` of `evaluate`'s list (the rows' members in `labels` order, then
+    pi_ref), the rows in order, pi_ref last."""
+    results = {}
+    for (row, _), e in zip(list(labels) + [("pi_ref", 0)], evals):
+        results.setdefault(row_names[row], []).append(e)
+    return results
+
+
 def run_one_table(name: str, config, workdir, resume: bool, *, domain: str, row_names: dict, columns, headers,
                   paper: dict, title: str, note, gifs, curves_title: str) -> dict:
     """An experiment with one table over in-distribution scenes (rt1_planning, rt1_manipulation): checks the domain,
@@ -188,9 +197,7 @@ def run_one_table(name: str, config, workdir, resume: bool, *, domain: str, row_
     params = [params_of(state, i) for i in range(len(labels))] + [pi_ref]
     evals, frames = evaluate(config, envs, models, params, keep_frames=True)
     close_ahead()
-    results = {}
-    for (row, _), e in zip(labels + [("pi_ref", 0)], evals):
-        results.setdefault(row_names[row], []).append(e)
+    results = results_by_row(labels, evals, row_names)
     cols = [f"id/{c}" for c in columns]
     ours = report.table_rows(results, cols)
     data = {"config": cfg_dict, "labels": labels, "results": results,
@@ -288,7 +295,7 @@ def emac_cfg(config, loss: str | None = None):
     """The EMAC+ step's config (`train.emac.emac_config`) of an experiment config; `config.emac.horizon` (skills or
     commands per episode) when set, else the env's own limit; `loss` (else `config.emac.loss`, else "dpo")."""
     e = config.emac
-    loss = loss or e.get("loss", "dpo")
+    loss = _loss(config, loss)
     extra = {"horizon": e.horizon} if e.get("horizon") is not None else {}
     return emac_config(num_envs=e.num_envs, iterations=e.iterations, epochs=e.epochs, batch_size=e.batch_size,
                        num_batches=e.num_batches, buffer_capacity=e.buffer_capacity, beta=e.beta,
@@ -296,10 +303,14 @@ def emac_cfg(config, loss: str | None = None):
                        lora_steps=e.lora_steps, lora_lr=e.lora_lr, loss=loss, **extra)
 
 
+def _loss(config, loss: str | None = None) -> str:
+    return loss or config.emac.get("loss", "dpo")
+
+
 def row_loss(config, row: str) -> str:
     """The loss a row trains with: its own (`ROWS[row]["loss"]`, e.g. the CE row's), else `config.emac.loss`, else
     DPO."""
-    return ROWS.get(row, {}).get("loss") or config.emac.get("loss", "dpo")
+    return _loss(config, ROWS.get(row, {}).get("loss"))
 
 
 def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, resume: bool = False):
@@ -308,9 +319,8 @@ def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, 
     members = row_members(config)
     losses = list(dict.fromkeys(row_loss(config, m["row"]) for m in members))
     if len(losses) <= 1:
-        extra = {"loss": losses[0]} if losses and losses[0] != config.emac.get("loss", "dpo") else {}
         state, history = run_members(config, envs, models, lm_params, pi_ref, workdir, members, resume=resume,
-                                     **extra)
+                                     loss=losses[0] if losses else None)
         return state, history, [(m["row"], m["seed"]) for m in members]
     states, histories, order = [], [], []
     for loss in losses:
@@ -338,7 +348,7 @@ def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, 
     stacked = make_state()
     names = list(dict.fromkeys(m["label"] for m in members))
     # the program compiled ahead, if it is this config's, members' and loss's
-    aot = _AHEAD.take("emac", (config_to_dict(config), members, loss or config.emac.get("loss", "dpo")))
+    aot = _AHEAD.take("emac", (config_to_dict(config), members, _loss(config, loss)))
 
     def step_fn(state, key):
         # the executable compiled ahead (no second trace of the step: that alone took ~50 s here); should the state
@@ -450,7 +460,7 @@ def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
 
     # the EMAC+ program run_rows runs first: its first loss group's (all rows, unless one is trained with CE)
     members = row_members(config)
-    loss = row_loss(config, members[0]["row"]) if members else config.emac.get("loss", "dpo")
+    loss = row_loss(config, members[0]["row"]) if members else _loss(config)
     members = [m for m in members if row_loss(config, m["row"]) == loss]
 
     def emac_job():

@@ -109,15 +109,15 @@ def task_types(games) -> list[str]:
     return [TYPES.get(task_type_of(i.path), task_type_of(i.path)) for i in games.infos]
 
 
-def _chunks(env, games, size: int):
-    """Start states of every game once, in chunks of `size` (the last padded with game 0): (states, real count)."""
-    reset = jax.jit(jax.vmap(env.reset_to))
-    n = len(games)
+def _chunks(env, games, size: int) -> list:
+    """Start states of every game once, in chunks of `size` (the last padded with game 0): [(states, real count)].
+    One compiled reset per env serves every set and chunk (the scenes are its arguments)."""
+    reset = env.__dict__.setdefault("_reset_games", jax.jit(jax.vmap(env.reset_to)))
+    n, out = len(games), []
     for lo in range(0, n, size):
-        idx = np.arange(lo, lo + size)
-        real = int(min(size, n - lo))
-        idx = np.where(idx < n, idx, 0)
-        yield reset(jax.tree.map(lambda x: x[jnp.asarray(idx)], games.scenes)), real
+        idx = np.where(np.arange(lo, lo + size) < n, np.arange(lo, lo + size), 0)
+        out.append((reset(jax.tree.map(lambda x: x[jnp.asarray(idx)], games.scenes)), int(min(size, n - lo))))
+    return out
 
 
 def per_type(types, won, steps) -> dict:
@@ -146,9 +146,10 @@ def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bo
     for name, gs in games.evals.items():
         types = task_types(gs)
         bar.set_postfix(games=name)
+        starts = _chunks(envs.train, gs, size)  # the same start states for every agent
         for i, p in enumerate(params_list):
             won, steps = [], []
-            for c, (init, real) in enumerate(_chunks(envs.train, gs, size)):
+            for c, (init, real) in enumerate(starts):
                 t = stages.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41),
                                    jnp.int32(stages.MODES["policy"]), num_envs=size, num_steps=T, init_state=init)
                 bar.update(1)
@@ -256,9 +257,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     state, history, labels = tt.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
     params = [tt.params_of(state, i) for i in range(len(labels))] + [pi_ref]
     evals, frames = evaluate(config, envs, models, params, games, keep_frames=True)
-    results = {}
-    for (row, _), e in zip(labels + [("pi_ref", 0)], evals):
-        results.setdefault(ROW_NAMES.get(row, row), []).append(e)
+    results = tt.results_by_row(labels, evals, ROW_NAMES)
     if config.eval.text_expert:
         results[ROW_NAMES["text_expert"]] = [evaluate_text_expert(config, envs, models, lm_params, games)]
     wall = time.perf_counter() - t_start

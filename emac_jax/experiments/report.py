@@ -12,6 +12,10 @@ from typing import Sequence
 
 import numpy as np
 
+# the row labels of the one-table tabletop experiments (rt1_planning, rt1_manipulation)
+ONE_TABLE_ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla: no LM pretraining)", "frozen_llm": "EMAC+ (frozen LLM)",
+                       "pi_ref": "BC start (pi_ref; the abla-1 setting)"}
+
 __all__ = ["mean_ci", "table_rows", "markdown_table", "write_table", "plot_curves", "write_gif"]
 
 # two-sided 97.5% quantiles of Student's t for 1..30 degrees of freedom

@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import pathlib
 
+from emac_jax.experiments.report import ONE_TABLE_ROW_NAMES
+
 PAPER = {  # Table 4 of the paper, as %: failure detection, affordance (skill success is not reported there)
     "EMAC+": (88.0, 94.0, None),
     "EMAC+ (abla-1: pre-trained, no task fine-tuning, frozen LLM)": (70.0, 64.0, None),
     "EMAC+ (abla-2: pre-trained, no task fine-tuning, LLM not frozen)": (72.0, 59.0, None),
 }
-ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla: no LM pretraining)", "frozen_llm": "EMAC+ (frozen LLM)",
-             "pi_ref": "BC start (pi_ref; the abla-1 setting)"}
+ROW_NAMES = ONE_TABLE_ROW_NAMES
 COLUMNS = ("failure_detection", "affordance", "skill")
 HEADERS = ("failure detection (%)", "affordance (%)", "skill success (%)")
 

@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import pathlib
 
+from emac_jax.experiments.report import ONE_TABLE_ROW_NAMES
+
 PAPER = {  # Table 3 of the paper: success (%) on tasks 1, 2, 3
     "EMAC+": (60.0, 42.5, 30.2),
     "EMAC+ (abla-1: pre-trained, no task fine-tuning, frozen LLM)": (20.0, 10.2, 12.4),
     "EMAC+ (abla-2: pre-trained, no task fine-tuning, LLM not frozen)": (30.0, 14.8, 22.6),
 }
-ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla: no LM pretraining)", "frozen_llm": "EMAC+ (frozen LLM)",
-             "pi_ref": "BC start (pi_ref; the abla-1 setting)"}
+ROW_NAMES = ONE_TABLE_ROW_NAMES
 COLUMNS = ("task1", "task2", "task3")
 HEADERS = ("task 1 (%)", "task 2 (%)", "task 3 (%)")
 

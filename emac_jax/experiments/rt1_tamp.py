@@ -37,12 +37,8 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
 
     params = [tt.params_of(state, i) for i in range(len(labels))] + [pi_ref]
     evals, frames = tt.evaluate(config, envs, models, params, keep_frames=True)
-    evals, ref_eval = evals[:-1], evals[-1]
     tt.close_ahead()
-    results = {}
-    for (row, _), e in zip(labels, evals):
-        results.setdefault(ROW_NAMES[row], []).append(e)
-    results[ROW_NAMES["pi_ref"]] = [ref_eval]
+    results = tt.results_by_row(labels, evals, ROW_NAMES)
     md, data = [], {"config": cfg_dict, "labels": labels, "results": results}
     for split, title in (("id", "in distribution (3-5 blocks)"), ("ood", "out of distribution (6-8 blocks)")):
         cols = [f"{split}/{c}" for c in COLUMNS]

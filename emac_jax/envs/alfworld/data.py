@@ -51,11 +51,8 @@ def task_type_of(path: str) -> str:
     `pick_and_place_simple`) or, for the generator's games (`<folder>/<type>-gen-<seed>/game.tw-pddl`), of its
     own folder."""
     parent = os.path.dirname(path)
-    for folder in (os.path.dirname(parent), parent):
-        prefix = os.path.basename(folder).split("-")[0]
-        if prefix in TASK_TYPES:
-            return prefix
-    return os.path.basename(os.path.dirname(parent)).split("-")[0]
+    task, own = (os.path.basename(f).split("-")[0] for f in (os.path.dirname(parent), parent))
+    return own if task not in TASK_TYPES and own in TASK_TYPES else task
 
 
 def balanced_games(paths, n: int) -> list[str]:

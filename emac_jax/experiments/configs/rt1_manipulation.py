@@ -11,16 +11,11 @@ open / close the drawer, place upright, knock over). There is one scene distribu
 
 from __future__ import annotations
 
-from emac_jax.experiments.configs import rt1_tamp
-
-PRESETS = rt1_tamp.PRESETS
+from emac_jax.experiments.configs import PRESETS, from_rt1_tamp  # noqa: F401 (PRESETS: the presets, re-exported)
 
 
 def get_config(preset: str = "cpu"):
-    if preset not in PRESETS:
-        raise ValueError(f"rt1_manipulation: unknown preset {preset!r}; valid: {', '.join(PRESETS)}.")
-    c = rt1_tamp.get_config(preset)
-    big = preset != "cpu"
+    c, big = from_rt1_tamp("rt1_manipulation", preset)
     with c.unlocked():
         c.env.domain = "manipulation"
         c.env.num_objects = 5

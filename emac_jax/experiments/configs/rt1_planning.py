@@ -16,16 +16,11 @@ There is one scene distribution (`env.ood_objects` is None).
 
 from __future__ import annotations
 
-from emac_jax.experiments.configs import rt1_tamp
-
-PRESETS = rt1_tamp.PRESETS
+from emac_jax.experiments.configs import PRESETS, from_rt1_tamp  # noqa: F401 (PRESETS: the presets, re-exported)
 
 
 def get_config(preset: str = "cpu"):
-    if preset not in PRESETS:
-        raise ValueError(f"rt1_planning: unknown preset {preset!r}; valid: {', '.join(PRESETS)}.")
-    c = rt1_tamp.get_config(preset)
-    big = preset != "cpu"
+    c, big = from_rt1_tamp("rt1_planning", preset)
     blocks = 8 if big else 4
     skills = 16 if big else 8
     with c.unlocked():
