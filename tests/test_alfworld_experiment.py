@@ -35,7 +35,8 @@ def test_alfworld_corpus_labels_are_the_searching_experts_plans(games):
 
     env = AlfworldEnv(games, render=False)
     world = TextWorld.for_alfworld(games, max_steps=32)
-    spec = ex.ExpertSpec(world.space, prompt_len=160, plan_len=64, memory_len=32, feedback_len=8, memory_plan_len=24)
+    spec = ex.ExpertSpec(world.space, prompt_len=192, plan_len=64, memory_len=32, feedback_len=8, memory_plan_len=24,
+                         history_len=2)
     key = jax.random.key(3)
     kw = dict(num_envs=3, num_steps=3, epsilon=0.0, plan_steps=6)
     corpus, stats = alfworld_corpus(env, world, spec, key, return_stats=True, **kw)
@@ -72,6 +73,11 @@ def test_alfworld_corpus_labels_are_the_searching_experts_plans(games):
     assert steps(texts[1][1]) == plan0 and texts[3][1].startswith("step 2: ")
     for (prompt, _), k in zip(texts, kinds):
         assert ("<fail> step 1:" in prompt) == (k == 1), prompt  # memory P's entry: step 0's bad command
+    # the prompts show the commands taken so far (history_len=2), the replan's before the failed command
+    hist = lambda t: " ".join(["<hist>"] + [f"step {i + 1}: {c}" for i, c in enumerate(plan0[max(t - 2, 0):t])])
+    for t in range(kw["num_steps"]):
+        assert hist(t) + " <obs> " in texts[2 * t][0], (t, texts[2 * t][0])
+        assert hist(t) + " <act> " in texts[2 * t + 1][0], (t, texts[2 * t + 1][0])
     with pytest.raises(ValueError, match="TextWorld.for_alfworld"):
         alfworld_corpus(env, dataclasses.replace(world, templates=None), spec, key, **kw)
 

@@ -102,6 +102,54 @@ def test_next_action_admissible_deterministic_jit(setup, starts):
     assert np.asarray(greedy(starts.obs, keys)[0]).tolist() == loop  # vmap == a loop of single calls
 
 
+
+def test_history_in_prompts_run_expert_and_retrospect(setup, starts):
+    """ExpertSpec.history_len > 0: the prompts show the episode's newest commands (`<hist> step 1: ...`), the same
+    history whether it is kept step by step (run_expert) or read back from a trajectory (history_before)."""
+    from emac_jax.agents.tokens import push_history
+
+    world, _, model, params, env = setup
+    spec = ex.ExpertSpec(world.space, prompt_len=80, plan_len=40, memory_len=24, feedback_len=6, memory_plan_len=16,
+                         max_candidates=8, replan_steps=4, history_len=2)
+    ct, _ = world.commands()
+    obs = jax.tree.map(lambda x: x[0], starts.obs)
+    text = lambda t: world.decode(np.asarray(t[0])[: int(t[1])])  # noqa: E731
+    assert " <mem> <hist> <obs> you are in room 0 " in text(ex.expert_prompt(spec, obs, None, None))
+    hist = (jnp.zeros((3, ct.shape[1]), jnp.int32), jnp.int32(0))
+    for a in (N, N + 1, 2):  # three commands; the prompt shows the newest two, renumbered from 1
+        hist = push_history(*hist, ct[a])
+    cmd = lambda a: world.decode(ct[a])  # noqa: E731
+    shown = text(ex.expert_prompt(spec, obs, None, hist))
+    assert f" <mem> <hist> step 1: {cmd(N + 1)} step 2: {cmd(2)} <obs> " in shown, shown
+    # history_before reads the same rows back from a trajectory's commands
+    cmds = ct[jnp.array([N, N + 1, 2, 3])]
+    rows, n = ex.history_before(cmds, 3, 2)
+    assert int(n) == 2 and [world.decode(r) for r in rows] == [cmd(N + 1), cmd(2)]
+    rows, n = ex.history_before(cmds, 1, 2)
+    assert int(n) == 1 and world.decode(rows[0]) == cmd(N) and not np.any(rows[1])
+    assert "<hist> <act> step 1:" in text(ex.replan_prompt(spec, obs, ct[N], 3, 0, None, ex.history_before(cmds, 0, 2)))
+    # run_expert's step t acts on history_before(its own commands, t): one greedy action per step, same as alone
+    s0 = jax.tree.map(lambda x: x[1], starts)
+    T = 4
+    traj = jax.jit(lambda k: ex.run_expert(model, params, None, spec, world, env.step, s0, None, k, T))(
+        jax.random.key(0))
+    done = ex.trajectory_commands(world, traj)
+    act = jax.jit(lambda o, h: ex.next_action(model, params, None, spec, world, o, None, jax.random.key(0),
+                                              history=h)[0])
+    for t in range(T):
+        if bool(traj.live[t]):
+            st = jax.tree.map(lambda x: x[t], traj.states)
+            assert int(act(st.obs, ex.history_before(done, t, 2))) == int(traj.actions[t]), t
+    # retrospect's Eq. 3 row: the plan prompt after the failing step shows the commands up to and including it
+    r = jax.jit(lambda: ex.retrospect(model, params, None, spec, world, env.step, traj, None, jax.random.key(1)))()
+    t = int(r.fail_step)
+    n = int(r.attention.sum())
+    prompt = world.decode(np.asarray(r.tokens)[:n][~np.asarray(r.plan_mask)[:n]])
+    shown = [world.decode(c) for c in np.asarray(done)[max(t + 1 - 2, 0): t + 1]]
+    assert "<hist> " + " ".join(f"step {i + 1}: {c}" for i, c in enumerate(shown)) + " <obs>" in prompt, prompt
+    with pytest.raises(ValueError, match="history_len=99"):
+        ex.ExpertSpec(world.space, history_len=99)
+
 def test_plan_sampling_is_seeded(setup, starts):
     world, spec, model, params, _ = setup
     obs = jax.tree.map(lambda x: x[1], starts.obs)

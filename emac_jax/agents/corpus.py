@@ -27,7 +27,8 @@ object, so its plans search), with probability `epsilon` a random admissible com
 visited state is the searching expert's plan from there (its knowledge so far included), rolled forward in the twin
 until the game is won or `plan_steps` commands, each command spelled with the command table of the state it is
 taken in. Failure rows: at every state one inadmissible command (the twin answers `Nothing happens.`, the state is
-unchanged) followed by the replan.
+unchanged) followed by the replan. With `spec.history_len > 0` every prompt shows the episode's commands so far
+(`expert.history_section`), as the expert reads them when it acts (`expert.run_expert`).
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from emac_jax.agents import expert as ex
 from emac_jax.agents import textworld as tw
 from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import MemoryEntries
+from emac_jax.agents.tokens import push_history
 
 __all__ = ["Corpus", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus", "tamp_corpus", "alfworld_corpus",
            "alfworld_plan", "CORPUS_DOMAINS"]
@@ -307,6 +309,10 @@ def skill_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_env
                          f"{', '.join(CORPUS_DOMAINS)} (make_skill_env(domain) with one of them).")
     if world.command_tokens is None or world.num_actions != senv.num_actions:
         raise ValueError("skill_corpus: `world` is not this env's TextWorld; use TextWorld.for_tabletop(senv).")
+    if spec.history_len:
+        raise ValueError(f"skill_corpus: spec.history_len={spec.history_len}, but the tabletop corpora have no "
+                         "command history (their text worlds are Markov: `describe` states the whole scene); use "
+                         "ExpertSpec(history_len=0).")
     ck = (id(senv), world, spec, num_steps, epsilon, extra_tasks, memory_prob, plan_steps)
     fn = _JIT.get(ck)
     if fn is None:
@@ -386,7 +392,7 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
                              plan=jnp.zeros((c, spec.memory_plan_len), jnp.int32), mask=jnp.arange(c) == 0)
 
     def body(carry, xs):
-        state, search, entries = carry
+        state, search, entries, hist = carry
         t, k = xs
         ks = jax.random.split(k, 4)
         live = state.done == 0
@@ -394,13 +400,13 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
         mem = jax.tree.map(lambda m: jnp.where(use_mem, m, jnp.zeros_like(m)), entries)
         toks, lens, _ = alfworld_plan(env, world, state, search, plan_steps)
         target, tn, kept = _alf_plan_tokens(world, toks, lens, 1, spec.plan_len)
-        p, pn = ex.expert_prompt(spec, state.obs, mem)
+        p, pn = ex.expert_prompt(spec, state.obs, mem, hist)
         plan_r = ex.make_row(p, pn, target, tn, L)
         # an inadmissible command: the twin says "Nothing happens.", the state (and so the plan) is unchanged
         ct, cl = commands(state)
         a_bad, obs_bad, any_bad = impossible(ks[1], state, cl)
         target_r, tn_r, kept_r = _alf_plan_tokens(world, toks, lens, t + 1, spec.plan_len)
-        p, pn = ex.replan_prompt(spec, obs_bad, ct[a_bad], cl[a_bad], t, None)
+        p, pn = ex.replan_prompt(spec, obs_bad, ct[a_bad], cl[a_bad], t, None, hist)
         replan_r = ex.make_row(p, pn, target_r, tn_r, L)
         first = entries.replace(
             feedback=entries.feedback.at[0].set(tw.feedback_tokens(world, obs_bad.text, obs_bad.text_len,
@@ -415,13 +421,15 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
         act = jnp.where((jax.random.uniform(ks[3]) < epsilon) & jnp.any(ok), rand, e_act)
         nxt = env.step(state, act)
         state = jax.tree.map(lambda a, b: jnp.where(live, a, b), nxt, state)
+        hist = jax.tree.map(lambda a, b: jnp.where(live, a, b), push_history(*hist, ct[act]), hist)
         rows = jax.tree.map(lambda *x: jnp.stack(x), plan_r, replan_r)
         valid = jnp.stack([live & (kept > 0), live & any_bad & (kept_r > 0)])
         kinds = jnp.stack([jnp.where(use_mem, 1, 0), jnp.int32(2)])
-        return (state, search, entries), (rows, valid, kinds, state.done > 0)
+        return (state, search, entries, hist), (rows, valid, kinds, state.done > 0)
 
-    _, (rows, ok, kinds, won) = jax.lax.scan(body, (s0, c0, entries0), (jnp.arange(num_steps),
-                                                                          jax.random.split(k_run, num_steps)))
+    hist0 = (jnp.zeros((spec.history_len, world.max_command_len), jnp.int32), jnp.int32(0))
+    _, (rows, ok, kinds, won) = jax.lax.scan(body, (s0, c0, entries0, hist0),
+                                             (jnp.arange(num_steps), jax.random.split(k_run, num_steps)))
     return rows, ok, kinds, (won[-1], s0.info["game"])
 
 

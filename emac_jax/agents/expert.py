@@ -3,17 +3,23 @@
 Every function is written for one environment (vmap over environments); the model, the `ExpertSpec` and the
 `TextWorld` are static. Prompts follow the paper's plan format in the LM's `TokenSpace`:
 
-    plan:    <bos> <task> TASK <mem> MEMORY <obs> OBSERVATION <plan>          -> step 1: CMD step 2: CMD ... <eos>
-    replan:  <bos> <task> TASK <mem> MEMORY <act> step k: CMD <feedback> OBSERVATION <no> <replan>
-                                                                                -> step k: CMD step k+1: ... <eos>
+    plan:    <bos> <task> TASK <mem> MEMORY [HISTORY] <obs> OBSERVATION <plan>
+                                                                  -> step 1: CMD step 2: CMD ... <eos>
+    replan:  <bos> <task> TASK <mem> MEMORY [HISTORY] <act> step k: CMD <feedback> OBSERVATION <no> <replan>
+                                                                  -> step k: CMD step k+1: ... <eos>
     memory entry (oldest first, newest kept when the section is full): <fail> step k: FEEDBACK <replan> PLAN
+    HISTORY (when ExpertSpec.history_len > 0): <hist> step 1: CMD ... step h: CMD, the episode's last h commands
+
+(The history is ReAct's "the interaction so far", commands only: the tabletop text worlds are Markov (`describe`
+states the whole scene), ALFWorld is partially observable, so its expert reads which receptacles it has visited.)
 
 (`<no>` answers the appendix's "Was the planned action executed successfully?"; the observation after the failed
 step carries the environment's feedback line and the state.) Functions:
 
-    expert_prompt(spec, obs, memory_entries) -> (int32[P], int32[])
+    expert_prompt(spec, obs, memory_entries, history=None) -> (int32[P], int32[])
     plan(model, params, adapters, spec, obs, memory_entries, key, beam_size=1) -> int32[plan_len]
-    next_action(model, params, adapters, spec, world, obs, memory_entries, key) -> (int32[], int32[K])
+    next_action(model, params, adapters, spec, world, obs, memory_entries, key, history=None)
+                                                      -> (int32[], int32[K])
     run_expert(...) -> Trajectory                     # the expert acting in its text world (lax.scan)
     retrospect(...) -> Retrospection                  # first failing step, replan, verify it by execution
     push_retrospection(memory, task_ids, retro); retro_batch(retro) -> PlanBatch   # P and Eq. 3's batch
@@ -43,7 +49,7 @@ from flax import struct
 from emac_jax.agents import textworld as tw
 from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import Memory, MemoryEntries, push
-from emac_jax.agents.tokens import TokenSpace, pack
+from emac_jax.agents.tokens import TokenSpace, history_pieces, pack, push_history
 from emac_jax.envs.core import Observation
 from emac_jax.lora import with_lora
 from emac_jax.nn.decoder import DecoderLM
@@ -51,7 +57,8 @@ from emac_jax.nn.generate import beam_search, lm_prefill, sample
 
 __all__ = ["ExpertSpec", "expert_prompt", "replan_prompt", "memory_section", "make_row", "plan", "next_action",
            "score_commands", "Trajectory", "run_expert", "Retrospection", "retrospect", "push_retrospection",
-           "retro_batch", "empty_entries", "plan_text", "fallback_candidates"]
+           "retro_batch", "empty_entries", "plan_text", "fallback_candidates", "history_section",
+           "trajectory_commands", "history_before"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +70,8 @@ class ExpertSpec:
       memory_len: tokens of the prompt's memory section. feedback_len / memory_plan_len: Lf / Lp of `Memory`.
       capacity: memory entries per task. max_candidates: admissible commands scored when a step matches none.
       replan_steps: most steps of a replan executed to verify it.
+      history_len: past commands of the episode the prompts show (0: none, the tabletop default; ALFWorld needs
+        them, being partially observable). At most space.max_steps.
     """
 
     space: TokenSpace
@@ -74,6 +83,12 @@ class ExpertSpec:
     capacity: int = 3
     max_candidates: int = 32
     replan_steps: int = 8
+    history_len: int = 0
+
+    def __post_init__(self):
+        if not 0 <= self.history_len <= self.space.max_steps:
+            raise ValueError(f"ExpertSpec.history_len={self.history_len} must lie in [0, space.max_steps="
+                             f"{self.space.max_steps}] (each past command is numbered with a step marker).")
 
     @property
     def row_len(self) -> int:
@@ -119,8 +134,8 @@ def memory_section(spec: ExpertSpec, entries: MemoryEntries | None):
     pieces = []
     for c in range(entries.mask.shape[0]):
         on = keep[c].astype(jnp.int32)
-        pieces += [(s.ids("<fail>"), on), (s.step(entries.fail_step[c] + 1)[None], on), (entries.feedback[c], fb_n[c] * on),
-                   (s.ids("<replan>"), on), (entries.plan[c], pl_n[c] * on)]
+        pieces += [(s.ids("<fail>"), on), (s.step(entries.fail_step[c] + 1)[None], on),
+                   (entries.feedback[c], fb_n[c] * on), (s.ids("<replan>"), on), (entries.plan[c], pl_n[c] * on)]
     toks, n, _ = pack(pieces, spec.memory_len)
     return toks, n
 
@@ -134,26 +149,39 @@ def _fit(spec: ExpertSpec, head, tail, body, body_len):
     return toks, n
 
 
-def expert_prompt(spec: ExpertSpec, obs: Observation, memory_entries: MemoryEntries | None = None):
+def history_section(spec: ExpertSpec, history=None):
+    """`pack` pieces of the prompt's history: `<hist> step 1: CMD ...`, the newest `spec.history_len` commands of
+    `history` = (int32[H, K] command tokens, oldest first, int32[] rows in use; as `tokens.push_history` keeps
+    them), or just `<hist>` when None (an episode's start). No pieces when spec.history_len == 0."""
+    if spec.history_len == 0:
+        return []
+    if history is None:
+        return [(spec.space.ids("<hist>"), None)]
+    rows, n = history
+    return history_pieces(spec.space, rows, n, spec.history_len)
+
+
+def expert_prompt(spec: ExpertSpec, obs: Observation, memory_entries: MemoryEntries | None = None, history=None):
     """(tokens int32[P], length int32[]) of the plan prompt; the observation text is cut to fit P (use
-    `plan_text` on the host for an error instead)."""
+    `plan_text` on the host for an error instead). history: (int32[H, K], int32[]) the episode's commands so far
+    (read when spec.history_len > 0; see `history_section`)."""
     s = spec.space
     mem, mem_n = memory_section(spec, memory_entries)
     head = [(s.ids("<bos>", "<task>"), None), (obs.task, obs.task_len), (s.ids("<mem>"), None), (mem, mem_n),
-            (s.ids("<obs>"), None)]
+            *history_section(spec, history), (s.ids("<obs>"), None)]
     return _fit(spec, head, [(s.ids("<plan>"), None)], obs.text, obs.text_len)
 
 
 def replan_prompt(spec: ExpertSpec, obs_after: Observation, failed_tokens, failed_len, fail_step,
-                  memory_entries: MemoryEntries | None = None):
+                  memory_entries: MemoryEntries | None = None, history=None):
     """(tokens int32[P], length int32[]) of the replanning prompt after step `fail_step` (0-based) failed:
     failed_tokens int32[K] / failed_len int32[] are the failed command's text; `obs_after` the observation the
-    environment returned for it (its feedback and the state)."""
+    environment returned for it (its feedback and the state); history: the commands before the failed one."""
     s = spec.space
     mem, mem_n = memory_section(spec, memory_entries)
     head = [(s.ids("<bos>", "<task>"), None), (obs_after.task, obs_after.task_len), (s.ids("<mem>"), None),
-            (mem, mem_n), (s.ids("<act>"), None), (s.step(jnp.asarray(fail_step) + 1)[None], None),
-            (failed_tokens, failed_len), (s.ids("<feedback>"), None)]
+            (mem, mem_n), *history_section(spec, history), (s.ids("<act>"), None),
+            (s.step(jnp.asarray(fail_step) + 1)[None], None), (failed_tokens, failed_len), (s.ids("<feedback>"), None)]
     return _fit(spec, head, [(s.ids("<no>", "<replan>"), None)], obs_after.text, obs_after.text_len)
 
 
@@ -184,9 +212,9 @@ def _generate(model, params, adapters, spec, prompt, n, key, *, beam_size, tempe
 
 
 def plan(model: DecoderLM, params, adapters, spec: ExpertSpec, obs: Observation, memory_entries, key, *,
-         beam_size: int = 1, temperature: float = 0.0):
+         beam_size: int = 1, temperature: float = 0.0, history=None):
     """int32[plan_len]: plan tokens (`step 1: ... <eos>`, 0 after the EOS), greedy, sampled or beam search."""
-    prompt, n = expert_prompt(spec, obs, memory_entries)
+    prompt, n = expert_prompt(spec, obs, memory_entries, history)
     return _generate(model, params, adapters, spec, prompt, n, key, beam_size=beam_size, temperature=temperature,
                      max_new=spec.plan_len)
 
@@ -221,10 +249,10 @@ def fallback_candidates(step_tokens, step_len, ct, cl, admissible, m: int):
     return jnp.argsort(-score, stable=True)[:m].astype(jnp.int32)
 
 
-def _act(model, params, adapters, spec, world, obs, memory_entries, key, commands, temperature):
+def _act(model, params, adapters, spec, world, obs, memory_entries, key, commands, temperature, history=None):
     ct, cl = world.commands() if commands is None else commands
     k = ct.shape[-1]
-    prompt, n = expert_prompt(spec, obs, memory_entries)
+    prompt, n = expert_prompt(spec, obs, memory_entries, history)
     gen = _generate(model, params, adapters, spec, prompt, n, key, beam_size=1, temperature=temperature,
                     max_new=k + 2)
     st, sl = tw.first_step(spec.space, gen, k)
@@ -241,11 +269,13 @@ def _act(model, params, adapters, spec, world, obs, memory_entries, key, command
 
 
 def next_action(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, obs: Observation,
-                memory_entries, key, *, commands=None, temperature: float = 0.0):
+                memory_entries, key, *, commands=None, temperature: float = 0.0, history=None):
     """(action int32[], action_tokens int32[K]): the plan's first step as an admissible action id.
 
-    commands: (int32[A, K], int32[A]) for state-dependent tables (ALFWorld); default `world.commands()`."""
-    action, toks, _ = _act(model, params, adapters, spec, world, obs, memory_entries, key, commands, temperature)
+    commands: (int32[A, K], int32[A]) for state-dependent tables (ALFWorld); default `world.commands()`.
+    history: (int32[H, K], int32[]) the episode's commands so far (see `history_section`)."""
+    action, toks, _ = _act(model, params, adapters, spec, world, obs, memory_entries, key, commands, temperature,
+                           history)
     return action, toks
 
 
@@ -271,20 +301,26 @@ def _select(pred, a, b):
 def run_expert(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env_step: Callable,
                state0, memory_entries, key, num_steps: int, *, commands_fn: Callable | None = None,
                temperature: float = 0.0) -> Trajectory:
-    """The expert acting closed loop (replanning every step) for `num_steps` steps from `state0` (lax.scan)."""
-    def body(carry, k):
-        state, won = carry
+    """The expert acting closed loop (replanning every step) for `num_steps` steps from `state0` (lax.scan); its
+    prompts show the commands it has taken (`spec.history_len` of them)."""
+    k = (world.commands() if commands_fn is None else commands_fn(state0))[0].shape[-1]
+
+    def body(carry, step_key):
+        state, won, hist = carry
         cmds = None if commands_fn is None else commands_fn(state)
-        a, _, matched = _act(model, params, adapters, spec, world, state.obs, memory_entries, k, cmds, temperature)
+        a, toks, matched = _act(model, params, adapters, spec, world, state.obs, memory_entries, step_key, cmds,
+                                temperature, hist)
         nxt = env_step(state, a)
         live = (state.done == 0) & ~won
         won = won | (live & nxt.metrics[world.success_key].astype(bool))
         ok = nxt.info[world.ok_key].astype(bool)
         state = _select(live, nxt, state)
-        return (state, won), (state, a, ok, live, matched)
+        hist = _select(live, push_history(*hist, toks), hist)
+        return (state, won, hist), (state, a, ok, live, matched)
 
-    (_, won), (states, acts, ok, live, matched) = jax.lax.scan(
-        body, (state0, jnp.bool_(False)), jax.random.split(key, num_steps))
+    hist0 = (jnp.zeros((spec.history_len, k), jnp.int32), jnp.int32(0))
+    (_, won, _), (states, acts, ok, live, matched) = jax.lax.scan(
+        body, (state0, jnp.bool_(False), hist0), jax.random.split(key, num_steps))
     states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state0, states)
     return Trajectory(states=states, actions=acts, ok=ok, live=live, success=won, matched=matched)
 
@@ -336,6 +372,25 @@ def _renumber(space: TokenSpace, plan_toks, n_steps, start, length: int, eos: bo
     return out, jnp.minimum(jnp.sum(keep), length).astype(jnp.int32)
 
 
+def trajectory_commands(world: tw.TextWorld, traj: Trajectory, commands_fn: Callable | None = None):
+    """int32[T, K]: the text of each step's command of a trajectory, each in its own state's table."""
+    if commands_fn is None:
+        return world.commands()[0][traj.actions]
+    states = jax.tree.map(lambda x: x[:-1], traj.states)
+    return jax.vmap(lambda st, a: commands_fn(st)[0][a])(states, traj.actions)
+
+
+def history_before(commands, t, history_len: int):
+    """(int32[history_len, K], int32[]): a history (as `push_history` keeps it) of the last `history_len` of the
+    commands int32[T, K] before step t (0-based), oldest first."""
+    t_max = commands.shape[0]
+    first = jnp.maximum(t - history_len, 0)
+    idx = first + jnp.arange(history_len)
+    n = jnp.minimum(t, history_len).astype(jnp.int32)
+    rows = jnp.where((jnp.arange(history_len) < n)[:, None], commands[jnp.clip(idx, 0, t_max - 1)], 0)
+    return rows, n
+
+
 def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env_step: Callable,
                traj: Trajectory, memory_entries, key, *, commands_fn: Callable | None = None,
                beam_size: int = 1) -> Retrospection:
@@ -350,7 +405,9 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
     s_before, s_after = at(t), at(jnp.minimum(t + 1, t_max))
     ct, cl = world.commands() if commands_fn is None else commands_fn(s_before)
     a = traj.actions[t]
-    prompt, n = replan_prompt(spec, s_after.obs, ct[a], cl[a], t, memory_entries)
+    h = spec.history_len
+    done_cmds = trajectory_commands(world, traj, commands_fn) if h else jnp.zeros((t_max, 1), jnp.int32)
+    prompt, n = replan_prompt(spec, s_after.obs, ct[a], cl[a], t, memory_entries, history_before(done_cmds, t, h))
     replan = _generate(model, params, adapters, spec, prompt, n, key, beam_size=beam_size, temperature=0.0,
                        max_new=spec.plan_len)
     S = spec.replan_steps
@@ -375,7 +432,7 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
     feedback = tw.feedback_tokens(world, s_after.obs.text, s_after.obs.text_len, spec.feedback_len)
     mem_plan, _ = _renumber(space, replan, used, t + 1, spec.memory_plan_len, eos=False)
     target, tn = _renumber(space, replan, used, 1, spec.plan_len, eos=True)
-    p_toks, p_n = expert_prompt(spec, s_after.obs, memory_entries)
+    p_toks, p_n = expert_prompt(spec, s_after.obs, memory_entries, history_before(done_cmds, t + 1, h))
     toks, att, lm = make_row(p_toks, p_n, target, tn, spec.row_len)
     return Retrospection(failed=failed, verified=verified, fail_step=t, feedback=feedback, plan=mem_plan,
                          replan=replan, steps=used, tokens=toks, attention=att, plan_mask=lm)
@@ -395,14 +452,16 @@ def retro_batch(retro: Retrospection) -> PlanBatch:
 # -------------------------------------------------------------------------------------------------- host API
 def plan_text(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, task: str,
               observation: str, *, key=None, beam_size: int = 1) -> str:
-    """Host: the expert's plan for a task and a text observation, as text. Raises a ValueError on a word outside
+    """Host: the expert's plan for a task and a text observation (at an episode's start: no memory, no history),
+    as text. Raises a ValueError on a word outside
     the environment's vocabulary, or a prompt longer than `spec.prompt_len`."""
     spec.check(model)
     task_t, obs_t = world._encode_env(task), world._encode_env(observation)
-    need = len(task_t) + len(obs_t) + 5
+    specials = 5 + int(spec.history_len > 0)  # <bos> <task> <mem> [<hist>] <obs> <plan>
+    need = len(task_t) + len(obs_t) + specials
     if need > spec.prompt_len:
         raise ValueError(f"plan_text: the prompt needs {need} tokens (task {len(task_t)}, observation "
-                         f"{len(obs_t)}, 5 specials) but ExpertSpec.prompt_len={spec.prompt_len}; shorten the "
+                         f"{len(obs_t)}, {specials} specials) but ExpertSpec.prompt_len={spec.prompt_len}; shorten the "
                          "observation or raise prompt_len (and the LM's max_len).")
     pad = lambda x: np.pad(x, (0, spec.prompt_len - len(x)))  # noqa: E731
     obs = Observation(image=jnp.zeros((1, 1, 3), jnp.uint8), text=jnp.asarray(pad(obs_t)),

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from emac_jax.agents.tokens import TokenSpace, pack
+from emac_jax.agents.tokens import TokenSpace, history_pieces, pack, push_history, tokens_length
 from emac_jax.envs.core import Observation
 from emac_jax.nn.vlm import VLM, vlm_generate, vlm_sequence_logprobs
 
@@ -107,11 +107,6 @@ class SequenceExample:
     response: jax.Array
 
 
-def tokens_length(tokens: jax.Array) -> jax.Array:
-    """int32[...]: valid tokens of 0-padded rows `int32[..., K]` (tokens are never 0 inside a command)."""
-    return jnp.sum(tokens != 0, axis=-1).astype(jnp.int32)
-
-
 def _check_obs(spec: PolicySpec, obs: Observation, history):
     fn = "agent_prompt"
     if obs.task.shape != (spec.task_len,):
@@ -124,12 +119,8 @@ def _check_obs(spec: PolicySpec, obs: Observation, history):
 
 def _pieces(spec: PolicySpec, obs: Observation, history, history_len):
     s = spec.space
-    pieces = [(s.ids("<bos>", "<task>"), None), (obs.task, obs.task_len), (s.ids("<hist>"), None)]
-    lens = tokens_length(history)
-    for i in range(spec.history_len):
-        live = i < history_len
-        pieces.append((jnp.reshape(s.step(i + 1), (1,)), live.astype(jnp.int32)))
-        pieces.append((history[i], jnp.where(live, lens[i], 0)))
+    pieces = [(s.ids("<bos>", "<task>"), None), (obs.task, obs.task_len)]
+    pieces += history_pieces(s, history, history_len, spec.history_len)
     pieces.append((s.ids("<act>"), None))
     return pieces
 
@@ -206,19 +197,6 @@ def caption_example(space: TokenSpace, image, text, text_len, caption_len: int) 
     toks, n, _ = pack(pieces, caption_len + 3)
     pos = jnp.arange(caption_len + 3)
     return SequenceExample(image=image, tokens=toks, attention=pos < n, response=(pos >= 2) & (pos < n))
-
-
-def push_history(history: jax.Array, history_len: jax.Array, action_tokens: jax.Array):
-    """Appends one action `int32[K]` to the history `int32[H, K]` (oldest dropped once full).
-
-    Returns (history, history_len)."""
-    h = history.shape[0]
-    if h == 0:
-        return history, history_len
-    full = history_len >= h
-    shifted = jnp.where(full, jnp.roll(history, -1, axis=0), history)
-    row = jnp.where(full, h - 1, history_len)
-    return shifted.at[row].set(action_tokens), jnp.minimum(history_len + 1, h)
 
 
 def match_command(space: TokenSpace, generated: jax.Array, command_tokens: jax.Array, command_len: jax.Array,

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["SPECIALS", "TokenSpace", "pack", "segment"]
+__all__ = ["SPECIALS", "TokenSpace", "pack", "segment", "tokens_length", "push_history", "history_pieces"]
 
 SPECIALS = ("<bos>", "<eos>", "<task>", "<obs>", "<hist>", "<act>", "<plan>", "<mem>", "<feedback>", "<replan>",
             "<yes>", "<no>", "<fail>", "<caption>")
@@ -131,3 +131,42 @@ def pack(pieces, length: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     pos = jnp.where(keep, jnp.cumsum(keep) - 1, length)
     out = jnp.zeros((length,), jnp.int32).at[pos].set(toks, mode="drop")
     return out, jnp.minimum(total, length), total > length
+
+
+# ----------------------------------------------------------------------------------------- action histories
+def tokens_length(tokens: jax.Array) -> jax.Array:
+    """int32[...]: valid tokens of 0-padded rows `int32[..., K]` (tokens are never 0 inside a command)."""
+    return jnp.sum(tokens != 0, axis=-1).astype(jnp.int32)
+
+
+def push_history(history: jax.Array, history_len: jax.Array, action_tokens: jax.Array):
+    """Appends one action `int32[K]` to the history `int32[H, K]` (oldest first; the oldest is dropped once full).
+
+    Returns (history, history_len)."""
+    h = history.shape[0]
+    if h == 0:
+        return history, history_len
+    full = history_len >= h
+    shifted = jnp.where(full, jnp.roll(history, -1, axis=0), history)
+    row = jnp.where(full, h - 1, history_len)
+    return shifted.at[row].set(action_tokens), jnp.minimum(history_len + 1, h)
+
+
+def history_pieces(space: TokenSpace, history: jax.Array, history_len: jax.Array, shown: int):
+    """`pack` pieces of `<hist> step 1: a_1 step 2: a_2 ...`: the newest min(history_len, shown) actions of a
+    history `int32[H, K]` (as `push_history` keeps it), oldest first, numbered from 1. Used by both prompts (the
+    VLM agent's and the expert's), so the two read one format."""
+    if shown > space.max_steps:
+        raise ValueError(f"history_pieces: shown={shown} past actions need step markers up to {shown}, but the "
+                         f"TokenSpace has max_steps={space.max_steps}; show fewer or raise max_steps.")
+    h = history.shape[0]
+    lens = tokens_length(history)
+    n = jnp.minimum(history_len, shown)
+    first = history_len - n  # the rows in use are 0 .. history_len - 1
+    pieces = [(space.ids("<hist>"), None)]
+    for i in range(min(shown, h)):
+        live = i < n
+        j = i if shown >= h else jnp.clip(first + i, 0, h - 1)  # every row fits: static rows
+        pieces.append((jnp.reshape(space.step(i + 1), (1,)), live.astype(jnp.int32)))
+        pieces.append((history[j], jnp.where(live, lens[j], 0)))
+    return pieces

@@ -47,6 +47,7 @@ from emac_jax.agents import policy as pol
 from emac_jax.agents.finetune import make_finetune_step
 from emac_jax.agents.memory import Memory, gather
 from emac_jax.agents.textworld import TextWorld
+from emac_jax.agents.tokens import push_history
 from emac_jax.envs.alfworld import noise as noise_fns
 from emac_jax.lora import LoraAdapters, lora_init
 from emac_jax.losses import token_cross_entropy
@@ -289,8 +290,9 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         tasks = jax.vmap(e.task_id)(s0)
         return s0, tasks, gather(state.memory, tasks)
 
-    def one(state: EmacState, s, hist, hlen, won, mem, key):
-        """One skill of one environment: the agent acts, the expert labels, the env steps (a live-masked update)."""
+    def one(state: EmacState, s, hist, hlen, won, ehist, mem, key):
+        """One skill of one environment: the agent acts, the expert labels, the env steps (a live-masked update).
+        hist/hlen: the agent's own past actions (its prompt's); ehist: the executed commands (the expert's)."""
         k_noise, k_act, k_exp, k_txt = jax.random.split(key, 4)
         ct, cl = commands_fn(s)
         hp = state.hyper
@@ -303,22 +305,25 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         text_obs = s.obs.replace(text=noise_fns.replace_tokens(k_txt, s.obs.text, s.obs.text_len, hp.text_noise,
                                                                vocab))
         a_star, star = ex.next_action(lm_model, state.lm_params, state.adapters, espec, world, text_obs, mem,
-                                      k_exp, commands=(ct, cl), temperature=cfg.expert_temperature)
+                                      k_exp, commands=(ct, cl), temperature=cfg.expert_temperature, history=ehist)
         live = (s.done == 0) & ~won
-        nxt = env.step(s, pol.env_action(a, s.obs.admissible))
+        env_a = pol.env_action(a, s.obs.admissible)
+        nxt = env.step(s, env_a)
         ok = nxt.info[world.ok_key].astype(bool) & (a >= 0)
         pair = pol.preference_example(spec, seen, hist, hlen, star, pol.tokens_length(star), said,
                                       pol.tokens_length(said))
         new_hist, new_hlen = pol.push_history(hist, hlen, said)
+        new_ehist = push_history(*ehist, ct[env_a])  # the expert reads the commands executed (ExpertSpec.history_len)
         keep = lambda n, o: _where(live, n, o)  # noqa: E731
         won = won | (live & e.won(nxt).astype(bool))
         rec = dict(pair=pair, live=live, action=pol.env_action(a, s.obs.admissible), ok=ok,
                    invalid=live & (a < 0), agree=live & (a == a_star), state=keep(nxt, s))
-        return keep(nxt, s), keep(new_hist, hist), keep(new_hlen, hlen), won, rec
+        return keep(nxt, s), keep(new_hist, hist), keep(new_hlen, hlen), won, keep(new_ehist, ehist), rec
 
     def first_carry(s0):
+        ehist = (jnp.zeros((b, espec.history_len, k), jnp.int32), jnp.zeros((b,), jnp.int32))
         return (s0, jnp.zeros((b, spec.history_len, k), jnp.int32), jnp.zeros((b,), jnp.int32),
-                jnp.zeros((b,), bool))
+                jnp.zeros((b,), bool), ehist)
 
     def finish_rollout(s0, rec):
         """rec's leaves [B, T, ...] -> (states [B, T+1, ...], rec without the states)."""
@@ -329,14 +334,13 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
     def rollout(state: EmacState, key):
         k_reset, k_run = jax.random.split(key)
         s0, tasks, entries = start(state, k_reset)
-        one_b = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0))
+        one_b = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0, 0))
 
         def body(carry, key):
-            s, hist, hlen, won = carry
-            s, hist, hlen, won, rec = one_b(state, s, hist, hlen, won, entries, jax.random.split(key, b))
-            return (s, hist, hlen, won), rec
+            *carry, rec = one_b(state, *carry, entries, jax.random.split(key, b))
+            return tuple(carry), rec
 
-        (_, _, _, won), rec = jax.lax.scan(body, first_carry(s0), jax.random.split(k_run, horizon))
+        (_, _, _, won, _), rec = jax.lax.scan(body, first_carry(s0), jax.random.split(k_run, horizon))
         rec = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rec)  # [B, T, ...]
         states, rec = finish_rollout(s0, rec)
         return s0, tasks, entries, states, won, rec

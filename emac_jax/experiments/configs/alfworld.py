@@ -30,12 +30,15 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                            max_steps=30))  # EMMA's 30-step episodes
     c.model = ml_collections.ConfigDict(dict(vision={"cpu": "tiny", "gpu": "small", "paper": "paper"}[preset],
                                              lm="small" if big else "expert"))
-    # The expert's prompt (agents.expert.ExpertSpec): the intro lists every receptacle, so ~150 tokens
-    c.expert = ml_collections.ConfigDict(dict(prompt_len=192, plan_len=96, memory_len=48, feedback_len=12,
-                                              memory_plan_len=32, max_candidates=8, replan_steps=12))
+    # The expert's prompt (agents.expert.ExpertSpec). Measured on 20 valid_seen games: the intro (it lists every
+    # receptacle) 119 tokens, observations up to 177 (median 13), tasks up to 21, commands up to 15 (median 7); the
+    # searching expert wins in 4-13 commands. ALFWorld is partially observable: the prompt shows the episode's last
+    # history_len commands (ReAct's interaction so far, commands only), ~8 tokens each.
+    c.expert = ml_collections.ConfigDict(dict(prompt_len=256, plan_len=96, memory_len=48, feedback_len=12,
+                                              memory_plan_len=32, max_candidates=8, replan_steps=12, history_len=8))
     # Stage A: the expert's prior from the searching expert's plans (agents.corpus.alfworld_corpus).
-    c.stage_a = ml_collections.ConfigDict(dict(num_envs=512 if big else 64, num_steps=30, epsilon=0.2,
-                                               steps=3000 if big else 300, batch_size=64 if big else 16,
+    c.stage_a = ml_collections.ConfigDict(dict(num_envs=512 if big else 128, num_steps=30, epsilon=0.2,
+                                               steps=3000 if big else 400, batch_size=64 if big else 16,
                                                learning_rate=2e-3, warmup_steps=20))
     # Stage B: captions of the egocentric image with the text observation; stage C: cloning the expert. (Stages B,
     # C and the evaluation share one compiled rollout: keep num_envs equal and num_steps = env.max_steps.)
