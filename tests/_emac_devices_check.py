@@ -1,9 +1,11 @@
-"""Run by test_emac_devices.py in a fresh process with 8 fake CPU devices (XLA_FLAGS is read at JAX's start).
+"""Run by test_emac_devices.py in a fresh process with 4 fake CPU devices (XLA_FLAGS is read at JAX's start).
 
-8 members of the tiny EMAC+ run, each its own seed and its own settings (DPO beta, learning-rate scale, visual and
-text noise, the replan and expert fine-tuning switches: all values of the state): one iteration of `jax.vmap(step)`
-sharded over the 8 devices (one member each) against 8 solo single-device runs of the same step; then a second
-sharded iteration (outputs stay sharded, no retrace).
+4 members of the tiny EMAC+ run, each its own seed and its own settings (DPO beta, learning-rate scale, visual and
+text noise, and each of the four combinations of the replan and expert fine-tuning switches: all values of the
+state): one iteration of `jax.vmap(step)` sharded over the 4 devices (one member each) against 4 solo single-device
+runs of the same step; then a second sharded iteration (outputs stay sharded, no retrace). (4 devices, not 8: the
+same SPMD program and checks; with 8 fake devices on the 2-core CPU this test took 518 s of the suite's run, most
+of it the sharded iteration. `experiments/benchmarks/scaling.py` runs 1, 2, 4 and 8.)
 Prints `OK <max abs difference>` or raises.
 """
 
@@ -17,19 +19,19 @@ from emac_jax.testing import tiny_emac
 from emac_jax.train import sharding
 from emac_jax.train.emac import make_emac
 
-N_SEEDS = 8
+N_SEEDS = 4
 DISCRETE = ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified")
 
 
 def main():
-    assert len(jax.devices()) == 8, jax.devices()
+    assert len(jax.devices()) == N_SEEDS, jax.devices()
     config, env, kw = tiny_emac("tiny")
     init, step = make_emac(config, env, **kw)
     seeds = jax.random.split(jax.random.key(11), N_SEEDS)
     keys = jax.random.split(jax.random.key(12), N_SEEDS)
     states = jax.jit(jax.vmap(init))(seeds)
-    settings = [dict(beta=(0.05, 0.1, 0.5, 1.0)[i % 4], lr_scale=(0.5, 1.0, 2.0)[i % 3],
-                     visual_noise=(0.0, 0.2)[i // 4], text_noise=(0.0, 0.1)[(i + i // 4) % 2]) for i in range(N_SEEDS)]
+    settings = [dict(beta=(0.05, 0.1, 0.5, 1.0)[i], lr_scale=(0.5, 1.0, 2.0, 1.0)[i],
+                     visual_noise=(0.0, 0.2, 0.0, 0.2)[i], text_noise=(0.0, 0.0, 0.1, 0.1)[i]) for i in range(N_SEEDS)]
     switches = [dict(replan=bool(i % 2), expert_finetune=bool((i // 2) % 2)) for i in range(N_SEEDS)]
     row = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
     members = [row(states, i).with_hyper(**settings[i]).with_switches(**switches[i]) for i in range(N_SEEDS)]
@@ -53,7 +55,7 @@ def main():
     sharded_keys = sharding.shard_leading(keys, mesh)
     out_states, out_metrics = many(sharded_states, sharded_keys)
     leaf = jax.tree.leaves(out_states.vlm.trainable)[0]
-    assert len(leaf.sharding.device_set) == 8, leaf.sharding
+    assert len(leaf.sharding.device_set) == N_SEEDS, leaf.sharding
     got = jax.device_get((out_states, out_metrics))
     print(f"sharded run {time.perf_counter() - t0:.1f}s", flush=True)
 
@@ -79,7 +81,7 @@ def main():
     out2, m2 = many(out_states, keys2)
     assert len(traces) == 1, len(traces)
     assert np.all(np.asarray(jax.device_get(out2.iteration)) == 2)
-    assert len(jax.tree.leaves(out2.buffer)[0].sharding.device_set) == 8
+    assert len(jax.tree.leaves(out2.buffer)[0].sharding.device_set) == N_SEEDS
     print(f"OK {worst:.3e}")
 
 

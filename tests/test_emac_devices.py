@@ -1,4 +1,4 @@
-"""EMAC+ runs over 8 (fake CPU) devices: each member (seed and settings) of a sharded `jax.vmap(step)` equals its
+"""EMAC+ runs over 4 (fake CPU) devices: each member (seed and settings) of a sharded `jax.vmap(step)` equals its
 solo run.
 
 XLA reads `--xla_force_host_platform_device_count` when JAX starts, so the check runs in a fresh process
@@ -17,9 +17,9 @@ import pytest
 from emac_jax.train import sharding
 
 
-def test_vmapped_seeds_and_settings_sharded_over_8_devices_equal_their_solo_runs():
+def test_vmapped_seeds_and_settings_sharded_over_4_devices_equal_their_solo_runs():
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip())
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip())
     script = pathlib.Path(__file__).with_name("_emac_devices_check.py")
     out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=1500)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-6000:]
