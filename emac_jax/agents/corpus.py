@@ -420,8 +420,8 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
         rand = jax.random.categorical(ks[2], jnp.where(ok, 0.0, -jnp.inf)).astype(jnp.int32)
         act = jnp.where((jax.random.uniform(ks[3]) < epsilon) & jnp.any(ok), rand, e_act)
         nxt = env.step(state, act)
-        state = jax.tree.map(lambda a, b: jnp.where(live, a, b), nxt, state)
-        hist = jax.tree.map(lambda a, b: jnp.where(live, a, b), push_history(*hist, ct[act]), hist)
+        state, hist = jax.tree.map(lambda a, b: jnp.where(live, a, b), (nxt, push_history(*hist, ct[act])),
+                                   (state, hist))
         rows = jax.tree.map(lambda *x: jnp.stack(x), plan_r, replan_r)
         valid = jnp.stack([live & (kept > 0), live & any_bad & (kept_r > 0)])
         kinds = jnp.stack([jnp.where(use_mem, 1, 0), jnp.int32(2)])

@@ -303,8 +303,6 @@ def run_expert(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
                temperature: float = 0.0) -> Trajectory:
     """The expert acting closed loop (replanning every step) for `num_steps` steps from `state0` (lax.scan); its
     prompts show the commands it has taken (`spec.history_len` of them)."""
-    k = (world.commands() if commands_fn is None else commands_fn(state0))[0].shape[-1]
-
     def body(carry, step_key):
         state, won, hist = carry
         cmds = None if commands_fn is None else commands_fn(state)
@@ -318,7 +316,7 @@ def run_expert(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
         hist = _select(live, push_history(*hist, toks), hist)
         return (state, won, hist), (state, a, ok, live, matched)
 
-    hist0 = (jnp.zeros((spec.history_len, k), jnp.int32), jnp.int32(0))
+    hist0 = (jnp.zeros((spec.history_len, world.max_command_len), jnp.int32), jnp.int32(0))
     (_, won, _), (states, acts, ok, live, matched) = jax.lax.scan(
         body, (state0, jnp.bool_(False), hist0), jax.random.split(key, num_steps))
     states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state0, states)
@@ -405,9 +403,12 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
     s_before, s_after = at(t), at(jnp.minimum(t + 1, t_max))
     ct, cl = world.commands() if commands_fn is None else commands_fn(s_before)
     a = traj.actions[t]
-    h = spec.history_len
-    done_cmds = trajectory_commands(world, traj, commands_fn) if h else jnp.zeros((t_max, 1), jnp.int32)
-    prompt, n = replan_prompt(spec, s_after.obs, ct[a], cl[a], t, memory_entries, history_before(done_cmds, t, h))
+    if spec.history_len:  # the commands before step i, read back from the trajectory
+        done = trajectory_commands(world, traj, commands_fn)
+        before = lambda i: history_before(done, i, spec.history_len)  # noqa: E731
+    else:
+        before = lambda i: None  # noqa: E731
+    prompt, n = replan_prompt(spec, s_after.obs, ct[a], cl[a], t, memory_entries, before(t))
     replan = _generate(model, params, adapters, spec, prompt, n, key, beam_size=beam_size, temperature=0.0,
                        max_new=spec.plan_len)
     S = spec.replan_steps
@@ -432,7 +433,7 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
     feedback = tw.feedback_tokens(world, s_after.obs.text, s_after.obs.text_len, spec.feedback_len)
     mem_plan, _ = _renumber(space, replan, used, t + 1, spec.memory_plan_len, eos=False)
     target, tn = _renumber(space, replan, used, 1, spec.plan_len, eos=True)
-    p_toks, p_n = expert_prompt(spec, s_after.obs, memory_entries, history_before(done_cmds, t + 1, h))
+    p_toks, p_n = expert_prompt(spec, s_after.obs, memory_entries, before(t + 1))
     toks, att, lm = make_row(p_toks, p_n, target, tn, spec.row_len)
     return Retrospection(failed=failed, verified=verified, fail_step=t, feedback=feedback, plan=mem_plan,
                          replan=replan, steps=used, tokens=toks, attention=att, plan_mask=lm)
@@ -453,8 +454,8 @@ def retro_batch(retro: Retrospection) -> PlanBatch:
 def plan_text(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, task: str,
               observation: str, *, key=None, beam_size: int = 1) -> str:
     """Host: the expert's plan for a task and a text observation (at an episode's start: no memory, no history),
-    as text. Raises a ValueError on a word outside
-    the environment's vocabulary, or a prompt longer than `spec.prompt_len`."""
+    as text. Raises a ValueError on a word outside the environment's vocabulary, or a prompt longer than
+    `spec.prompt_len`."""
     spec.check(model)
     task_t, obs_t = world._encode_env(task), world._encode_env(observation)
     specials = 5 + int(spec.history_len > 0)  # <bos> <task> <mem> [<hist>] <obs> <plan>

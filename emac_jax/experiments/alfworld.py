@@ -26,6 +26,7 @@ and `envs.alfworld.noise` are the pieces) and the expert-vs-EMAC+ curve over tri
 from __future__ import annotations
 
 import dataclasses
+import functools
 import pathlib
 import time
 
@@ -112,12 +113,18 @@ def task_types(games) -> list[str]:
 def _chunks(env, games, size: int) -> list:
     """Start states of every game once, in chunks of `size` (the last padded with game 0): [(states, real count)].
     One compiled reset per env serves every set and chunk (the scenes are its arguments)."""
-    reset = env.__dict__.setdefault("_reset_games", jax.jit(jax.vmap(env.reset_to)))
     n, out = len(games), []
     for lo in range(0, n, size):
         idx = np.where(np.arange(lo, lo + size) < n, np.arange(lo, lo + size), 0)
-        out.append((reset(jax.tree.map(lambda x: x[jnp.asarray(idx)], games.scenes)), int(min(size, n - lo))))
+        out.append((_reset_games(env, jax.tree.map(lambda x: x[jnp.asarray(idx)], games.scenes)),
+                    int(min(size, n - lo))))
     return out
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _reset_games(env, scenes):
+    """The start states of a batch of scenes; compiled once per env (static) and batch shape."""
+    return jax.vmap(env.reset_to)(scenes)
 
 
 def per_type(types, won, steps) -> dict:

@@ -312,11 +312,11 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         ok = nxt.info[world.ok_key].astype(bool) & (a >= 0)
         pair = pol.preference_example(spec, seen, hist, hlen, star, pol.tokens_length(star), said,
                                       pol.tokens_length(said))
-        new_hist, new_hlen = pol.push_history(hist, hlen, said)
+        new_hist, new_hlen = push_history(hist, hlen, said)
         new_ehist = push_history(*ehist, ct[env_a])  # the expert reads the commands executed (ExpertSpec.history_len)
         keep = lambda n, o: _where(live, n, o)  # noqa: E731
         won = won | (live & e.won(nxt).astype(bool))
-        rec = dict(pair=pair, live=live, action=pol.env_action(a, s.obs.admissible), ok=ok,
+        rec = dict(pair=pair, live=live, action=env_a, ok=ok,
                    invalid=live & (a < 0), agree=live & (a == a_star), state=keep(nxt, s))
         return keep(nxt, s), keep(new_hist, hist), keep(new_hlen, hlen), won, keep(new_ehist, ehist), rec
 
