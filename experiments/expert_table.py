@@ -6,10 +6,12 @@ environment's feedback, execute it, keep the verified ones in memory P) and LoRA
 verified replans, and replay the same episodes (trial 2, with memory P in the prompt). Per task type: errors
 (failed episodes) and trials (episodes), before -> after.
 
-    python experiments/expert_table.py --quick               # this CPU (the TAMP text world)
+    python experiments/expert_table.py --quick                       # this CPU (the TAMP text world)
+    ALFWORLD_DATA=../shared/alfworld python experiments/expert_table.py --domain alfworld
+                                          # the paper's table: valid_seen and generated ALFWorld games
 
-(ALFWorld: not here yet. `python -m emac_jax.experiments.alfworld` reports the stage-A expert acting in the text
-world, per task type, as its "text-only expert" row; the second trial with feedback and LoRA is not run there.)
+ALFWorld: the alfworld experiment's stage-A LM (built under --alfworld-workdir, default runs/alfworld, when missing:
+~20 min on a 2-core CPU); trial 2 replays every game with its verified replan in memory P and the LoRA adapters.
 
 TAMP: the training env places 3-5 blocks (the corpus); the evaluation env places 3-8, and episodes with 6-8 blocks
 are the out-of-distribution rows. Built corpora and LMs are cached under --workdir by their configs.
@@ -29,10 +31,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from emac_jax import lora, optim  # noqa: E402
+from emac_jax import lora  # noqa: E402
 from emac_jax.agents import expert as ex  # noqa: E402
 from emac_jax.agents.corpus import Corpus, tamp_corpus  # noqa: E402
-from emac_jax.agents.finetune import make_finetune_step  # noqa: E402
+from emac_jax.agents.finetune import finetune_adapters  # noqa: E402
 from emac_jax.agents.memory import gather  # noqa: E402
 from emac_jax.agents.textworld import TextWorld  # noqa: E402
 from emac_jax.nn.decoder import DecoderLM  # noqa: E402
@@ -50,19 +52,10 @@ def cached_corpus(workdir: pathlib.Path, name: str, config: dict, build) -> Corp
     return corpus
 
 
-def lora_round(model, params, spec, retro, *, steps: int, lr: float, seed: int = 0):
+def lora_round(model, params, retro, *, steps: int, lr: float, seed: int = 0):
     """LoRA rank 8 on q_proj/v_proj, `steps` AdamW steps (warm-up, linear decay) on the verified replans."""
     adapters = lora.lora_init(jax.random.key(seed), params, rank=8, alpha=16, targets=r"(q_proj|v_proj)")
-    batch = ex.retro_batch(retro)
-    if float(jnp.sum(batch.weight)) == 0:
-        return adapters, {}
-    tx = optim.adamw(lr, total_steps=steps, warmup_steps=max(steps // 10, 1), weight_decay=0.0)
-    step = jax.jit(make_finetune_step(model, tx), donate_argnums=(0, 1))
-    opt_state = tx.init(adapters)
-    m = {}
-    for _ in range(steps):
-        adapters, opt_state, m = step(adapters, opt_state, batch, params)
-    return adapters, {k: float(v) for k, v in m.items()}
+    return finetune_adapters(model, params, adapters, ex.retro_batch(retro), steps=steps, learning_rate=lr)
 
 
 def _rows(groups: dict, before, after) -> list[dict]:
@@ -126,7 +119,7 @@ def tamp(args, workdir: pathlib.Path) -> list[dict]:
     retro = jax.jit(jax.vmap(lambda tr, e, k: ex.retrospect(model, params, None, spec, world, eenv.step, tr, e, k)))(
         traj, gather(memory, tasks0), keys)
     memory = ex.push_retrospection(memory, tasks0, retro)
-    adapters, lm = lora_round(model, params, spec, retro, steps=args.lora_steps, lr=args.lora_lr)
+    adapters, lm = lora_round(model, params, retro, steps=args.lora_steps, lr=args.lora_lr)
     print(f"[tamp] retrospection: {int(retro.failed.sum())} failed, {int(retro.verified.sum())} verified replans; "
           f"LoRA {lm} ({time.time() - t3:.0f}s)", flush=True)
     traj2 = run(params, adapters, gather(memory, tasks0), keys)
@@ -143,11 +136,54 @@ def tamp(args, workdir: pathlib.Path) -> list[dict]:
     return rows
 
 
+# ------------------------------------------------------------------------------------------------ ALFWorld
+def alfworld(args, workdir: pathlib.Path) -> list[dict]:
+    """The paper's table itself: errors and trials on ALFWorld's valid_seen games (and on generated games, which
+    stand in for the unseen split we do not have), before and after one round of feedback + LoRA. Stage A is the
+    alfworld experiment's (same config, same cache): pointing --alfworld-workdir at a finished
+    `python -m emac_jax.experiments.alfworld` run reuses its LM."""
+    from emac_jax.envs.alfworld import data_root
+    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import alfworld as alf
+    from emac_jax.experiments.configs.alfworld import get_config
+
+    data_root()  # a clear error when ALFWORLD_DATA is unset
+    t0 = time.time()
+    c = get_config(args.preset)
+    if args.quick:
+        c.data.max_eval_games, c.data.generated_per_type = 24, 1
+    games = alf.load_splits(c, workdir)
+    envs = alf.make_envs(c, games)
+    models = tt.build_models(c, envs)
+    params, _ = alf.stage_a(c, envs, models, games, workdir)
+    print(f"[alfworld] stage A ready ({time.time() - t0:.0f}s); "
+          + ", ".join(f"{len(g)} {k} games" for k, g in games.evals.items()), flush=True)
+    t1 = time.time()
+    trials = alf.text_expert_trials(c, envs, models, params, games, trials=2, lora_steps=args.lora_steps,
+                                    lora_lr=args.lora_lr)
+    first, second = trials
+    print(f"[alfworld] retrospection: failed {first['failed']}, verified replans {first['verified']}; LoRA "
+          f"{first['lora']} ({time.time() - t1:.0f}s for both trials)", flush=True)
+    rows = []
+    for name, gs in games.evals.items():
+        types = np.asarray(alf.task_types(gs))
+        groups = {f"{name}: {t}": types == t for t in alf.COLUMNS[1:]}
+        groups[f"{name}: all"] = np.ones(len(types), bool)
+        rows += _rows(groups, first["won"][name], second["won"][name])
+    print_table(f"ALFWorld text world (stage-A expert, LM {c.model.lm}; {c.env.max_steps} commands per episode; "
+                f"{time.time() - t0:.0f}s)", rows)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="small corpus, short training, few episodes")
-    ap.add_argument("--workdir", default="runs/expert_table")
-    ap.add_argument("--lm", default="expert", choices=["tiny", "expert", "small"])
+    ap.add_argument("--domain", default="tamp", choices=["tamp", "alfworld", "all"])
+    ap.add_argument("--quick", action="store_true", help="small corpus, short training, few episodes / games")
+    ap.add_argument("--workdir", default="runs/expert_table", help="TAMP: the corpus and LM cache")
+    ap.add_argument("--alfworld-workdir", default="runs/alfworld",
+                    help="ALFWorld: the stage-A cache (the alfworld experiment's default workdir: its LM is reused)")
+    ap.add_argument("--preset", default="cpu", choices=["cpu", "gpu", "paper"], help="ALFWorld's config preset")
+    ap.add_argument("--lm", default="expert", choices=["tiny", "expert", "small"], help="TAMP's LM")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
     args = ap.parse_args()
@@ -158,8 +194,11 @@ def main():
     args.episode_steps = 8 if q else 12
     args.lora_steps = 30
     args.lora_lr = 1e-3
-    workdir = pathlib.Path(args.workdir)
-    rows = {"tamp": tamp(args, workdir)}
+    rows = {}
+    if args.domain in ("tamp", "all"):
+        rows["tamp"] = tamp(args, pathlib.Path(args.workdir))
+    if args.domain in ("alfworld", "all"):
+        rows["alfworld"] = alfworld(args, pathlib.Path(args.alfworld_workdir))
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(rows, indent=1))
 

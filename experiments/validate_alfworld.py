@@ -16,9 +16,6 @@ import sys
 import tempfile
 import time
 
-import jax
-
-
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -45,11 +42,10 @@ def main(argv=None):
     paths += [write_game(tmp, 1000 + k, TASK_TYPES[k % len(TASK_TYPES)], paths[0]) for k in range(args.generated)]
     games = load_games(paths)
     env = AlfworldEnv(games, render=False)
-    step = jax.jit(env.step)
     divs, n_steps, t0 = [], 0, time.time()
     for i, p in enumerate(paths):
         walk = expert_walkthrough(env, games, i)
-        d, k = compare_game(env, games, i, walkthrough=walk, seed=i, n_random=args.n_random, step_fn=step)
+        d, k = compare_game(env, games, i, walkthrough=walk, seed=i, n_random=args.n_random)
         divs += d
         n_steps += k
         if d or (i + 1) % 20 == 0:

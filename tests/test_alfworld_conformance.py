@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import os
 
-import jax
 import pytest
 
 from emac_jax.envs.alfworld import filtered_games, task_type_of
@@ -48,11 +47,10 @@ def test_twin_equals_real_engine_on_sample(tmp_path):
     paths += [write_game(str(tmp_path), 7 + k, t, paths[0]) for k, t in enumerate(TASK_TYPES)]
     games = load_games(paths)
     env = AlfworldEnv(games, render=False)
-    step = jax.jit(env.step)
     divs, n = [], 0
     for i in range(len(paths)):
         walk = expert_walkthrough(env, games, i)
-        d, k = compare_game(env, games, i, walkthrough=walk, seed=100 + i, n_random=24, step_fn=step)
+        d, k = compare_game(env, games, i, walkthrough=walk, seed=100 + i, n_random=24)
         divs += d
         n += k
     print(f"conformance sample: {len(paths)} games (6 generated), {n} steps, {len(divs)} divergences")

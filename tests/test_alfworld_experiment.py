@@ -93,6 +93,19 @@ def test_game_subsets_share_the_vocab_and_match_the_full_set(games):
         games.subset([6])
 
 
+@needs_data
+def test_stage_cache_keys_do_not_depend_on_how_alfworld_data_is_spelled(games):
+    """A relative $ALFWORLD_DATA and an absolute one name the same games: one cache entry for stages B and C."""
+    from emac_jax.envs.alfworld import AlfworldEnv, Limits, load_games
+    from emac_jax.train.stages import _env_fingerprint
+
+    paths = [i.path for i in games.infos[:2]]
+    rel = load_games([os.path.relpath(p) for p in paths], Limits(image_size=64))
+    absolute = load_games([os.path.abspath(p) for p in paths], Limits(image_size=64))
+    assert rel.infos[0].path != absolute.infos[0].path
+    assert _env_fingerprint(AlfworldEnv(rel)) == _env_fingerprint(AlfworldEnv(absolute))
+
+
 def test_balanced_cuts_and_task_types_of_generated_games():
     from emac_jax.envs.alfworld.data import balanced_games, task_type_of
 
@@ -151,13 +164,23 @@ def test_alfworld_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
         seen["train"] = len(data_key)
         return "lm", {}
 
-    def evaluate(c, envs, models, ps, games, keep_frames):
+    def evaluate(c, envs, models, ps, games, keep_frames=False, visual_noise=None, progress=True):
+        seen.setdefault("noise", []).append(visual_noise)
+        if visual_noise is not None:  # the robustness figure's: the noise games only
+            seen["noise_games"] = {k: len(g) for k, g in games.evals.items()}
+            return [{f"{k}/avg": 50.0 - 100 * visual_noise + j for k in games.evals} for j in range(len(ps))]
         seen["sets"] = {k: alfworld.task_types(g) for k, g in games.evals.items()}
         res = [{f"{k}/{col}": (10.0 if p == "pi_ref" else float(p)) for k in games.evals for col in alfworld.COLUMNS}
                for p in ps]
         for r in res:
             r.update({f"{k}/{col}/steps": 30.0 for k in games.evals for col in alfworld.COLUMNS})
         return res, {"Pick": (np.zeros((3, 64, 64, 3), np.uint8), np.array([True, True, False]))}
+
+    def text_expert_trials(c, envs, models, lm, games, *, trials, text_noise=None, lora_steps=0, lora_lr=0.0,
+                           progress=True):
+        seen.setdefault("trials", []).append((trials, text_noise, lora_steps))
+        return [{"results": {f"{k}/avg": 20.0 + t - 10 * (text_noise or 0) for k in games.evals},
+                 "verified": {k: t for k in games.evals}} for t in range(trials)]
 
     monkeypatch.setattr(tt, "build_models", lambda c, e: "models")
     monkeypatch.setattr(tt, "build_stage_a", build_stage_a)
@@ -168,6 +191,7 @@ def test_alfworld_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
     monkeypatch.setattr(alfworld, "evaluate", evaluate)
     monkeypatch.setattr(alfworld, "evaluate_text_expert", lambda c, e, m, lm, g: {
         f"{k}/{col}{s}": 5.0 for k in g.evals for col in alfworld.COLUMNS for s in ("", "/steps")})
+    monkeypatch.setattr(alfworld, "text_expert_trials", text_expert_trials)
     monkeypatch.setenv("EMAC_JAX_CACHE", "0")
     cfg = configs.get_config("cpu")
     cfg.data.max_train_games, cfg.data.max_eval_games, cfg.data.generated_per_type = 6, 6, 1
@@ -182,9 +206,21 @@ def test_alfworld_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
     assert "| text-only expert M_l (stage A) (ours) | 5.0 |" in table
     assert "| BC-only VLM (pi_ref) (ours) | 10.0 |" in table
     assert "generated games" in table and f"ours here are on {split}" in table or split == "valid_unseen"
-    for name in ("table.json", "curves.png", "episode_pick.gif", "config.json"):
+    # the robustness figure: the EMAC+ row's seed 0 and pi_ref under visual noise, the text expert under token
+    # noise, at every rate, on the split's games only; the expert curve: 3 trials with the EMAC+ row's LoRA steps
+    rates = cfg.eval.noise_rates
+    assert seen["noise"][0] is None and seen["noise"][1:] == list(rates) and seen["noise_games"] == {split: 6}
+    assert seen["trials"] == [(1, r, 0) for r in rates] + [(3, None, cfg.emac.lora_steps)]
+    assert "| EMAC+ (visual noise) | 50.0 | 40.0 | 30.0 | 20.0 | 10.0 | 0.0 |" in table
+    assert "| BC-only VLM (pi_ref) (visual noise) | 51.0 | 41.0 |" in table
+    assert "| text-only expert M_l (stage A) (token noise) | 20.0 | 19.0 | 18.0 |" in table
+    assert "| text-only expert, trial k (6 " + split + " games) | 20.0 | 21.0 | 22.0 |" in table
+    for name in ("table.json", "curves.png", "episode_pick.gif", "config.json", "robustness.png",
+                 "expert_curve.png"):
         assert (tmp_path / name).exists(), name
-    assert json.loads((tmp_path / "table.json").read_text())["eval_split"] == split
+    saved = json.loads((tmp_path / "table.json").read_text())
+    assert saved["eval_split"] == split and saved["robustness"]["rates"] == list(rates)
+    assert saved["expert_curve"]["verified"] == [0, 1]
 
 
 def test_alfworld_bad_input_fails_before_anything_compiles(tmp_path, monkeypatch):
@@ -194,6 +230,10 @@ def test_alfworld_bad_input_fails_before_anything_compiles(tmp_path, monkeypatch
     cfg = configs.get_config("cpu")
     cfg.rows = ("emac", "bogus")
     with pytest.raises(ValueError, match="unknown row 'bogus'"):
+        alfworld.main(cfg, tmp_path, False)
+    cfg = configs.get_config("cpu")
+    cfg.eval.noise_rates = (0.0, 1.5)
+    with pytest.raises(ValueError, match=r"noise_rates=\(0.0, 1.5\) must be rates in \[0, 1\]"):
         alfworld.main(cfg, tmp_path, False)
     monkeypatch.delenv("ALFWORLD_DATA", raising=False)
     with pytest.raises(ValueError, match="set ALFWORLD_DATA"):
@@ -213,3 +253,76 @@ def test_rollout_from_given_start_states_checks_their_count():
     with pytest.raises(ValueError, match="init_state holds 2 environments but num_envs=3"):
         stages.rollout(None, None, None, None, jax.random.key(0), jnp.int32(2), num_envs=3, num_steps=1,
                        init_state=states)
+
+
+@needs_data
+def test_text_expert_trials_feed_each_games_verified_replan_back_to_that_game(games, monkeypatch):
+    """text_expert_trials' bookkeeping, with the expert's rollout and retrospection replaced by stand-ins that
+    read the game from its task text: every game fails trial 1; a game whose stand-in replan is "verified" pushes it
+    into memory P under its own index (the padded slots of the last chunk push nothing), and trial 2 wins exactly the
+    games whose prompt memory holds their own replan; one LoRA round sees one row per real game, weighted by
+    `verified`. The real rollout and retrospection are tested in test_expert.py."""
+    import types
+
+    import jax.numpy as jnp
+    import ml_collections
+
+    from emac_jax import lora
+    from emac_jax.agents import expert as ex
+    from emac_jax.agents import finetune
+    from emac_jax.agents.textworld import TextWorld
+    from emac_jax.envs.alfworld import AlfworldEnv
+    from emac_jax.experiments import alfworld
+    from emac_jax.experiments.alfworld import Games
+
+    world = TextWorld.for_alfworld(games, max_steps=8)
+    spec = ex.ExpertSpec(world.space, prompt_len=192, plan_len=16, memory_len=32, feedback_len=4, memory_plan_len=4)
+    code = lambda task: jnp.sum(task) % 997 + 1  # noqa: E731 - a game's id, read from its task tokens
+
+    def run_expert(lm, params, adapters, spec_, world_, step, state, entries, key, T, **kw):
+        mine = entries.mask & (entries.plan[:, 0] == code(state.obs.task))
+        won = jnp.any(mine) & (adapters["scale"] > 0)
+        return ex.Trajectory(states=state, actions=jnp.zeros((T,), jnp.int32), ok=jnp.ones((T,), bool),
+                             live=jnp.arange(T) < 3, success=won, matched=jnp.ones((T,), bool))
+
+    def retrospect(lm, params, adapters, spec_, world_, step, traj, entries, key, **kw):
+        c = code(traj.states.obs.task)
+        n = spec.prompt_len + spec.plan_len
+        return ex.Retrospection(
+            failed=~traj.success, verified=~traj.success & (c % 2 == 0), fail_step=jnp.int32(1),
+            feedback=jnp.full((spec.feedback_len,), 5, jnp.int32), plan=jnp.full((spec.memory_plan_len,), c),
+            replan=jnp.zeros((spec.plan_len,), jnp.int32), steps=jnp.int32(2), tokens=jnp.full((n,), c),
+            attention=jnp.ones((n,), bool), plan_mask=jnp.ones((n,), bool))
+
+    rounds = []
+
+    def finetune_adapters(lm, params, adapters, batch, *, steps, learning_rate):
+        rounds.append((np.asarray(batch.tokens[:, 0]), np.asarray(batch.weight), steps))
+        return {"scale": adapters["scale"] + 1.0}, {"lora/loss": 1.0}
+
+    monkeypatch.setattr(ex, "run_expert", run_expert)
+    monkeypatch.setattr(ex, "retrospect", retrospect)
+    monkeypatch.setattr(finetune, "finetune_adapters", finetune_adapters)
+    monkeypatch.setattr(lora, "lora_init", lambda *a, **k: {"scale": jnp.float32(0.0)})
+    config = ml_collections.ConfigDict(dict(seed=0, stage_c=dict(num_envs=4), env=dict(max_steps=5)))
+    envs = types.SimpleNamespace(train=AlfworldEnv(games, render=False), espec=spec, world=world)
+    sets = Games(train=games, evals={"valid_seen": games.subset([0, 1, 2, 3, 4]), "generated": games.subset([5])},
+                 all=games, paths={})
+    codes = {k: np.asarray(jax.vmap(code)(g.scenes.task)) for k, g in sets.evals.items()}
+    want = {k: c % 2 == 0 for k, c in codes.items()}
+    assert 0 < sum(int(w.sum()) for w in want.values()) < 6  # some verified, some not
+    first, second = alfworld.text_expert_trials(config, envs, types.SimpleNamespace(lm=None), None, sets, trials=2,
+                                                lora_steps=3)
+    for k in sets.evals:
+        assert not first["won"][k].any()
+        np.testing.assert_array_equal(second["won"][k], want[k])
+        np.testing.assert_array_equal(second["steps"][k], np.where(want[k], 3, 5))  # lost episodes count T
+        assert first["failed"][k] == len(want[k]) and first["verified"][k] == int(want[k].sum())
+    assert first["lora"] == {"lora/loss": 1.0} and "failed" not in second
+    (toks, weight, steps), = rounds
+    np.testing.assert_array_equal(toks, np.concatenate([codes["valid_seen"], codes["generated"]]))
+    np.testing.assert_array_equal(weight, np.concatenate([want["valid_seen"], want["generated"]]).astype(np.float32))
+    assert steps == 3
+    assert second["results"]["valid_seen/avg"] == pytest.approx(100 * want["valid_seen"].mean())
+    with pytest.raises(ValueError, match="trials must be >= 1"):
+        alfworld.text_expert_trials(config, envs, None, None, sets, trials=0)

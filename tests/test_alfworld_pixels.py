@@ -32,7 +32,7 @@ def _img(seed=0, size=64):
 def test_noise_rate_zero_is_identity_and_rate_one_changes():
     img = _img()
     key = jax.random.PRNGKey(1)
-    for fn in (noise.crop, noise.enlarge, noise.random_patch):
+    for fn in (noise.crop, noise.enlarge, noise.random_patch, noise.noisy_image):
         np.testing.assert_array_equal(fn(key, img, 0.0), img)
         assert not np.array_equal(np.asarray(fn(key, img, 1.0)), np.asarray(img))
 

@@ -17,6 +17,7 @@ from emac_jax.nn import DecoderLM
 from emac_jax.train.pretrain_lm import expert_lm_config
 
 from _corridor import Corridor, N, expert_plan, world as corridor_world  # noqa: I001
+from _jit import run_jit  # noqa: I001
 
 TASKS = [(0, 3, [False, True, False, True]), (4, 1, [True, False, True, True]), (2, 0, [False, False, True, True]),
          (1, 4, [True, True, False, False])]
@@ -217,7 +218,7 @@ def tuned(setup, starts):
     base = lora.lora_init(jax.random.key(1), params, rank=8, alpha=16, targets=r"(q_proj|v_proj)")
     steps = 300
     tx = optim.adamw(1e-2, total_steps=steps, warmup_steps=10, weight_decay=0.0)
-    step = jax.jit(make_finetune_step(model, tx))
+    step = run_jit(make_finetune_step(model, tx))  # a long loop: XLA's optimisations on
     adapters, opt = base, tx.init(base)
     for _ in range(steps):
         adapters, opt, _ = step(adapters, opt, train, params)
@@ -240,6 +241,15 @@ def test_lora_on_verified_replans_raises_likelihood_and_success(setup, starts, t
     assert int(np.sum(after.success)) > int(np.sum(before.success)), (before.success, after.success)
     assert int(np.sum(after.success)) >= 3
     assert np.all(np.asarray(after.live & ~after.ok).sum(1)[np.asarray(after.success)] == 0)
+    # textual noise (the robustness figure's): rate 0 is the clean run exactly; at rate 1 every observation token
+    # the expert reads is random, and its episodes change
+    noisy = jax.jit(lambda r: jax.vmap(lambda s, k: ex.run_expert(model, params, adapters, spec, world, env.step, s,
+                                                                  None, k, 8, text_noise=r))(
+        starts, jax.random.split(jax.random.key(0), 4)))
+    clean, garbled = noisy(0.0), noisy(1.0)
+    np.testing.assert_array_equal(clean.actions, after.actions)
+    np.testing.assert_array_equal(clean.success, after.success)
+    assert not np.array_equal(np.asarray(garbled.actions), np.asarray(after.actions))
 
 
 def test_retrospect_finds_failure_replans_and_verifies(setup, starts, tuned):

@@ -10,6 +10,8 @@ import pytest
 from emac_jax import lora, losses, optim
 from emac_jax.nn import DecoderLM, get_preset
 
+from _jit import run_jit  # noqa: I001
+
 
 class Inner(nn.Module):
     @nn.compact
@@ -140,7 +142,7 @@ def test_gradients_only_on_adapters_and_finetune_raises_likelihood(lm):
     opt_state = tx.init(ad)
     params_before = jax.tree.map(np.asarray, params)
 
-    @jax.jit
+    @run_jit  # 60 steps: XLA's optimisations on
     def step(ad, opt_state):
         loss, g = jax.value_and_grad(lambda a: _nll(model, params, a, tokens))(ad)
         upd, opt_state = tx.update(g, opt_state, ad)

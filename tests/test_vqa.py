@@ -20,6 +20,8 @@ from emac_jax.envs import tabletop
 from emac_jax.envs.tabletop import layout, skills, tasks, text
 from emac_jax.nn import VLM, get_preset, init_vlm
 
+from _jit import run_jit  # noqa: I001
+
 S = 32
 SPACE = TokenSpace(env_vocab=len(text.VOCAB))
 UP = (1.0, 0.0, 0.0, 0.0)
@@ -335,7 +337,7 @@ def test_tiny_vlm_fits_vqa_examples(senv):
         logits = model.apply({"params": p}, b.image, b.tokens, b.attention)
         return losses.token_cross_entropy(logits, b.tokens, b.response & b.attention, shift=True)
 
-    @jax.jit
+    @run_jit  # 100 steps: XLA's optimisations on
     def step(p, o, k):
         idx = jax.random.choice(k, valid.shape[0], (64,), p=valid / valid.sum())
         loss, g = jax.value_and_grad(loss_fn)(p, jax.tree.map(lambda x: x[idx], ex))

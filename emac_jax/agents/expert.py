@@ -300,13 +300,23 @@ def _select(pred, a, b):
 
 def run_expert(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env_step: Callable,
                state0, memory_entries, key, num_steps: int, *, commands_fn: Callable | None = None,
-               temperature: float = 0.0) -> Trajectory:
+               temperature: float = 0.0, text_noise=None) -> Trajectory:
     """The expert acting closed loop (replanning every step) for `num_steps` steps from `state0` (lax.scan); its
-    prompts show the commands it has taken (`spec.history_len` of them)."""
+    prompts show the commands it has taken (`spec.history_len` of them).
+
+    text_noise: None, or a rate (float or traced float32[]): the expert reads each observation with every token
+    replaced by a random one w.p. the rate (the robustness figure's textual noise; `envs.alfworld.noise`); the
+    recorded states stay clean."""
+    from emac_jax.envs.alfworld.noise import replace_tokens
+
     def body(carry, step_key):
         state, won, hist = carry
         cmds = None if commands_fn is None else commands_fn(state)
-        a, toks, matched = _act(model, params, adapters, spec, world, state.obs, memory_entries, step_key, cmds,
+        obs = state.obs
+        if text_noise is not None:  # its own stream: the expert's decoding keys unchanged
+            obs = obs.replace(text=replace_tokens(jax.random.fold_in(step_key, 5), obs.text, obs.text_len,
+                                                  text_noise, spec.space.env_vocab))
+        a, toks, matched = _act(model, params, adapters, spec, world, obs, memory_entries, step_key, cmds,
                                 temperature, hist)
         nxt = env_step(state, a)
         live = (state.done == 0) & ~won

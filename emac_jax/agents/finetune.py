@@ -14,12 +14,12 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from emac_jax import _checks
+from emac_jax import _checks, optim
 from emac_jax.lora import LoraAdapters, with_lora
 from emac_jax.losses import token_logprobs
 from emac_jax.nn.decoder import DecoderLM
 
-__all__ = ["PlanBatch", "make_finetune_step"]
+__all__ = ["PlanBatch", "make_finetune_step", "finetune_adapters"]
 
 
 @struct.dataclass
@@ -86,3 +86,24 @@ def make_finetune_step(model: DecoderLM, optimizer: optax.GradientTransformation
         return adapters, opt_state, metrics
 
     return step
+
+
+def finetune_adapters(model: DecoderLM, params, adapters: LoraAdapters, batch: PlanBatch, *, steps: int,
+                      learning_rate: float, warmup_steps: int | None = None):
+    """One host-side LoRA round: `steps` AdamW steps of Eq. 3 on one fixed batch (e.g. a trial's verified replans,
+    `expert.retro_batch`), linear warm-up (default steps // 10) then decay to 0. Returns (adapters, metrics of the
+    last step as floats); the adapters unchanged and `{}` when no row has weight > 0."""
+    if steps < 1:
+        raise ValueError(f"finetune_adapters: steps must be >= 1 (got {steps}).")
+    batch.validate()
+    if float(jnp.sum(batch.weight)) == 0:
+        return adapters, {}
+    warm = max(steps // 10, 1) if warmup_steps is None else warmup_steps
+    tx = optim.adamw(learning_rate, total_steps=steps, warmup_steps=warm, weight_decay=0.0)
+    step = jax.jit(make_finetune_step(model, tx), donate_argnums=(0, 1))
+    opt_state = tx.init(adapters)
+    adapters = jax.tree.map(jnp.copy, adapters)  # the caller's adapters stay valid
+    m = {}
+    for _ in range(steps):
+        adapters, opt_state, m = step(adapters, opt_state, batch, params)
+    return adapters, {k: float(v) for k, v in m.items()}

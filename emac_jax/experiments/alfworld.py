@@ -19,14 +19,18 @@ steps (a failed episode counts 30) per task type; the paper's Table 1 rows (EMAC
 The run directory holds `config.json`, `emac/metrics.jsonl` (and `emac_ce/` for the CE row), `table.md` /
 `table.json`, `curves.png`, one GIF per task type (an EMAC+ evaluation episode) and the checkpoints.
 
-Not done here yet: the robustness figure (success vs noise rate; `emac_config(visual_noise=..., text_noise=...)`
-and `envs.alfworld.noise` are the pieces) and the expert-vs-EMAC+ curve over trials.
+The robustness figure (`robustness.png` and a table): average success against the noise rate
+(`config.eval.noise_rates`, 0 to 0.5) on `config.eval.noise_games` games of the split, EMAC+ and the BC-only VLM
+under visual noise (crop, enlarge, random patch), the text-only expert under token noise. The expert-vs-EMAC+ curve
+(`expert_curve.png`): the text-only expert over `config.eval.expert_trials` trials of those games (memory P and a
+LoRA round between trials) beside EMAC+'s training success per iteration.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import pathlib
 import time
 
@@ -127,6 +131,23 @@ def _reset_games(env, scenes):
     return jax.vmap(env.reset_to)(scenes)
 
 
+def stage_a(config, envs, models, games: Games, workdir):
+    """Stage A on ALFWorld: the searching expert's plans on the train games (`agents.corpus.alfworld_corpus`), then
+    causal-LM training; cached under `workdir/stages` by the config and the train games (other scripts, e.g.
+    `experiments/expert_table.py`, reuse a run's LM by pointing at its workdir). Returns (lm params, metrics)."""
+    from emac_jax.agents.corpus import alfworld_corpus
+    from emac_jax.experiments import _tabletop as tt
+
+    a = config.stage_a
+
+    def corpus_fn(key):
+        return alfworld_corpus(envs.train, envs.world, envs.espec, key, num_envs=a.num_envs, num_steps=a.num_steps,
+                               epsilon=a.epsilon)
+
+    data_key = [os.path.realpath(p) for p in games.paths["train"]]  # any spelling of $ALFWORLD_DATA: one cache entry
+    return tt.build_stage_a(config, envs, models, workdir, corpus_fn=corpus_fn, data_key=data_key)
+
+
 def per_type(types, won, steps) -> dict:
     """{column: success %} and {column/steps: mean steps} over the episodes (avg: over all episodes)."""
     out = {}
@@ -138,9 +159,11 @@ def per_type(types, won, steps) -> dict:
     return out
 
 
-def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bool = False):
+def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bool = False, visual_noise=None,
+             progress: bool = True):
     """Per params: success and average steps per task type on every game of each evaluation set (the VLM's greedy
-    episodes of `config.env.max_steps` commands), as `{set}/{column}` and `{set}/{column}/steps`."""
+    episodes of `config.env.max_steps` commands), as `{set}/{column}` and `{set}/{column}/steps`. `visual_noise`:
+    the VLM sees its images under the paper's noise at this rate (`stages.rollout`)."""
     from tqdm.auto import tqdm
 
     from emac_jax.train import stages
@@ -149,7 +172,7 @@ def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bo
     out = [dict() for _ in params_list]
     frames = {}
     total = sum(-(-len(g) // size) for g in games.evals.values()) * len(params_list)
-    bar = tqdm(total=total, desc="evaluation", unit="rollout", dynamic_ncols=True)
+    bar = tqdm(total=total, desc="evaluation", unit="rollout", dynamic_ncols=True, disable=not progress)
     for name, gs in games.evals.items():
         types = task_types(gs)
         bar.set_postfix(games=name)
@@ -158,7 +181,8 @@ def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bo
             won, steps = [], []
             for c, (init, real) in enumerate(starts):
                 t = stages.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41),
-                                   jnp.int32(stages.MODES["policy"]), num_envs=size, num_steps=T, init_state=init)
+                                   jnp.int32(stages.MODES["policy"]), num_envs=size, num_steps=T, init_state=init,
+                                   visual_noise=visual_noise)
                 bar.update(1)
                 won.append(np.asarray(t.won)[:real]), steps.append(np.asarray(t.steps)[:real])
                 if keep_frames and i == 0 and name == next(iter(games.evals)):
@@ -174,36 +198,176 @@ def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bo
 
 def evaluate_text_expert(config, envs, models, lm_params, games: Games) -> dict:
     """The text-only expert: stage A's M_l acting closed loop in the text world (the twin's text observations, no
-    pixels, no memory), greedy, on the same games."""
+    pixels, no memory), greedy, on the same games: `{set}/{column}` success and `{set}/{column}/steps`."""
+    return text_expert_trials(config, envs, models, lm_params, games, trials=1)[0]["results"]
+
+
+@functools.partial(jax.jit, static_argnames=("env", "lm", "spec", "world", "num_steps", "retro"))
+def _expert_chunk(env, lm, spec, world, params, adapters, entries, states, keys, text_noise, *, num_steps: int,
+                  retro: bool):
+    """The text-only expert on a batch of games (vmapped `run_expert`): (won, steps taken, and with `retro` the
+    `Retrospection` of every episode, else None). One program per env, model, spec and batch; the adapters, the
+    memory entries and the noise rate (None: no noise ops) are arguments."""
     from emac_jax.agents import expert as ex
     from emac_jax.agents.policy import command_table
-    from emac_jax.envs.alfworld import AlfworldEnv
 
-    env = AlfworldEnv(envs.train.games, render=False)
-    size, T = config.stage_c.num_envs, config.env.max_steps
+    cmds = lambda s: command_table(env, s)  # noqa: E731
 
-    def one(state, key):
-        traj = ex.run_expert(models.lm, lm_params, None, envs.espec, envs.world, env.step, state, None, key, T,
-                             commands_fn=lambda s: command_table(env, s))
-        return traj.success, jnp.sum(traj.live).astype(jnp.int32)
+    def one(e, state, k):
+        traj = ex.run_expert(lm, params, adapters, spec, world, env.step, state, e, k, num_steps, commands_fn=cmds,
+                             text_noise=text_noise)
+        r = (ex.retrospect(lm, params, adapters, spec, world, env.step, traj, e, jax.random.fold_in(k, 1),
+                           commands_fn=cmds) if retro else None)
+        return traj.success, jnp.sum(traj.live).astype(jnp.int32), r
 
+    return jax.vmap(one)(entries, states, keys)
+
+
+def text_expert_trials(config, envs, models, lm_params, games: Games, *, trials: int, lora_steps: int = 0,
+                       lora_lr: float = 1e-3, text_noise: float | None = None, seed: int | None = None,
+                       progress: bool = True) -> list[dict]:
+    """The text-only expert over `trials` trials of every evaluation game (Reflexion's protocol; the paper's
+    "LLM agent planning in the textual world"): trial 1 as `evaluate_text_expert`; after each trial, retrospective
+    feedback on every failed episode (first failing step, a replan with the environment's feedback, executed in
+    the twin and kept only if it wins), the verified replans pushed into memory P (per game, 3 at most, FIFO; the
+    next trial's prompts show them) and, with `lora_steps > 0`, one LoRA round (Eq. 3, rank 8 on q/v) on them.
+    `text_noise`: the rate of random token replacement in what the expert reads (the robustness figure).
+
+    Returns one dict per trial: `results` ({set}/{column} as `evaluate_text_expert`), `won` and `steps`
+    ({set: per-game arrays}), and for every trial but the last `failed` / `verified` (replans per set) and
+    `lora` (the round's last metrics)."""
     from tqdm.auto import tqdm
 
-    run = jax.jit(jax.vmap(one))
-    out = {}
-    bar = tqdm(total=sum(-(-len(g) // size) for g in games.evals.values()), desc="text-only expert",
-               unit="rollout", dynamic_ncols=True)
-    for name, gs in games.evals.items():
-        won, steps = [], []
-        for init, real in _chunks(env, gs, size):
-            w, s = run(init, jax.random.split(jax.random.key(config.seed + 51), size))
-            won.append(np.asarray(w)[:real]), steps.append(np.asarray(s)[:real])
-            bar.update(1)
-        won, steps = np.concatenate(won), np.concatenate(steps)
-        steps = np.where(won, steps, T)
-        out.update({f"{name}/{k}": v for k, v in per_type(task_types(gs), won, steps).items()})
+    from emac_jax import lora
+    from emac_jax.agents import expert as ex
+    from emac_jax.agents.finetune import finetune_adapters
+    from emac_jax.agents.memory import gather
+    from emac_jax.envs.alfworld import AlfworldEnv
+
+    if trials < 1:
+        raise ValueError(f"text_expert_trials: trials must be >= 1 (got {trials}).")
+    if text_noise is not None and not 0.0 <= text_noise <= 1.0:
+        raise ValueError(f"text_expert_trials: text_noise must be a rate in [0, 1] (got {text_noise!r}).")
+    env = AlfworldEnv(envs.train.games, render=False)  # equal to any other text env of these games: one compile
+    size, T = config.stage_c.num_envs, config.env.max_steps
+    spec, world, lm = envs.espec, envs.world, models.lm
+    key = jax.random.key(config.seed + 51 if seed is None else seed)
+    rate = None if text_noise is None else jnp.float32(text_noise)
+    run = functools.partial(_expert_chunk, env, lm, spec, world, lm_params, num_steps=T)
+    adapters = lora.lora_init(jax.random.key(0), lm_params, rank=8, alpha=16, targets=r"(q_proj|v_proj)")
+    memory = {name: spec.memory(len(gs)) for name, gs in games.evals.items()}
+    starts = {name: _chunks(env, gs, size) for name, gs in games.evals.items()}
+    out = []
+    bar = tqdm(total=trials * sum(len(c) for c in starts.values()), desc="text-only expert", unit="rollout",
+               dynamic_ncols=True, disable=not progress)
+    for trial in range(trials):
+        last = trial == trials - 1
+        rec = {"results": {}, "won": {}, "steps": {}}
+        retros = []
+        for name, gs in games.evals.items():
+            won, steps = [], []
+            for c, (init, real) in enumerate(starts[name]):
+                ids = jnp.asarray(np.minimum(np.arange(c * size, (c + 1) * size), len(gs) - 1))
+                ks = jax.random.split(jax.random.fold_in(key, trial), size)
+                w, n, r = run(adapters, gather(memory[name], ids), init, ks, rate, retro=not last)
+                if not last:
+                    r = jax.tree.map(lambda x: x[:real], r)  # the padded slots are no games
+                    memory[name] = ex.push_retrospection(memory[name], ids[:real], r)
+                    retros.append((name, r))
+                won.append(np.asarray(w)[:real]), steps.append(np.asarray(n)[:real])
+                bar.update(1)
+            won, steps = np.concatenate(won), np.concatenate(steps)
+            steps = np.where(won, steps, T)
+            rec["won"][name], rec["steps"][name] = won, steps
+            rec["results"].update({f"{name}/{k}": v for k, v in per_type(task_types(gs), won, steps).items()})
+        if not last:
+            rec["failed"] = {n: int(sum(int(r.failed.sum()) for m, r in retros if m == n)) for n in games.evals}
+            rec["verified"] = {n: int(sum(int(r.verified.sum()) for m, r in retros if m == n)) for n in games.evals}
+            rec["lora"] = {}
+            if lora_steps:
+                batch = ex.retro_batch(jax.tree.map(lambda *x: jnp.concatenate(x), *[r for _, r in retros]))
+                adapters, rec["lora"] = finetune_adapters(lm, lm_params, adapters, batch, steps=lora_steps,
+                                                          learning_rate=lora_lr)
+        out.append(rec)
     bar.close()
     return out
+
+
+def noise_games(config, games: Games) -> Games:
+    """The robustness figure's and the expert curve's games: `config.eval.noise_games` of the table's split, the
+    task types taking turns (0: all of them)."""
+    from emac_jax.envs.alfworld.data import balanced_games
+    from emac_jax.experiments.configs.alfworld import eval_split
+
+    split = eval_split(config)
+    paths = games.paths[split]
+    keep = balanced_games(paths, config.eval.noise_games)
+    pos = {p: i for i, p in enumerate(paths)}
+    return dataclasses.replace(games, evals={split: games.evals[split].subset([pos[p] for p in keep])})
+
+
+def robustness(config, envs, models, agents: dict, lm_params, games: Games) -> dict:
+    """The paper's robustness figure: average success (%) against the noise rate (`config.eval.noise_rates`) on
+    `noise_games`: each VLM agent of `agents` ({name: params}) under visual noise (crop, enlarge, random patch,
+    each w.p. the rate), the text-only expert under token noise (each token of what it reads replaced w.p. the
+    rate). One compiled program per agent kind serves every rate."""
+    from tqdm.auto import tqdm
+
+    sub = noise_games(config, games)
+    (split,) = sub.evals
+    rates = [float(r) for r in config.eval.noise_rates]
+    out = {"rates": rates, "games": len(sub.evals[split]), "split": split,
+           "series": {f"{n} (visual noise)": [] for n in agents}}
+    out["series"][ROW_NAMES["text_expert"] + " (token noise)"] = []
+    names = list(out["series"])
+    for rate in tqdm(rates, desc="robustness", unit="rate", dynamic_ncols=True):
+        res = evaluate(config, envs, models, list(agents.values()), sub, visual_noise=rate, progress=False)
+        for n, r in zip(names, res):
+            out["series"][n].append(r[f"{split}/avg"])
+        text = text_expert_trials(config, envs, models, lm_params, sub, trials=1, text_noise=rate, progress=False)
+        out["series"][names[-1]].append(text[0]["results"][f"{split}/avg"])
+    return out
+
+
+def expert_curve(config, envs, models, lm_params, games: Games, history) -> dict:
+    """The appendix's expert-vs-EMAC+ figure: the text-only expert's success (%) over `config.eval.expert_trials`
+    trials of `noise_games` (memory P of verified replans and a LoRA round of `config.emac.lora_steps` between
+    trials, as EMAC+'s expert gets) beside EMAC+'s training success per iteration (its own episodes on the train
+    games, mean over the EMAC+ row's seeds)."""
+    sub = noise_games(config, games)
+    (split,) = sub.evals
+    trials = text_expert_trials(config, envs, models, lm_params, sub, trials=config.eval.expert_trials,
+                                lora_steps=config.emac.lora_steps, lora_lr=config.emac.lora_lr)
+    return {"split": split, "games": len(sub.evals[split]),
+            "expert": [t["results"][f"{split}/avg"] for t in trials],
+            "verified": [sum(t["verified"].values()) for t in trials[:-1]],
+            "emac": [float(100 * np.mean(h["success"])) for h in history]}
+
+
+def _noise_outputs(workdir, rob: dict | None, curve: dict | None) -> str:
+    """robustness.png / expert_curve.png and their markdown tables."""
+    from emac_jax.experiments import report
+
+    parts = []
+    if rob:
+        report.plot_lines(pathlib.Path(workdir) / "robustness.png", rob["rates"], rob["series"], xlabel="noise rate",
+                          ylabel="success (%)", title=f"Robustness ({rob['games']} {rob['split']} games)")
+        head = "| agent | " + " | ".join(f"{r:g}" for r in rob["rates"]) + " |"
+        rows = [f"| {n} | " + " | ".join(f"{v:.1f}" for v in vals) + " |" for n, vals in rob["series"].items()]
+        parts.append(f"### Success (%) vs noise rate ({rob['games']} {rob['split']} games; robustness.png)\n\n"
+                     + "\n".join([head, "|---|" + "---|" * len(rob["rates"])] + rows))
+    if curve:
+        k = max(len(curve["expert"]), len(curve["emac"]))
+        series = {f"text-only expert, trial k ({curve['games']} {curve['split']} games)": curve["expert"],
+                  "EMAC+, iteration k (its training episodes)": curve["emac"]}
+        report.plot_lines(pathlib.Path(workdir) / "expert_curve.png", list(range(1, k + 1)), series,
+                          xlabel="trial / EMAC+ iteration", ylabel="success (%)", title="Expert vs EMAC+")
+        head = "| | " + " | ".join(str(i) for i in range(1, k + 1)) + " |"
+        rows = [f"| {n} | " + " | ".join(f"{v:.1f}" for v in vals) + " |" for n, vals in series.items()]
+        parts.append("### The expert over trials beside EMAC+ over iterations (success %; expert_curve.png)\n\n"
+                     + "\n".join([head, "|---|" + "---|" * k] + rows)
+                     + f"\n\nVerified replans kept between the expert's trials: {curve['verified']}.")
+    return "\n\n".join(parts)
 
 
 def _tables(results: dict, sets, split: str) -> str:
@@ -237,6 +401,10 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     for r in config.rows:
         if r not in tt.ROWS:
             raise ValueError(f"alfworld: unknown row {r!r} in config.rows; valid: {', '.join(tt.ROWS)}.")
+    e = config.eval
+    if any(not 0.0 <= float(r) <= 1.0 for r in e.noise_rates) or e.noise_games < 0 or e.expert_trials < 0:
+        raise ValueError(f"alfworld: config.eval.noise_rates={tuple(e.noise_rates)} must be rates in [0, 1], "
+                         f"noise_games={e.noise_games} and expert_trials={e.expert_trials} >= 0 (0 skips the curve).")
     from emac_jax.envs.alfworld import data_root
 
     data_root()  # a clear error when ALFWORLD_DATA is unset or wrong, before anything compiles
@@ -248,16 +416,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
           + ", ".join(f"{len(g)} to evaluate on ({k})" for k, g in games.evals.items()), flush=True)
     envs = make_envs(config, games)
     models = tt.build_models(config, envs)
-    a = config.stage_a
-
-    def corpus_fn(key):
-        from emac_jax.agents.corpus import alfworld_corpus
-
-        return alfworld_corpus(envs.train, envs.world, envs.espec, key, num_envs=a.num_envs, num_steps=a.num_steps,
-                               epsilon=a.epsilon)
-
-    lm_params, a_metrics = tt.build_stage_a(config, envs, models, workdir, corpus_fn=corpus_fn,
-                                            data_key=games.paths["train"])
+    lm_params, a_metrics = stage_a(config, envs, models, games, workdir)
     print(f"stage A done: {a_metrics}", flush=True)
     pi_ref, v_metrics = tt.build_vision(config, envs, models, lm_params, workdir)
     print(f"stages B, C done: {v_metrics}", flush=True)
@@ -267,6 +426,15 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     results = tt.results_by_row(labels, evals, ROW_NAMES)
     if config.eval.text_expert:
         results[ROW_NAMES["text_expert"]] = [evaluate_text_expert(config, envs, models, lm_params, games)]
+    rob = curve = None
+    if config.eval.noise_rates:
+        first = labels.index(("emac", 0)) if ("emac", 0) in labels else 0
+        agents = {ROW_NAMES[labels[first][0]]: params[first], ROW_NAMES["pi_ref"]: pi_ref}
+        rob = robustness(config, envs, models, agents, lm_params, games)
+    if config.eval.expert_trials:
+        curve = expert_curve(config, envs, models, lm_params, games,
+                             [{"success": np.asarray(h["success"])[[i for i, (r, _) in enumerate(labels)
+                                                                    if r == labels[0][0]]]} for h in history])
     wall = time.perf_counter() - t_start
     text = _tables(results, games.evals, split) + (
         f"\n\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}); EMAC+ trained on "
@@ -274,8 +442,10 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
         f"{config.env.max_steps} commands at most. The paper's rows are its Table 1 (on ALFWorld's "
         f"out-of-distribution games{'' if split == 'valid_unseen' else '; ours here are on ' + split}). "
         f"Wall time {wall / 60:.1f} min.")
+    extra = _noise_outputs(workdir, rob, curve)
+    text += f"\n\n{extra}" if extra else ""
     data = {"config": cfg_dict, "labels": labels, "results": results, "eval_split": split,
-            "games": {k: len(v) for k, v in games.paths.items()}}
+            "games": {k: len(v) for k, v in games.paths.items()}, "robustness": rob, "expert_curve": curve}
     gifs = {f"episode_{ty.lower()}": fr for ty, fr in frames.items()} if config.eval.gif else {}
     tt.write_outputs(workdir, text, data, history, labels, gifs=gifs, title="ALFWorld: EMAC+ training")
     return data

@@ -99,6 +99,27 @@ def plot_curves(path, history: list[dict], labels: Sequence[tuple[str, int]], ke
     plt.close(fig)
 
 
+def plot_lines(path, x: Sequence[float], series: dict, *, xlabel: str, ylabel: str, title: str = "") -> None:
+    """One panel: each `series` entry ({label: values, one per x; shorter lists stop early}) as a line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    for label, vals in series.items():
+        ax.plot(list(x)[: len(vals)], vals, marker="o", label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def write_gif(path, frames: np.ndarray, *, scale: int = 4, ms: int = 500) -> None:
     """An animated GIF of uint8[T, H, W, 3] frames, nearest-neighbour upscaled `scale` times."""
     from PIL import Image

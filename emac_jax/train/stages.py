@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import os
 import pathlib
 from typing import Any
 
@@ -41,6 +42,7 @@ from flax import struct
 from emac_jax import optim
 from emac_jax.agents import policy as pol
 from emac_jax.agents.tokens import TokenSpace
+from emac_jax.envs.alfworld.noise import noisy_image
 from emac_jax.envs.core import Observation
 from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.vlm import PROJECTION, VLM, vlm_sequence_logprobs
@@ -140,7 +142,8 @@ def params_fingerprint(params) -> str:
 
 def _env_fingerprint(env) -> Any:
     if pol._is_alfworld(env):
-        return {"alfworld": [str(i.path) for i in env.games.infos], "limits": repr(env.limits),
+        # canonical paths: the same games under another spelling of $ALFWORLD_DATA (relative, a symlink) hit the cache
+        return {"alfworld": [os.path.realpath(str(i.path)) for i in env.games.infos], "limits": repr(env.limits),
                 "render": env.render}
     return {"tabletop": config_to_dict(env.config)}
 
@@ -165,7 +168,8 @@ def expert_fn(env):
 
 # ----------------------------------------------------------------------------------------------- rollouts
 def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_envs: int, num_steps: int,
-            greedy: bool = True, fallback: str = "invalid", init_env=None, init_state=None) -> Trajectory:
+            greedy: bool = True, fallback: str = "invalid", init_env=None, init_state=None,
+            visual_noise=None) -> Trajectory:
     """`num_envs` episodes (vmapped resets) of `num_steps` steps (`lax.scan`) under a policy chosen by `mode`.
 
     Args:
@@ -177,6 +181,9 @@ def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_env
         the episodes then run in `env`'s compiled rollout, so evaluating on other layouts compiles only a reset.
       init_state: a batch of start `State`s (leading axis num_envs) instead of resets, e.g. every ALFWorld game of
         a set once: `jax.vmap(env.reset_to)(games.scenes)` (the twin's step reads the game from the state).
+      visual_noise: None, or a rate in [0, 1] (float or traced float32[]): pi_theta sees images under the paper's
+        noise (`envs.alfworld.noise.noisy_image`: crop, enlarge, random patch, each w.p. the rate); the recorded
+        `obs` stay clean. One compiled program serves every rate; None compiles none of it.
 
     Episodes freeze once done (their later steps are not `live`). Returns a `Trajectory`. Two compiled programs
     (the vmapped reset, then the scan) per (env, model, spec, num_envs, num_steps).
@@ -194,7 +201,11 @@ def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_env
         state = init_state
     else:
         state = _reset_batch(env if init_env is None else init_env, k_reset, num_envs=num_envs)
-    return _rollout_from(env, model, spec, params, state, k_run, mode, num_steps=num_steps, greedy=greedy,
+    rate = None if visual_noise is None else jnp.asarray(visual_noise, jnp.float32)
+    if rate is not None and (rate.shape != () or isinstance(visual_noise, (int, float))
+                             and not 0.0 <= visual_noise <= 1.0):
+        raise ValueError(f"rollout: visual_noise must be a rate in [0, 1] (got {visual_noise!r}).")
+    return _rollout_from(env, model, spec, params, state, k_run, mode, rate, num_steps=num_steps, greedy=greedy,
                          fallback=fallback)
 
 
@@ -208,8 +219,8 @@ def compile_rollout(env, model: VLM, spec: pol.PolicySpec, params, *, num_envs: 
     key = jax.random.key(0)
     state = jax.eval_shape(lambda k: _reset_batch(start, k, num_envs=num_envs), key)
     compile_reset(start, num_envs=num_envs)
-    _rollout_from.lower(env, model, spec, params, state, key, jnp.int32(0), num_steps=num_steps, greedy=greedy,
-                        fallback=fallback).compile()
+    _rollout_from.lower(env, model, spec, params, state, key, jnp.int32(0), None, num_steps=num_steps,
+                        greedy=greedy, fallback=fallback).compile()
 
 
 def compile_reset(env, *, num_envs: int) -> None:
@@ -224,8 +235,8 @@ def _reset_batch(env, key, *, num_envs: int):
 
 
 @functools.partial(jax.jit, static_argnames=("env", "model", "spec", "num_steps", "greedy", "fallback"))
-def _rollout_from(env, model: VLM, spec: pol.PolicySpec, params, state, k_run, mode, *, num_steps: int,
-                  greedy: bool, fallback: str) -> Trajectory:
+def _rollout_from(env, model: VLM, spec: pol.PolicySpec, params, state, k_run, mode, noise_rate, *,
+                  num_steps: int, greedy: bool, fallback: str) -> Trajectory:
     expert = expert_fn(env)
     num_envs = jax.tree.leaves(state)[0].shape[0]
     h, k = spec.history_len, spec.action_len
@@ -243,7 +254,10 @@ def _rollout_from(env, model: VLM, spec: pol.PolicySpec, params, state, k_run, m
             return a_exp, tokens[a_exp]
 
         def policy_(_):
-            return pol.act(model, params, spec, s.obs, hist, hlen, tokens, lens, k_pol, greedy=greedy,
+            seen = s.obs
+            if noise_rate is not None:  # a stream of its own: the policy's and the random agent's keys unchanged
+                seen = seen.replace(image=noisy_image(jax.random.fold_in(key, 7), seen.image, noise_rate))
+            return pol.act(model, params, spec, seen, hist, hlen, tokens, lens, k_pol, greedy=greedy,
                            fallback=fallback)
 
         return jax.lax.switch(jnp.clip(mode, 0, 2), [random_, expert_, policy_], None)

@@ -12,11 +12,10 @@ from __future__ import annotations
 import dataclasses
 import random
 
-import jax
 import jax.numpy as jnp
 
 from .commands import admissible_commands
-
+from .env import jit_reset_to, jit_step
 from .scene import GameSet
 
 __all__ = ["RealEngine", "Divergence", "compare_game", "divergence_summary", "real_engine_available",
@@ -70,7 +69,7 @@ class Divergence:
 class _Twin:
     def __init__(self, env, games: GameSet, i: int, step_fn):
         self.env, self.games, self.i, self.step_fn = env, games, i, step_fn
-        self.state = env.reset_to(env.scene(i))
+        self.state = jit_reset_to(env, env.scene(i))
 
     def view(self):
         st = self.state
@@ -94,7 +93,7 @@ def compare_game(env, games: GameSet, i: int, *, walkthrough=(), seed: int = 0, 
 
     Random commands: w.p. `invalid_rate` an invalid string, else an admissible command, drawn w.p.
     `interact_rate` among those that are not `go to` (to exercise take/put/open/heat/...)."""
-    step_fn = step_fn or jax.jit(env.step)
+    step_fn = step_fn or (lambda s, a: jit_step(env, s, a))
     path = games.infos[i].path
     out, n = [], 0
     real = RealEngine(path)  # loaded once (slow), reset per mode

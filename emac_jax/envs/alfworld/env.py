@@ -11,6 +11,8 @@ Everything is for one environment; `jax.vmap` (or Brax's `VmapWrapper`) batches.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -21,7 +23,7 @@ from .engine import GameState, game_step, init_game, intro_text
 from .render import render_image
 from .scene import GameSet, Scene
 
-__all__ = ["AlfState", "AlfworldEnv"]
+__all__ = ["AlfState", "AlfworldEnv", "jit_reset_to", "jit_step"]
 
 
 @struct.dataclass
@@ -50,6 +52,14 @@ class AlfworldEnv:
         self.vocab = games.vocab
         self.text_spec = games.text
         self.render = render
+
+    # Two envs over the same GameSet object with the same `render` are interchangeable: equal, one hash, so a jit
+    # with the env static compiles once for both (e.g. a text-only env built per call over a run's games).
+    def __eq__(self, other):
+        return type(other) is type(self) and other.games is self.games and other.render == self.render
+
+    def __hash__(self):
+        return hash((type(self), id(self.games), self.render))
 
     @property
     def num_actions(self) -> int:
@@ -98,3 +108,19 @@ class AlfworldEnv:
         return state.replace(pipeline_state=AlfState(scene=ps.scene, game=gs, steps=ps.steps + 1), obs=obs,
                              reward=reward, done=won, metrics={**state.metrics, "won": won},
                              info={**state.info, "valid": ok, "text_overflow": n > self.limits.max_text})
+
+
+# Host loops that step one game at a time (the conformance check, the expert's walkthrough) share these: one compiled
+# program per env (a static argument, hashed by identity) and shape, instead of a new jit (or eager op-by-op
+# dispatch, ~2 s a reset) per caller.
+@functools.partial(jax.jit, static_argnums=0)
+def jit_reset_to(env: AlfworldEnv, scene: Scene) -> State:
+    """`env.reset_to(scene)`, compiled."""
+    return env.reset_to(scene)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def jit_step(env: AlfworldEnv, state: State, action) -> State:
+    """`env.step(state, action)`, compiled."""
+    return env.step(state, action)
+

@@ -15,12 +15,15 @@ strings (for conformance runs against the real engine).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
 from .commands import Layout, admissible_commands, admissible_mask
+from .env import jit_reset_to, jit_step
 from .scene import OBJ_STATIC, STATE_COLS, Scene
 
 __all__ = ["privileged_policy", "searching_policy", "SearchCarry", "init_search", "expert_walkthrough",
@@ -172,23 +175,23 @@ def rollout(env, scene: Scene, n_steps: int, *, searching: bool = False):
     return state, acts, won, valid
 
 
+@functools.partial(jax.jit, static_argnums=(0, 2, 3))
+def _rollout_jit(env, scene, n_steps: int, searching: bool):
+    return rollout(env, scene, n_steps, searching=searching)
+
+
 def expert_walkthrough(env, games, i: int, *, max_steps: int = 50, searching: bool = False) -> list[str]:
     """Command strings of the expert on game i, until won or max_steps (host loop over the jitted policy)."""
     scene = env.scene(i)
-    cache = env.__dict__.setdefault("_expert_jit", {})
-    key = (max_steps, searching)
-    if key not in cache:
-        cache[key] = (jax.jit(lambda s: rollout(env, s, max_steps, searching=searching)), jax.jit(env.step))
-    run, step = cache[key]
-    _, acts, won, _ = run(scene)
-    state = env.reset_to(scene)
+    _, acts, won, _ = _rollout_jit(env, scene, max_steps, searching)
+    state = jit_reset_to(env, scene)
     out = []
     for a, w in zip(np.asarray(acts), np.asarray(won)):
         gs = state.pipeline_state.game
         adm = admissible_commands(games.infos[i], env.layout, state.obs.admissible, int(gs.loc), int(gs.held))
         inv = {v: k for k, v in adm.items()}
         out.append(inv.get(int(a), "look"))
-        state = step(state, jnp.int32(a))
+        state = jit_step(env, state, jnp.int32(a))
         if w:
             break
     return out

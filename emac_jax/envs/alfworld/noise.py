@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["crop", "enlarge", "random_patch", "replace_tokens", "noisy_observation"]
+__all__ = ["crop", "enlarge", "random_patch", "noisy_image", "replace_tokens", "noisy_observation"]
 
 
 def _apply(rng, rate, noisy, clean):
@@ -56,6 +56,12 @@ def random_patch(rng, image, rate, *, frac: float = 0.3):
     inside = (yy >= y0) & (yy < y0 + s) & (xx >= x0) & (xx < x0 + s)
     noise = jax.random.randint(k4, image.shape, 0, 256).astype(image.dtype)
     return _apply(k1, rate, jnp.where(inside[..., None], noise, image), image)
+
+
+def noisy_image(rng, image, rate):
+    """The paper's visual noise at one rate: crop, enlarge and random patch, each applied w.p. `rate` (0: exact)."""
+    k = jax.random.split(rng, 3)
+    return random_patch(k[2], enlarge(k[1], crop(k[0], image, rate), rate), rate)
 
 
 def replace_tokens(rng, tokens, length, rate, vocab_size: int):

@@ -54,7 +54,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         batch_size=64 if big else 16, num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1,
         learning_rate=1e-3, warmup_steps=2, history_len=2, lora_steps=4, lora_lr=1e-3,
     ))
-    c.eval = ml_collections.ConfigDict(dict(text_expert=True, gif=True))
+    # The robustness figure (success vs noise rate; () skips it) and the expert-vs-EMAC+ curve (0 skips it), both on
+    # noise_games of the split (the task types taking turns; 0: all). CPU: 16 games, ~5 min for both.
+    c.eval = ml_collections.ConfigDict(dict(text_expert=True, gif=True, noise_rates=(0.0, 0.1, 0.2, 0.3, 0.4, 0.5),
+                                            noise_games=0 if big else 16, expert_trials=5 if big else 3))
     # rows: EMAC+, w/ CE loss, w/o LLM re-planning (no Eq. 3 fine-tune); the BC start and the text-only expert are
     # evaluated beside them
     c.rows = ("emac", "ce", "frozen_llm")
