@@ -50,6 +50,7 @@ from emac_jax.agents import textworld as tw
 from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import Memory, MemoryEntries, push
 from emac_jax.agents.tokens import TokenSpace, history_pieces, pack, push_history
+from emac_jax.envs.alfworld.noise import replace_tokens
 from emac_jax.envs.core import Observation
 from emac_jax.lora import with_lora
 from emac_jax.nn.decoder import DecoderLM
@@ -307,8 +308,6 @@ def run_expert(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
     text_noise: None, or a rate (float or traced float32[]): the expert reads each observation with every token
     replaced by a random one w.p. the rate (the robustness figure's textual noise; `envs.alfworld.noise`); the
     recorded states stay clean."""
-    from emac_jax.envs.alfworld.noise import replace_tokens
-
     def body(carry, step_key):
         state, won, hist = carry
         cmds = None if commands_fn is None else commands_fn(state)

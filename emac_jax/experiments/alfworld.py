@@ -243,6 +243,7 @@ def text_expert_trials(config, envs, models, lm_params, games: Games, *, trials:
     from emac_jax.agents.finetune import finetune_adapters
     from emac_jax.agents.memory import gather
     from emac_jax.envs.alfworld import AlfworldEnv
+    from emac_jax.train.emac import emac_config
 
     if trials < 1:
         raise ValueError(f"text_expert_trials: trials must be >= 1 (got {trials}).")
@@ -254,7 +255,9 @@ def text_expert_trials(config, envs, models, lm_params, games: Games, *, trials:
     key = jax.random.key(config.seed + 51 if seed is None else seed)
     rate = None if text_noise is None else jnp.float32(text_noise)
     run = functools.partial(_expert_chunk, env, lm, spec, world, lm_params, num_steps=T)
-    adapters = lora.lora_init(jax.random.key(0), lm_params, rank=8, alpha=16, targets=r"(q_proj|v_proj)")
+    d = emac_config()  # the adapters EMAC+'s expert fine-tunes (rank 8 on q/v)
+    adapters = lora.lora_init(jax.random.key(0), lm_params, rank=d.lora_rank, alpha=d.lora_alpha,
+                              targets=d.lora_targets)
     memory = {name: spec.memory(len(gs)) for name, gs in games.evals.items()}
     starts = {name: _chunks(env, gs, size) for name, gs in games.evals.items()}
     out = []
@@ -263,7 +266,7 @@ def text_expert_trials(config, envs, models, lm_params, games: Games, *, trials:
     for trial in range(trials):
         last = trial == trials - 1
         rec = {"results": {}, "won": {}, "steps": {}}
-        retros = []
+        retros = {name: [] for name in games.evals}  # this trial's retrospections per set (real games only)
         for name, gs in games.evals.items():
             won, steps = [], []
             for c, (init, real) in enumerate(starts[name]):
@@ -273,7 +276,7 @@ def text_expert_trials(config, envs, models, lm_params, games: Games, *, trials:
                 if not last:
                     r = jax.tree.map(lambda x: x[:real], r)  # the padded slots are no games
                     memory[name] = ex.push_retrospection(memory[name], ids[:real], r)
-                    retros.append((name, r))
+                    retros[name].append(r)
                 won.append(np.asarray(w)[:real]), steps.append(np.asarray(n)[:real])
                 bar.update(1)
             won, steps = np.concatenate(won), np.concatenate(steps)
@@ -281,11 +284,12 @@ def text_expert_trials(config, envs, models, lm_params, games: Games, *, trials:
             rec["won"][name], rec["steps"][name] = won, steps
             rec["results"].update({f"{name}/{k}": v for k, v in per_type(task_types(gs), won, steps).items()})
         if not last:
-            rec["failed"] = {n: int(sum(int(r.failed.sum()) for m, r in retros if m == n)) for n in games.evals}
-            rec["verified"] = {n: int(sum(int(r.verified.sum()) for m, r in retros if m == n)) for n in games.evals}
+            rec["failed"] = {n: sum(int(r.failed.sum()) for r in rs) for n, rs in retros.items()}
+            rec["verified"] = {n: sum(int(r.verified.sum()) for r in rs) for n, rs in retros.items()}
             rec["lora"] = {}
             if lora_steps:
-                batch = ex.retro_batch(jax.tree.map(lambda *x: jnp.concatenate(x), *[r for _, r in retros]))
+                every = [r for rs in retros.values() for r in rs]
+                batch = ex.retro_batch(jax.tree.map(lambda *x: jnp.concatenate(x), *every))
                 adapters, rec["lora"] = finetune_adapters(lm, lm_params, adapters, batch, steps=lora_steps,
                                                           learning_rate=lora_lr)
         out.append(rec)
@@ -329,11 +333,11 @@ def robustness(config, envs, models, agents: dict, lm_params, games: Games) -> d
     return out
 
 
-def expert_curve(config, envs, models, lm_params, games: Games, history) -> dict:
+def expert_curve(config, envs, models, lm_params, games: Games, history, members) -> dict:
     """The appendix's expert-vs-EMAC+ figure: the text-only expert's success (%) over `config.eval.expert_trials`
     trials of `noise_games` (memory P of verified replans and a LoRA round of `config.emac.lora_steps` between
     trials, as EMAC+'s expert gets) beside EMAC+'s training success per iteration (its own episodes on the train
-    games, mean over the EMAC+ row's seeds)."""
+    games, mean over the row's seeds: `members`, their indices in the history's per-member arrays)."""
     sub = noise_games(config, games)
     (split,) = sub.evals
     trials = text_expert_trials(config, envs, models, lm_params, sub, trials=config.eval.expert_trials,
@@ -341,7 +345,14 @@ def expert_curve(config, envs, models, lm_params, games: Games, history) -> dict
     return {"split": split, "games": len(sub.evals[split]),
             "expert": [t["results"][f"{split}/avg"] for t in trials],
             "verified": [sum(t["verified"].values()) for t in trials[:-1]],
-            "emac": [float(100 * np.mean(h["success"])) for h in history]}
+            "emac": [float(100 * np.mean(np.asarray(h["success"])[members])) for h in history]}
+
+
+def _series_table(corner: str, x, series: dict) -> str:
+    """A markdown table: one row per series ({label: values}), one column per x."""
+    head = f"| {corner} | ".replace("|  |", "| |") + " | ".join(f"{v:g}" for v in x) + " |"
+    rows = [f"| {n} | " + " | ".join(f"{v:.1f}" for v in vals) + " |" for n, vals in series.items()]
+    return "\n".join([head, "|---|" + "---|" * len(x)] + rows)
 
 
 def _noise_outputs(workdir, rob: dict | None, curve: dict | None) -> str:
@@ -352,20 +363,16 @@ def _noise_outputs(workdir, rob: dict | None, curve: dict | None) -> str:
     if rob:
         report.plot_lines(pathlib.Path(workdir) / "robustness.png", rob["rates"], rob["series"], xlabel="noise rate",
                           ylabel="success (%)", title=f"Robustness ({rob['games']} {rob['split']} games)")
-        head = "| agent | " + " | ".join(f"{r:g}" for r in rob["rates"]) + " |"
-        rows = [f"| {n} | " + " | ".join(f"{v:.1f}" for v in vals) + " |" for n, vals in rob["series"].items()]
         parts.append(f"### Success (%) vs noise rate ({rob['games']} {rob['split']} games; robustness.png)\n\n"
-                     + "\n".join([head, "|---|" + "---|" * len(rob["rates"])] + rows))
+                     + _series_table("agent", rob["rates"], rob["series"]))
     if curve:
         k = max(len(curve["expert"]), len(curve["emac"]))
         series = {f"text-only expert, trial k ({curve['games']} {curve['split']} games)": curve["expert"],
                   "EMAC+, iteration k (its training episodes)": curve["emac"]}
         report.plot_lines(pathlib.Path(workdir) / "expert_curve.png", list(range(1, k + 1)), series,
                           xlabel="trial / EMAC+ iteration", ylabel="success (%)", title="Expert vs EMAC+")
-        head = "| | " + " | ".join(str(i) for i in range(1, k + 1)) + " |"
-        rows = [f"| {n} | " + " | ".join(f"{v:.1f}" for v in vals) + " |" for n, vals in series.items()]
         parts.append("### The expert over trials beside EMAC+ over iterations (success %; expert_curve.png)\n\n"
-                     + "\n".join([head, "|---|" + "---|" * k] + rows)
+                     + _series_table("", range(1, k + 1), series)
                      + f"\n\nVerified replans kept between the expert's trials: {curve['verified']}.")
     return "\n\n".join(parts)
 
@@ -427,14 +434,13 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     if config.eval.text_expert:
         results[ROW_NAMES["text_expert"]] = [evaluate_text_expert(config, envs, models, lm_params, games)]
     rob = curve = None
+    row = "emac" if ("emac", 0) in labels else labels[0][0]  # the figures' EMAC+ row (its seeds: members)
+    members = [i for i, (r, _) in enumerate(labels) if r == row]
     if config.eval.noise_rates:
-        first = labels.index(("emac", 0)) if ("emac", 0) in labels else 0
-        agents = {ROW_NAMES[labels[first][0]]: params[first], ROW_NAMES["pi_ref"]: pi_ref}
+        agents = {ROW_NAMES[row]: params[members[0]], ROW_NAMES["pi_ref"]: pi_ref}
         rob = robustness(config, envs, models, agents, lm_params, games)
     if config.eval.expert_trials:
-        curve = expert_curve(config, envs, models, lm_params, games,
-                             [{"success": np.asarray(h["success"])[[i for i, (r, _) in enumerate(labels)
-                                                                    if r == labels[0][0]]]} for h in history])
+        curve = expert_curve(config, envs, models, lm_params, games, history, members)
     wall = time.perf_counter() - t_start
     text = _tables(results, games.evals, split) + (
         f"\n\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}); EMAC+ trained on "

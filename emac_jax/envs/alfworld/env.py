@@ -111,8 +111,8 @@ class AlfworldEnv:
 
 
 # Host loops that step one game at a time (the conformance check, the expert's walkthrough) share these: one compiled
-# program per env (a static argument, hashed by identity) and shape, instead of a new jit (or eager op-by-op
-# dispatch, ~2 s a reset) per caller.
+# program per env (a static argument: equal envs, those over one GameSet, share it) and shape, instead of a new jit
+# (or eager op-by-op dispatch, ~2 s a reset) per caller.
 @functools.partial(jax.jit, static_argnums=0)
 def jit_reset_to(env: AlfworldEnv, scene: Scene) -> State:
     """`env.reset_to(scene)`, compiled."""
