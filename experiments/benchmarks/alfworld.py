@@ -22,6 +22,20 @@ import time
 # This file is named alfworld.py: keep its folder off sys.path so `import alfworld` finds the real package.
 sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
 
+
+def _host_devices(argv) -> int:
+    """--host-devices N (default: every core on a CPU run), read before jax starts: the flag sets XLA's device count."""
+    argv = sys.argv[1:] if argv is None else argv
+    for i, a in enumerate(argv):
+        if a.startswith("--host-devices"):
+            return int(a.split("=", 1)[1] if "=" in a else argv[i + 1])
+    return os.cpu_count() or 1
+
+
+if __name__ == "__main__" and os.environ.get("JAX_PLATFORMS", "cpu") == "cpu" and _host_devices(None) > 1:
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               f" --xla_force_host_platform_device_count={_host_devices(None)}").strip()
+
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -40,11 +54,17 @@ def _make_run(games, mode, n_steps):
 
     layout, spec, size = Layout(games.limits), games.text, games.limits.image_size
 
-    def sample(key, adm):
-        """A uniformly random admissible id, from one uniform draw (cheaper than Gumbel over A ids)."""
-        c = jnp.cumsum(adm)
-        u = jax.random.uniform(key) * c[-1]
-        return jnp.minimum(jnp.searchsorted(c, u, side="right"), adm.shape[0] - 1).astype(jnp.int32)
+    def sample(key, adm, width=16):
+        """A uniformly random admissible id: the r-th admissible one for r uniform below their count, found by
+        two short prefix sums (rows of `width` ids, then within the row) instead of one over all A ids."""
+        a = adm.shape[0]
+        m = jnp.pad(adm, (0, -a % width)).reshape(-1, width).astype(jnp.int32)
+        per_row = jnp.sum(m, axis=1)
+        ends = jnp.cumsum(per_row)
+        r = jnp.minimum((jax.random.uniform(key) * ends[-1]).astype(jnp.int32), ends[-1] - 1)
+        row = jnp.sum(ends <= r)
+        col = jnp.sum(jnp.cumsum(m[row]) <= r - (ends[row] - per_row[row]))
+        return (row * width + col).astype(jnp.int32)
 
     def one(scene, key):
         gs = init_game(scene)
@@ -67,14 +87,21 @@ def _make_run(games, mode, n_steps):
     return jax.jit(jax.vmap(one))
 
 
-def bench_twin(games, mode, batch, n_steps):
+def bench_twin(games, mode, batch, n_steps, repeats=5):
+    """Steps/s of `batch` envs (best of `repeats` timed runs: this machine's timings are noisy), the batch split over
+    the local devices (on a CPU: its cores, see --host-devices)."""
     idx = jnp.arange(batch) % len(games)
     scenes = jax.tree.map(lambda x: x[idx], games.scenes)
     run = _make_run(games, mode, n_steps)
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    devices = jax.local_devices()
+    if len(devices) > 1 and batch % len(devices) == 0:
+        sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.asarray(devices), ("batch",)),
+                                              jax.sharding.PartitionSpec("batch"))
+        scenes, keys = jax.device_put((scenes, keys), sharding)
     jax.block_until_ready(run(scenes, keys))  # compile
     best = float("inf")
-    for _ in range(2):
+    for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(run(scenes, keys))
         best = min(best, time.perf_counter() - t)
@@ -106,6 +133,9 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--data", default=os.environ.get("ALFWORLD_DATA"))
     ap.add_argument("--batches", default="", help="comma-separated batch sizes (default per --quick)")
+    ap.add_argument("--host-devices", type=int, default=os.cpu_count() or 1,
+                    help="CPU runs: split the batch over this many XLA host devices, one per core (default: every "
+                         "core; 1 runs one device)")
     args = ap.parse_args(argv)
     if not args.data:
         sys.exit("set ALFWORLD_DATA (the folder holding json_2.1.1/) or pass --data")
@@ -117,8 +147,8 @@ def main(argv=None):
     batches = [int(b) for b in args.batches.split(",")] if args.batches else (
         [1, 64, 1024, 8192] if args.quick else [1, 16, 64, 256, 1024, 4096, 8192])
     n_steps = 20 if args.quick else 50
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), games: {len(paths)}, "
-          f"steps per run: {n_steps}")
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}) x {len(jax.local_devices())}, "
+          f"games: {len(paths)}, steps per run: {n_steps}")
     best = {}
     for mode in ("symbolic", "text", "image"):
         for b in batches:

@@ -62,11 +62,16 @@ def goal_reached(scene: Scene, gs: GameState):
     good = scene.obj_goal & props_ok
     count = jnp.sum(gs.in_recep & good[:, None], axis=0)
     place = jnp.any(scene.recep_goal & (count >= scene.goal_count))
+    return jnp.where(scene.goal_light, _light_goal(scene, gs), place)
+
+
+def _light_goal(scene: Scene, gs: GameState):
+    """bool[]: a light goal's condition (a lit lamp at the agent's location, a goal object in hand)."""
     slots = scene.loc_slots[gs.loc]
     in_here = jnp.any(gs.in_recep[:, jnp.maximum(slots, 0)] & (slots >= 0)[None, :], axis=1)
     lamp = scene.obj_lamp & gs.props[:, _P["istoggled"]] & in_here
     holds = (gs.held >= 0) & scene.obj_goal[jnp.maximum(gs.held, 0)]
-    return jnp.where(scene.goal_light, jnp.any(lamp) & holds, place)
+    return jnp.any(lamp) & holds
 
 
 def _goal_after(scene: Scene, gs: GameState, new: GameState, kind, o, ok, max_memberships: int):
@@ -89,7 +94,7 @@ def _goal_after(scene: Scene, gs: GameState, new: GameState, kind, o, ok, max_me
     good = scene.obj_goal & props_ok
     count = jnp.sum(new.in_recep[:, cols] & good[:, None], axis=0)
     place = can_change & jnp.any(col_ok & scene.recep_goal[cols] & (count >= scene.goal_count))
-    return gs.won | jnp.where(scene.goal_light, goal_reached(scene, new), place)
+    return gs.won | jnp.where(scene.goal_light, _light_goal(scene, new), place)
 
 
 def _apply(scene: Scene, gs: GameState, kind, o, r, ok):
@@ -200,12 +205,10 @@ def _lists(scene, gs, spec, list_kind, r, o, max_tokens):
                          jnp.concatenate([scene.obj_num, scene.recep_num]),
                          jnp.concatenate([scene.obj_indef, a]), jnp.concatenate([objs, receps]),
                          width=jnp.where(list_kind == _L_HERE_PLAIN, 3, 5), **kw)
-    P = scene.loc_slots.shape[1]
     slots = scene.loc_slots[gs.loc]
     cnt = jnp.sum(gs.not_in[:, jnp.maximum(slots, 0)] & (slots >= 0)[None, :], axis=1) * gs.obj_at[:, gs.loc]
-    rep = jnp.arange(P)[None, :] < cnt[:, None]
-    l2, n2 = render_list(jnp.repeat(scene.obj_name, P), jnp.repeat(scene.obj_num, P),
-                         jnp.repeat(scene.obj_indef, P), rep.reshape(-1), width=jnp.int32(5), **kw)
+    l2, n2 = render_list(scene.obj_name, scene.obj_num, scene.obj_indef, cnt, width=jnp.int32(5),
+                         repeat=slots.shape[0], **kw)
     return l1, n1, l2, n2
 
 
