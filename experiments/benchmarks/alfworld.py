@@ -87,9 +87,9 @@ def _make_run(games, mode, n_steps):
     return jax.jit(jax.vmap(one))
 
 
-def bench_twin(games, mode, batch, n_steps, repeats=5):
-    """Steps/s of `batch` envs (best of `repeats` timed runs: this machine's timings are noisy), the batch split over
-    the local devices (on a CPU: its cores, see --host-devices)."""
+def bench_twin(games, mode, batch, n_steps, repeats=5, budget_s=10.0):
+    """Steps/s of `batch` envs (best of `repeats` timed runs, this machine's timings being noisy, or of 2 once the
+    runs took `budget_s`), the batch split over the local devices (on a CPU: its cores, see --host-devices)."""
     idx = jnp.arange(batch) % len(games)
     scenes = jax.tree.map(lambda x: x[idx], games.scenes)
     run = _make_run(games, mode, n_steps)
@@ -100,11 +100,12 @@ def bench_twin(games, mode, batch, n_steps, repeats=5):
                                               jax.sharding.PartitionSpec("batch"))
         scenes, keys = jax.device_put((scenes, keys), sharding)
     jax.block_until_ready(run(scenes, keys))  # compile
-    best = float("inf")
-    for _ in range(repeats):
+    best, spent, n = float("inf"), 0.0, 0
+    while n < repeats and (n < 2 or spent < budget_s):  # slow configurations stop after 2 runs
         t = time.perf_counter()
         jax.block_until_ready(run(scenes, keys))
-        best = min(best, time.perf_counter() - t)
+        dt = time.perf_counter() - t
+        best, spent, n = min(best, dt), spent + dt, n + 1
     return batch * n_steps / best
 
 
@@ -145,7 +146,7 @@ def main(argv=None):
     paths = _games(args.data, 64)
     games = load_games(paths)
     batches = [int(b) for b in args.batches.split(",")] if args.batches else (
-        [1, 64, 1024, 8192] if args.quick else [1, 16, 64, 256, 1024, 4096, 8192])
+        [1, 64, 256, 1024, 8192] if args.quick else [1, 16, 64, 256, 1024, 4096, 8192])
     n_steps = 20 if args.quick else 50
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}) x {len(jax.local_devices())}, "
           f"games: {len(paths)}, steps per run: {n_steps}")
@@ -158,7 +159,7 @@ def main(argv=None):
             best[mode] = max(best.get(mode, 0.0), sps)
             print(f"twin {mode:8s} batch {b:5d}: {sps:12.0f} steps/s", flush=True)
     if real_engine_available():
-        real_sps, load_s = bench_real(paths[: 3 if args.quick else 10], 40 if args.quick else 100)
+        real_sps, load_s = bench_real(paths[: 5 if args.quick else 10], 40 if args.quick else 100)
         print(f"real engine: {real_sps:.1f} steps/s (random admissible), {load_s:.2f} s per game load")
         print(f"ratio_vs_textworld: {best['text'] / real_sps:.0f}")
     else:
