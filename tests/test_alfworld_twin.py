@@ -25,6 +25,29 @@ def _filtered_games(split):
 
 
 # ---- no data needed -------------------------------------------------------------------------------------------
+def test_render_list_phrases_items_and_counts_repeat_a_candidate():
+    from emac_jax.envs.alfworld.text import render_list
+
+    kw = dict(sep=90, last_sep=91, empty=92, join=93, max_tokens=16)
+    name, num, indef = jnp.array([10, 11, 12, 13]), jnp.array([1, 2, 3, 4]), jnp.array([80, 81, 80, 81])
+    mask = jnp.array([True, False, True, True])
+    tok, n = render_list(name, num, indef, mask, width=jnp.int32(5), **kw)  # "a X 1, a Z 3, and an W 4"
+    assert int(n) == 14
+    assert tok.tolist() == [80, 93, 10, 1, 90, 80, 93, 12, 3, 91, 81, 93, 13, 4, 0, 0]
+    tok, n = render_list(name, num, indef, mask, width=jnp.int32(3), **kw)  # "X 1, Z 3, and W 4"
+    assert int(n) == 8 and tok.tolist()[:9] == [10, 1, 90, 12, 3, 91, 13, 4, 0]
+    tok, n = render_list(name, num, indef, jnp.zeros(4, bool), width=jnp.int32(5), **kw)
+    assert int(n) == 1 and tok.tolist()[:2] == [92, 0]
+    # counts list a candidate that many times in a row, as the mask over the repeated candidates does
+    counts = jnp.array([2, 0, 1, 3])
+    rep = jnp.arange(3)[None, :] < counts[:, None]
+    want = render_list(jnp.repeat(name, 3), jnp.repeat(num, 3), jnp.repeat(indef, 3), rep.reshape(-1),
+                       width=jnp.int32(5), **dict(kw, max_tokens=40))
+    got = render_list(name, num, indef, counts, width=jnp.int32(5), repeat=3, **dict(kw, max_tokens=40))
+    assert int(got[1]) == int(want[1]) == 6 * 5 - 1
+    np.testing.assert_array_equal(got[0], want[0])
+
+
 def test_demangle_numbers_sorted_ids_from_the_top():
     ids = ["drawer_bar__plus_01", "drawer_bar__minus_02", "drawer_bar__plus_00", "sink_bar_1_bar_sinkbasin",
            "loc_bar_3", "agent1"]
