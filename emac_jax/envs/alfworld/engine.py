@@ -199,16 +199,18 @@ def _lists(scene, gs, spec, list_kind, r, o, max_tokens):
         jnp.zeros((O,), bool))
     receps = jnp.select([list_kind == _L_HERE_PLAIN, list_kind == _L_HERE, list_kind == _L_ALL],
                         [here, here, scene.recep_valid], jnp.zeros((R,), bool))
-    a = jnp.full((R,), spec.indef, jnp.int32)
+    # A list names objects or receptacles, never both: one candidate axis of max(O, R) serves either.
+    of_receps = list_kind >= _L_HERE_PLAIN
+    c = max(O, R)
+    pick = lambda o_side, r_side: jnp.where(  # noqa: E731
+        of_receps, jnp.pad(r_side, (0, c - R)), jnp.pad(o_side, (0, c - O)))
     kw = dict(sep=spec.sep, last_sep=spec.last_sep, empty=spec.empty, join=spec.item_join, max_tokens=max_tokens)
-    l1, n1 = render_list(jnp.concatenate([scene.obj_name, scene.recep_name]),
-                         jnp.concatenate([scene.obj_num, scene.recep_num]),
-                         jnp.concatenate([scene.obj_indef, a]), jnp.concatenate([objs, receps]),
+    l1, n1 = render_list(pick(scene.obj_name, scene.recep_name), pick(scene.obj_num, scene.recep_num),
+                         pick(scene.obj_indef, jnp.full((R,), spec.indef, jnp.int32)), pick(objs, receps),
                          width=jnp.where(list_kind == _L_HERE_PLAIN, 3, 5), **kw)
     slots = scene.loc_slots[gs.loc]
     cnt = jnp.sum(gs.not_in[:, jnp.maximum(slots, 0)] & (slots >= 0)[None, :], axis=1) * gs.obj_at[:, gs.loc]
-    l2, n2 = render_list(scene.obj_name, scene.obj_num, scene.obj_indef, cnt, width=jnp.int32(5),
-                         repeat=slots.shape[0], **kw)
+    l2, n2 = render_list(scene.obj_name, scene.obj_num, scene.obj_indef, cnt, width=5, repeat=slots.shape[0], **kw)
     return l1, n1, l2, n2
 
 

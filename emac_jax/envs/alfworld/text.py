@@ -20,8 +20,8 @@ def render_list(name, num, indef, mask, *, width, sep: int, last_sep: int, empty
       name, num, indef: int32[C] name, number and indefinite-article tokens of the C candidates, in list order.
       mask: bool[C], which candidates are listed, or int32[C] counts in [0, repeat]: candidate c is listed mask[c]
         times in a row.
-      width: int32[] 5 for `a X 1` items (article, join, name, number, separator) or 3 for `X 1` items (no other
-        value).
+      width: 5 for `a X 1` items (article, join, name, number, separator) or 3 for `X 1` items (no other value):
+        int32[], or a Python int when it is known (a static 5 makes fewer items).
       sep, last_sep, empty, join: token ids of ", ", ", and ", "nothing", " ".
       max_tokens: static length of the output buffer.
       repeat: static bound on the counts in `mask` (1 for a bool mask).
@@ -29,22 +29,28 @@ def render_list(name, num, indef, mask, *, width, sep: int, last_sep: int, empty
       tokens int32[max_tokens] (0-padded) and length int32[] (which may exceed max_tokens: the caller flags it).
     """
     c = mask.shape[0]
-    n_items = max_tokens // 3 + 1
+    static_width = width if isinstance(width, int) else None
+    n_items = max_tokens // (static_width or 3) + 1
     cnt = mask.astype(jnp.int32)
     ends = jnp.cumsum(cnt)
     n = ends[-1] if c else jnp.int32(0)
-    starts = ends - cnt
-    item = jnp.zeros((n_items,), jnp.int32)
-    for r in range(repeat):  # candidate c fills items starts[c] .. ends[c] - 1
-        item = item.at[jnp.where(cnt > r, starts + r, n_items)].set(jnp.arange(c, dtype=jnp.int32), mode="drop")
+    if repeat == 1:  # item k is the candidate of rank k
+        slot = jnp.where(mask, ends - 1, n_items)
+        item = jnp.zeros((n_items,), jnp.int32).at[slot].set(jnp.arange(c, dtype=jnp.int32), mode="drop")
+    else:  # item k is the candidate c with ends[c - 1] <= k < ends[c]: the count of runs ending at or before k
+        runs = jnp.zeros((n_items,), jnp.int32).at[ends].add(1, mode="drop")
+        item = jnp.minimum(jnp.cumsum(runs), max(c - 1, 0))
     # Tokens item by item (n_items gathers per field, not max_tokens), flattened: position q of a width-w list is
-    # token q % w of item q // w, and n_items * 3 > max_tokens, so the first max_tokens cover every position.
+    # token q % w of item q // w, and n_items * w > max_tokens, so the first max_tokens cover every position.
     k = jnp.arange(n_items)
     sep_k = jnp.where(k == n - 2, last_sep, sep)
     nm, nu = name[item], num[item]
     tok5 = jnp.stack([indef[item], jnp.full_like(item, join), nm, nu, sep_k], axis=1).reshape(-1)[:max_tokens]
-    tok3 = jnp.stack([nm, nu, sep_k], axis=1).reshape(-1)[:max_tokens]
-    tok = jnp.where(width == 5, tok5, tok3)
+    if static_width == 5:
+        tok = tok5
+    else:
+        tok3 = jnp.stack([nm, nu, sep_k], axis=1).reshape(-1)[:max_tokens]
+        tok = jnp.where(width == 5, tok5, tok3)
     q = jnp.arange(max_tokens)
     length = jnp.where(n > 0, n * width - 1, 1)
     tok = jnp.where(n > 0, tok, jnp.where(q == 0, empty, 0))
