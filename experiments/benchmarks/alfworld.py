@@ -8,7 +8,8 @@ Three twin modes, each a jitted `lax.scan` of vmapped steps with random admissib
   image     - plus the 64x64 egocentric image (env.step).
 The real engine (textworld PddlEnv + AlfredDemangler, needs the `conformance` extra) plays random admissible
 commands on the same games. The last line is `ratio_vs_textworld: <twin text-mode best steps/s / real steps/s>`.
-`--quick` finishes in under 5 minutes on a 2-core CPU. Prints figures; not a test.
+`--quick` finishes in under 5 minutes on a 2-core CPU. On a CPU the batch is split over one XLA host device per
+core (`--host-devices`, default every core the process may use; 1 for one device). Prints figures; not a test.
 """
 
 from __future__ import annotations
@@ -29,7 +30,11 @@ def _host_devices(argv) -> int:
     for i, a in enumerate(argv):
         if a.startswith("--host-devices"):
             return int(a.split("=", 1)[1] if "=" in a else argv[i + 1])
-    return os.cpu_count() or 1
+    return _cores()
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 if __name__ == "__main__" and os.environ.get("JAX_PLATFORMS", "cpu") == "cpu" and _host_devices(None) > 1:
@@ -134,7 +139,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--data", default=os.environ.get("ALFWORLD_DATA"))
     ap.add_argument("--batches", default="", help="comma-separated batch sizes (default per --quick)")
-    ap.add_argument("--host-devices", type=int, default=os.cpu_count() or 1,
+    ap.add_argument("--host-devices", type=int, default=_cores(),
                     help="CPU runs: split the batch over this many XLA host devices, one per core (default: every "
                          "core; 1 runs one device)")
     args = ap.parse_args(argv)
