@@ -24,22 +24,27 @@ import time
 sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
 
 
-def _host_devices(argv) -> int:
-    """--host-devices N (default: every core on a CPU run), read before jax starts: the flag sets XLA's device count."""
-    argv = sys.argv[1:] if argv is None else argv
-    for i, a in enumerate(argv):
-        if a.startswith("--host-devices"):
-            return int(a.split("=", 1)[1] if "=" in a else argv[i + 1])
-    return _cores()
-
-
 def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-if __name__ == "__main__" and os.environ.get("JAX_PLATFORMS", "cpu") == "cpu" and _host_devices(None) > 1:
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={_host_devices(None)}").strip()
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--data", default=os.environ.get("ALFWORLD_DATA"))
+    ap.add_argument("--batches", default="", help="comma-separated batch sizes (default per --quick)")
+    ap.add_argument("--host-devices", type=int, default=_cores(),
+                    help="CPU runs: split the batch over this many XLA host devices, one per core (default: every "
+                         "core; 1 runs one device)")
+    return ap
+
+
+# XLA reads its host device count when jax starts: parse --host-devices before importing it.
+if __name__ == "__main__" and os.environ.get("JAX_PLATFORMS", "cpu") == "cpu":
+    _n_host = _parser().parse_known_args()[0].host_devices
+    if _n_host > 1:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={_n_host}").strip()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -135,14 +140,7 @@ def bench_real(paths, n_steps):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--data", default=os.environ.get("ALFWORLD_DATA"))
-    ap.add_argument("--batches", default="", help="comma-separated batch sizes (default per --quick)")
-    ap.add_argument("--host-devices", type=int, default=_cores(),
-                    help="CPU runs: split the batch over this many XLA host devices, one per core (default: every "
-                         "core; 1 runs one device)")
-    args = ap.parse_args(argv)
+    args = _parser().parse_args(argv)
     if not args.data:
         sys.exit("set ALFWORLD_DATA (the folder holding json_2.1.1/) or pass --data")
     from emac_jax.envs.alfworld import load_games
