@@ -314,3 +314,33 @@ def test_fallback_candidates_rank_admissible_commands_by_what_the_lm_said():
     assert cand[0] == 4 and 5 not in cand  # the take it meant first; the inadmissible one never before the rest
     cand = np.asarray(ex.fallback_candidates(said, jnp.int32(0), ct, cl, adm, 6))
     assert cand.tolist() == [0, 1, 2, 3, 4, 5]  # nothing said: admissible by id, then the rest
+
+
+def test_cycle_steps_flag_a_return_to_where_the_episode_was(setup, starts):
+    """ALFWorld's failure signal (`ExpertSpec.fail_on_cycle`): every step executes, but the agent goes back and
+    forth; the first step that repeats an earlier command with the same observation after it is the failing one."""
+    import dataclasses
+
+    world, spec, model, params, env = setup
+    s0 = jax.tree.map(lambda x: x[1], starts)  # TASKS[1]: room 4, goal room 1
+    step = jax.jit(env.step)
+    acts = [3, 4, 3, 4, 3]  # go to room 3, 4, 3, 4, 3: all execute
+    states = [s0]
+    for a in acts:
+        states.append(step(states[-1], a))
+    assert all(bool(s.info["valid"]) for s in states[1:])
+    traj = ex.Trajectory(states=jax.tree.map(lambda *x: jnp.stack(x), *states), actions=jnp.array(acts, jnp.int32),
+                         ok=jnp.ones((5,), bool), live=jnp.array([True, True, True, True, False]),
+                         success=jnp.bool_(False), matched=jnp.ones((5,), bool))
+    assert np.asarray(ex.cycle_steps(traj)).tolist() == [False, False, True, True, False]  # the dead step: never
+    # the same command with another observation after it is progress, not a cycle
+    other = traj.replace(states=traj.states.replace(obs=traj.states.obs.replace(
+        text=traj.states.obs.text.at[3, 0].set(IDX_DOT))))
+    assert np.asarray(ex.cycle_steps(other)).tolist() == [False, False, False, True, False]
+    retro = jax.jit(lambda sp: ex.retrospect(model, params, None, sp, world, env.step, traj, None, jax.random.key(0)),
+                    static_argnums=0)
+    assert int(retro(spec).fail_step) == 3  # off (the default): no failing step, so the last live one
+    assert int(retro(dataclasses.replace(spec, fail_on_cycle=True)).fail_step) == 2
+
+
+IDX_DOT = 1  # "." in the corridor's words

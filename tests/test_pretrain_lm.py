@@ -98,3 +98,45 @@ def test_bad_input_and_mismatched_checkpoint(tmp_path):
         pl.pretrain_lm(other, corpus, workdir=tmp_path / "x", progress=False)
     with pytest.raises(ValueError, match="unknown size"):
         pl.expert_lm_config(SPACE, "huge")
+
+
+def test_length_bucketing_covers_rows_cuts_padding_and_keeps_the_loss(tmp_path):
+    # rows of varied length: the copy task with 2 to 6 symbols, in a corpus 32 columns wide
+    rng = np.random.default_rng(1)
+    n, t = 40, 32
+    toks, lm = np.zeros((n, t), np.int32), np.zeros((n, t), bool)
+    for i in range(n):
+        x = rng.integers(1, SPACE.env_vocab, rng.integers(2, 7))
+        row = [SPACE.id("<bos>"), *x, SPACE.id("<plan>"), *x[::-1], SPACE.id("<eos>")]
+        toks[i, : len(row)] = row
+        lm[i, len(x) + 2: len(row)] = True
+    corpus = Corpus(tokens=toks, attention=toks != 0, loss_mask=lm, kind=np.zeros(n, np.int32))
+    lengths = corpus.attention.sum(1)
+    batches = pl.bucketed_batches(lengths, 8, 4, (0, 0))
+    assert len(batches) == n // 8
+    ids = np.concatenate([b for b, _ in batches])
+    assert len(np.unique(ids)) == len(ids) == n  # an epoch: every row once (40 = 5 x 8)
+    for b, width in batches:
+        assert width % 4 == 0 and lengths[b].max() <= width < lengths[b].max() + 4
+    assert sum(w for _, w in batches) < len(batches) * 16  # most batches cut well below the longest row (16)
+    assert [list(b) for b, _ in batches] == [list(b) for b, _ in pl.bucketed_batches(lengths, 8, 4, (0, 0))]
+    assert [list(b) for b, _ in batches] != [list(b) for b, _ in pl.bucketed_batches(lengths, 8, 4, (0, 1))]
+    # cutting a batch to its width leaves the step's loss as it was at full width
+    cfg = _config(steps=4, checkpoint_every=4, length_bucket=4)
+    model = pl.DecoderLM(cfg.lm)
+    tx = pl.make_optimizer(cfg)
+    state = pl._init_state(model, cfg, tx, t)
+    step = jax.jit(pl.make_lm_step(model, tx))
+    b, width = batches[0]
+    full = corpus.batch(b)
+    cut = jax.tree.map(lambda x: x[:, :width] if x.ndim == 2 else x, full)
+    np.testing.assert_allclose(float(step(state, cut)[1]["lm/loss"]), float(step(state, full)[1]["lm/loss"]),
+                               rtol=1e-5)
+    # and it trains: the bucketed run learns the copy task as the plain one does
+    params = pl.pretrain_lm(_config(steps=60, length_bucket=4), corpus, workdir=tmp_path, progress=False)
+    logits, _ = model.apply({"params": params}, full.tokens, full.attention)
+    from emac_jax.losses import token_cross_entropy
+    loss = float(token_cross_entropy(logits, full.tokens, full.plan_mask, shift=True))
+    assert loss < 0.7 * np.log(SPACE.vocab_size), loss
+    with pytest.raises(ValueError, match="length_bucket"):
+        _config(length_bucket=-1)

@@ -59,7 +59,7 @@ from emac_jax.nn.generate import beam_search, lm_prefill, sample
 __all__ = ["ExpertSpec", "expert_prompt", "replan_prompt", "memory_section", "make_row", "plan", "next_action",
            "score_commands", "Trajectory", "run_expert", "Retrospection", "retrospect", "push_retrospection",
            "retro_batch", "empty_entries", "plan_text", "fallback_candidates", "history_section",
-           "trajectory_commands", "history_before"]
+           "trajectory_commands", "history_before", "cycle_steps"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +73,11 @@ class ExpertSpec:
       replan_steps: most steps of a replan executed to verify it.
       history_len: past commands of the episode the prompts show (0: none, the tabletop default; ALFWorld needs
         them, being partially observable). At most space.max_steps.
+      fail_on_cycle: `retrospect`'s failing step is also the first step that brings the episode back where it was:
+        the same command as an earlier step with the same observation after it (going back and forth between
+        receptacles, opening what is open). Off by default (a tabletop skill that fails says so); ALFWorld's
+        experts pick admissible commands, whose steps all execute, so its failures are of this kind (as
+        Reflexion's heuristic of repeated actions).
     """
 
     space: TokenSpace
@@ -85,6 +90,7 @@ class ExpertSpec:
     max_candidates: int = 32
     replan_steps: int = 8
     history_len: int = 0
+    fail_on_cycle: bool = False
 
     def __post_init__(self):
         if not 0 <= self.history_len <= self.space.max_steps:
@@ -406,6 +412,8 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
     space = spec.space
     t_max = traj.actions.shape[0]
     bad = traj.live & ~traj.ok
+    if spec.fail_on_cycle:
+        bad = bad | cycle_steps(traj)
     n_live = jnp.sum(traj.live).astype(jnp.int32)
     t = jnp.where(jnp.any(bad), jnp.argmax(bad), jnp.maximum(n_live - 1, 0)).astype(jnp.int32)
     at = lambda i: jax.tree.map(lambda x: x[i], traj.states)  # noqa: E731
@@ -446,6 +454,18 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
     toks, att, lm = make_row(p_toks, p_n, target, tn, spec.row_len)
     return Retrospection(failed=failed, verified=verified, fail_step=t, feedback=feedback, plan=mem_plan,
                          replan=replan, steps=used, tokens=toks, attention=att, plan_mask=lm)
+
+
+def cycle_steps(traj: Trajectory) -> jax.Array:
+    """bool[T]: live steps that repeat an earlier live step's command with the same observation after it (the
+    episode is back where it was; `ExpertSpec.fail_on_cycle`)."""
+    obs = traj.states.obs
+    text, n = obs.text[1:], obs.text_len[1:]  # what each step's command led to
+    same_obs = jnp.all(text[:, None] == text[None, :], axis=-1) & (n[:, None] == n[None, :])
+    same = same_obs & (traj.actions[:, None] == traj.actions[None, :]) & traj.live[None, :] & traj.live[:, None]
+    t = traj.actions.shape[0]
+    earlier = jnp.arange(t)[None, :] < jnp.arange(t)[:, None]  # [t, s]: s < t
+    return jnp.any(same & earlier, axis=1)
 
 
 def push_retrospection(memory: Memory, task_ids, retro: Retrospection) -> Memory:

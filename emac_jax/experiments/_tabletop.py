@@ -231,7 +231,8 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
         path.parent.mkdir(parents=True, exist_ok=True)
         corpus.save(path)
     pcfg = PretrainConfig(lm=models.lm.config, steps=a.steps, batch_size=a.batch_size,
-                          learning_rate=a.learning_rate, warmup_steps=a.warmup_steps, seed=config.seed)
+                          learning_rate=a.learning_rate, warmup_steps=a.warmup_steps, seed=config.seed,
+                          length_bucket=a.get("length_bucket", 0))
     params = pretrain_lm(pcfg, corpus, workdir=pathlib.Path(workdir) / "stages")
     return params, {"corpus_rows": len(corpus), "stage_a_s": round(time.perf_counter() - t0, 1)}
 

@@ -33,7 +33,7 @@ from emac_jax.nn.presets import get_preset
 from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict
 
 __all__ = ["PretrainConfig", "LMState", "expert_lm_config", "make_lm_step", "pretrain_lm", "corpus_digest",
-           "run_dir"]
+           "run_dir", "bucketed_batches"]
 
 
 def expert_lm_config(space: TokenSpace, size: str = "expert", **overrides) -> DecoderConfig:
@@ -63,11 +63,19 @@ class PretrainConfig:
     clip_norm: float = 1.0
     seed: int = 0
     checkpoint_every: int = 100
+    # 0: every batch is `batch_size` random rows at the corpus's full width. > 0: length bucketing (as seq2seq
+    # trainers do): each epoch's shuffled rows are sorted by length within windows of 32 batches, cut into batches
+    # (in shuffled order), and each batch is cut to its longest row rounded up to a multiple of `length_bucket`
+    # tokens. The loss of a batch is unchanged (the cut columns are padding); far less compute goes to padding when
+    # row lengths vary (ALFWorld's prompts: 80 to 350 tokens), at one compiled step per width.
+    length_bucket: int = 0
 
     def __post_init__(self):
         for k in ("steps", "batch_size", "checkpoint_every"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"PretrainConfig.{k} must be > 0 (got {getattr(self, k)}).")
+        if self.length_bucket < 0:
+            raise ValueError(f"PretrainConfig.length_bucket must be >= 0 (0: no bucketing; got {self.length_bucket}).")
 
 
 @struct.dataclass
@@ -103,6 +111,25 @@ def make_lm_step(model: DecoderLM, optimizer: optax.GradientTransformation) -> C
         return LMState(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
     return step
+
+
+def bucketed_batches(lengths, batch_size: int, bucket: int, seed) -> list[tuple[np.ndarray, int]]:
+    """One epoch of length-bucketed batches over rows of `lengths` (int[N], tokens per row): [(row ids int[B],
+    width)], max(N // B, 1) batches, each width its longest row rounded up to a multiple of `bucket`. The rows are
+    shuffled by `seed`, sorted by length within windows of 32 batches, cut into batches whose order is shuffled
+    again; an epoch leaves out N mod B rows (others each epoch). Deterministic in `seed`."""
+    lengths = np.asarray(lengths)
+    n = len(lengths)
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(n)
+    if n < batch_size:  # one batch, rows repeated (as the unbucketed schedule wraps around)
+        perm = np.resize(perm, batch_size)
+    win = 32 * batch_size
+    windows = np.split(perm, range(win, len(perm), win))
+    order = np.concatenate([w[np.argsort(lengths[w], kind="stable")] for w in windows])
+    nb = max(len(order) // batch_size, 1)
+    batches = [order[k * batch_size:(k + 1) * batch_size] for k in rng.permutation(nb)]
+    return [(b, int(-(-int(lengths[b].max()) // bucket) * bucket)) for b in batches]
 
 
 def corpus_digest(corpus: Corpus) -> str:
@@ -163,6 +190,8 @@ def pretrain_lm(config: PretrainConfig, corpus: Corpus, *, workdir, progress: bo
     bs = config.batch_size
     per_epoch = max(n // bs, 1)
     start = int(state.step)
+    lengths = np.asarray(corpus.attention).sum(1) if config.length_bucket else None
+    schedule = (-1, None)  # (epoch, its batches) under length bucketing
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -170,11 +199,19 @@ def pretrain_lm(config: PretrainConfig, corpus: Corpus, *, workdir, progress: bo
     metrics = {}
     for i in range(start, config.steps):
         epoch, j = divmod(i, per_epoch)
-        perm = np.random.default_rng((config.seed, epoch)).permutation(n)
-        idx = perm[(j * bs) % n: (j * bs) % n + bs]
-        if len(idx) < bs:
-            idx = np.concatenate([idx, perm[: bs - len(idx)]])
-        state, metrics = step_fn(state, data.batch(idx))
+        if lengths is not None:
+            if schedule[0] != epoch:
+                schedule = (epoch, bucketed_batches(lengths, bs, config.length_bucket, (config.seed, epoch)))
+            idx, width = schedule[1][j]
+            width = min(width, corpus.tokens.shape[1])
+            batch = jax.tree.map(lambda x: x[:, :width] if x.ndim == 2 else x, data.batch(idx))
+        else:
+            perm = np.random.default_rng((config.seed, epoch)).permutation(n)
+            idx = perm[(j * bs) % n: (j * bs) % n + bs]
+            if len(idx) < bs:
+                idx = np.concatenate([idx, perm[: bs - len(idx)]])
+            batch = data.batch(idx)
+        state, metrics = step_fn(state, batch)
         if bar is not None:
             bar.update(1)
             if (i + 1) % log_every == 0 or i + 1 == config.steps:

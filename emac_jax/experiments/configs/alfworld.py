@@ -33,13 +33,21 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # The expert's prompt (agents.expert.ExpertSpec). Measured on 20 valid_seen games: the intro (it lists every
     # receptacle) 119 tokens, observations up to 177 (median 13), tasks up to 21, commands up to 15 (median 7); the
     # searching expert wins in 4-13 commands. ALFWorld is partially observable: the prompt shows the episode's last
-    # history_len commands (ReAct's interaction so far, commands only), ~8 tokens each.
-    c.expert = ml_collections.ConfigDict(dict(prompt_len=256, plan_len=96, memory_len=48, feedback_len=12,
-                                              memory_plan_len=32, max_candidates=8, replan_steps=12, history_len=8))
-    # Stage A: the expert's prior from the searching expert's plans (agents.corpus.alfworld_corpus).
-    c.stage_a = ml_collections.ConfigDict(dict(num_envs=512 if big else 128, num_steps=30, epsilon=0.2,
-                                               steps=3000 if big else 400, batch_size=64 if big else 16,
-                                               learning_rate=2e-3, warmup_steps=20))
+    # history_len commands (ReAct's interaction so far, commands only), ~8 tokens each. Plans of plan_len = 40
+    # tokens: about 4 commands. fail_on_cycle: retrospection's failing step is the first return to where the
+    # episode was (every ALFWorld command the expert picks executes; its failures are going back and forth).
+    c.expert = ml_collections.ConfigDict(dict(prompt_len=256, plan_len=40, memory_len=48, feedback_len=12,
+                                              memory_plan_len=32, max_candidates=8, replan_steps=12, history_len=8,
+                                              fail_on_cycle=True))
+    # Stage A: the expert's prior from the searching expert's plans (agents.corpus.alfworld_corpus): num_envs
+    # episodes of num_steps commands (epsilon: random detours), each row's target the searching expert's next
+    # plan_steps commands. The plan's later commands name places the prompt cannot know (where the objects turn
+    # out to be), so short plans put the loss on the next command, which the prompt does decide. length_bucket:
+    # batches of rows of similar length, cut to a multiple of 32 tokens (rows are 80 to 300 tokens long).
+    c.stage_a = ml_collections.ConfigDict(dict(num_envs=2048 if big else 1024, num_steps=30, epsilon=0.2,
+                                               plan_steps=4, steps=4000 if big else 2000,
+                                               batch_size=64 if big else 16, learning_rate=2e-3, warmup_steps=20,
+                                               length_bucket=32))
     # Stage B: captions of the egocentric image with the text observation; stage C: cloning the expert. (Stages B,
     # C and the evaluation share one compiled rollout: keep num_envs equal and num_steps = env.max_steps.)
     c.stage_b = ml_collections.ConfigDict(dict(steps=1000 if big else 60, batch_size=64 if big else 16,
