@@ -37,6 +37,20 @@ def test_noise_rate_zero_is_identity_and_rate_one_changes():
         assert not np.array_equal(np.asarray(fn(key, img, 1.0)), np.asarray(img))
 
 
+def test_noisy_image_and_noisy_observation_chain_crop_enlarge_patch_on_their_keys():
+    # both keep their random streams: noisy_image splits its key in 3, noisy_observation in 4 (the 4th: the text)
+    from emac_jax.envs.core import Observation
+
+    img, key = _img(5), jax.random.PRNGKey(9)
+    chain = lambda k, r: noise.random_patch(k[2], noise.enlarge(k[1], noise.crop(k[0], img, r[0]), r[1]), r[2])  # noqa
+    np.testing.assert_array_equal(noise.noisy_image(key, img, 0.7), chain(jax.random.split(key, 3), (0.7,) * 3))
+    obs = Observation(image=img, text=jnp.arange(1, 9, dtype=jnp.int32), text_len=jnp.int32(8),
+                      task=jnp.zeros((4,), jnp.int32), task_len=jnp.int32(0), admissible=jnp.ones((3,), bool))
+    out = noise.noisy_observation(key, obs, vocab_size=20, crop_rate=0.9, enlarge_rate=0.5, patch_rate=0.8)
+    np.testing.assert_array_equal(out.image, chain(jax.random.split(key, 4), (0.9, 0.5, 0.8)))
+    np.testing.assert_array_equal(out.text, obs.text)  # text_rate 0: exact
+
+
 def test_crop_blacks_out_outside_a_window():
     img = jnp.full((64, 64, 3), 200, jnp.uint8)
     out = np.asarray(noise.crop(jax.random.PRNGKey(3), img, 1.0, min_keep=0.5, max_keep=0.5))

@@ -117,18 +117,14 @@ def task_types(games) -> list[str]:
 def _chunks(env, games, size: int) -> list:
     """Start states of every game once, in chunks of `size` (the last padded with game 0): [(states, real count)].
     One compiled reset per env serves every set and chunk (the scenes are its arguments)."""
+    from emac_jax.envs.alfworld.env import jit_reset_batch
+
     n, out = len(games), []
     for lo in range(0, n, size):
         idx = np.where(np.arange(lo, lo + size) < n, np.arange(lo, lo + size), 0)
-        out.append((_reset_games(env, jax.tree.map(lambda x: x[jnp.asarray(idx)], games.scenes)),
+        out.append((jit_reset_batch(env, jax.tree.map(lambda x: x[jnp.asarray(idx)], games.scenes)),
                     int(min(size, n - lo))))
     return out
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _reset_games(env, scenes):
-    """The start states of a batch of scenes; compiled once per env (static) and batch shape."""
-    return jax.vmap(env.reset_to)(scenes)
 
 
 def stage_a(config, envs, models, games: Games, workdir):

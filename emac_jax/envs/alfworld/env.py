@@ -23,7 +23,7 @@ from .engine import GameState, game_step, init_game, intro_text
 from .render import render_image
 from .scene import GameSet, Scene
 
-__all__ = ["AlfState", "AlfworldEnv", "jit_reset_to", "jit_step"]
+__all__ = ["AlfState", "AlfworldEnv", "jit_reset_to", "jit_reset_batch", "jit_step"]
 
 
 @struct.dataclass
@@ -117,6 +117,13 @@ class AlfworldEnv:
 def jit_reset_to(env: AlfworldEnv, scene: Scene) -> State:
     """`env.reset_to(scene)`, compiled."""
     return env.reset_to(scene)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def jit_reset_batch(env: AlfworldEnv, scenes: Scene) -> State:
+    """`jax.vmap(env.reset_to)(scenes)` (scenes with a leading batch axis), compiled once per env and batch size:
+    the start states of any games of its set."""
+    return jax.vmap(env.reset_to)(scenes)
 
 
 @functools.partial(jax.jit, static_argnums=0)

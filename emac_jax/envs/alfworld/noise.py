@@ -58,10 +58,14 @@ def random_patch(rng, image, rate, *, frac: float = 0.3):
     return _apply(k1, rate, jnp.where(inside[..., None], noise, image), image)
 
 
+def _visual(keys, image, crop_rate, enlarge_rate, patch_rate):
+    """Crop, then enlarge, then a random patch, with keys[0], keys[1], keys[2]."""
+    return random_patch(keys[2], enlarge(keys[1], crop(keys[0], image, crop_rate), enlarge_rate), patch_rate)
+
+
 def noisy_image(rng, image, rate):
     """The paper's visual noise at one rate: crop, enlarge and random patch, each applied w.p. `rate` (0: exact)."""
-    k = jax.random.split(rng, 3)
-    return random_patch(k[2], enlarge(k[1], crop(k[0], image, rate), rate), rate)
+    return _visual(jax.random.split(rng, 3), image, rate, rate, rate)
 
 
 def replace_tokens(rng, tokens, length, rate, vocab_size: int):
@@ -77,8 +81,6 @@ def noisy_observation(rng, obs, *, vocab_size: int, crop_rate=0.0, enlarge_rate=
                       text_rate=0.0):
     """An `Observation` with every noise applied at its rate (0 leaves that channel exact)."""
     k = jax.random.split(rng, 4)
-    img = crop(k[0], obs.image, crop_rate)
-    img = enlarge(k[1], img, enlarge_rate)
-    img = random_patch(k[2], img, patch_rate)
+    img = _visual(k, obs.image, crop_rate, enlarge_rate, patch_rate)
     text = replace_tokens(k[3], obs.text, obs.text_len, text_rate, vocab_size)
     return obs.replace(image=img, text=text)
