@@ -121,6 +121,8 @@ def test_length_bucketing_covers_rows_cuts_padding_and_keeps_the_loss(tmp_path):
     assert sum(w for _, w in batches) < len(batches) * 16  # most batches cut well below the longest row (16)
     assert [list(b) for b, _ in batches] == [list(b) for b, _ in pl.bucketed_batches(lengths, 8, 4, (0, 0))]
     assert [list(b) for b, _ in batches] != [list(b) for b, _ in pl.bucketed_batches(lengths, 8, 4, (0, 1))]
+    # a bucket wider than the corpus: widths stop at max_width (rows here are at most 15 tokens)
+    assert {w for _, w in pl.bucketed_batches(lengths, 8, 32, (0, 0), max_width=16)} == {16}
     # cutting a batch to its width leaves the step's loss as it was at full width
     cfg = _config(steps=4, checkpoint_every=4, length_bucket=4)
     model = pl.DecoderLM(cfg.lm)

@@ -101,7 +101,7 @@ def make_envs(config, games: Games):
     from emac_jax.experiments._tabletop import Envs
 
     train = AlfworldEnv(games.train)
-    # step markers for the longest plan: a replan from the corpus' last step, plan_steps (12) ahead
+    # step markers for the longest plan: a replan from the corpus' last step, stage_a.plan_steps (<= 16) ahead
     world = TextWorld.for_alfworld(games.all, max_steps=max(config.env.max_steps, config.stage_a.num_steps) + 16)
     spec = pol.PolicySpec.for_env(train, world.space, history_len=config.emac.history_len)
     espec = ex.ExpertSpec(world.space, **config.expert.to_dict())

@@ -113,9 +113,11 @@ def make_lm_step(model: DecoderLM, optimizer: optax.GradientTransformation) -> C
     return step
 
 
-def bucketed_batches(lengths, batch_size: int, bucket: int, seed) -> list[tuple[np.ndarray, int]]:
+def bucketed_batches(lengths, batch_size: int, bucket: int, seed, max_width: int | None = None
+                     ) -> list[tuple[np.ndarray, int]]:
     """One epoch of length-bucketed batches over rows of `lengths` (int[N], tokens per row): [(row ids int[B],
-    width)], max(N // B, 1) batches, each width its longest row rounded up to a multiple of `bucket`. The rows are
+    width)], max(N // B, 1) batches, each width its longest row rounded up to a multiple of `bucket` (at most
+    `max_width`, the corpus's width, when given). The rows are
     shuffled by `seed`, sorted by length within windows of 32 batches, cut into batches whose order is shuffled
     again; an epoch leaves out N mod B rows (others each epoch). Deterministic in `seed`."""
     lengths = np.asarray(lengths)
@@ -129,7 +131,8 @@ def bucketed_batches(lengths, batch_size: int, bucket: int, seed) -> list[tuple[
     order = np.concatenate([w[np.argsort(lengths[w], kind="stable")] for w in windows])
     nb = max(len(order) // batch_size, 1)
     batches = [order[k * batch_size:(k + 1) * batch_size] for k in rng.permutation(nb)]
-    return [(b, int(-(-int(lengths[b].max()) // bucket) * bucket)) for b in batches]
+    cap = np.iinfo(np.int64).max if max_width is None else max_width
+    return [(b, int(min(-(-int(lengths[b].max()) // bucket) * bucket, cap))) for b in batches]
 
 
 def corpus_digest(corpus: Corpus) -> str:
@@ -201,9 +204,9 @@ def pretrain_lm(config: PretrainConfig, corpus: Corpus, *, workdir, progress: bo
         epoch, j = divmod(i, per_epoch)
         if lengths is not None:
             if schedule[0] != epoch:
-                schedule = (epoch, bucketed_batches(lengths, bs, config.length_bucket, (config.seed, epoch)))
+                schedule = (epoch, bucketed_batches(lengths, bs, config.length_bucket, (config.seed, epoch),
+                                                    max_width=corpus.tokens.shape[1]))
             idx, width = schedule[1][j]
-            width = min(width, corpus.tokens.shape[1])
             batch = jax.tree.map(lambda x: x[:, :width] if x.ndim == 2 else x, data.batch(idx))
         else:
             perm = np.random.default_rng((config.seed, epoch)).permutation(n)
