@@ -337,7 +337,7 @@ def alfworld_command_tokens(world: TextWorld, scene, gs, layout):
         rows.append(build(kind, R, {"r": rec}, scene.recep_valid))
     for kind in ("put", "heat", "cool", "clean"):
         rows.append(build(kind, R, {"r": rec, "o": held_nm}, scene.recep_valid & have))
-    o_idx, j_idx = jnp.repeat(jnp.arange(O), P), jnp.tile(jnp.arange(P), O)
+    o_idx, j_idx = layout.take_split(jnp.arange(O * P))  # the take block's ids, in order
     r_here = scene.loc_slots[gs.loc][j_idx]
     rh = jnp.maximum(r_here, 0)
     rows.append(build("take", O * P, {"o": (scene.obj_name[o_idx], scene.obj_num[o_idx]),

@@ -143,8 +143,9 @@ def params_fingerprint(params) -> str:
 def _env_fingerprint(env) -> Any:
     if pol._is_alfworld(env):
         # canonical paths: the same games under another spelling of $ALFWORLD_DATA (relative, a symlink) hit the cache
+        from emac_jax.envs.alfworld.commands import LAYOUT_VERSION
         return {"alfworld": [os.path.realpath(str(i.path)) for i in env.games.infos], "limits": repr(env.limits),
-                "render": env.render}
+                "render": env.render, "command_layout": LAYOUT_VERSION}
     return {"tabletop": config_to_dict(env.config)}
 
 

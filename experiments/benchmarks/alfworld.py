@@ -64,17 +64,21 @@ def _make_run(games, mode, n_steps):
 
     layout, spec, size = Layout(games.limits), games.text, games.limits.image_size
 
-    def sample(key, adm, width=16):
-        """A uniformly random admissible id: the r-th admissible one for r uniform below their count, found by
-        two short prefix sums (rows of `width` ids, then within the row) instead of one over all A ids."""
-        a = adm.shape[0]
-        m = jnp.pad(adm, (0, -a % width)).reshape(-1, width).astype(jnp.int32)
-        per_row = jnp.sum(m, axis=1)
-        ends = jnp.cumsum(per_row)
-        r = jnp.minimum((jax.random.uniform(key) * ends[-1]).astype(jnp.int32), ends[-1] - 1)
-        row = jnp.sum(ends <= r)
-        col = jnp.sum(jnp.cumsum(m[row]) <= r - (ends[row] - per_row[row]))
-        return (row * width + col).astype(jnp.int32)
+    a_bits = max(1, int(np.ceil(np.log2(layout.num_actions))))
+    hi_mask = np.uint32((0xFFFFFFFF << a_bits) & 0xFFFFFFFF)
+
+    def sample(key, adm):
+        """A uniformly random admissible id, cheaply: every id gets a hashed 32-bit draw (murmur3's finaliser of
+        its index mixed with the step's key), its low bits replaced by the id, and the largest among the
+        admissible ids wins (uniform up to ties in the high bits, of probability ~n^2 / 2^(33 - a_bits) among n
+        admissible ids). One elementwise pass and one max over the A ids: no prefix sum, no threefry in the loop."""
+        k = jax.random.key_data(key).astype(jnp.uint32).reshape(-1)
+        h = jnp.arange(adm.shape[0], dtype=jnp.uint32) * np.uint32(0x9E3779B9) ^ k[0]
+        h = (h ^ (h >> 16)) * np.uint32(0x85EBCA6B)
+        h = (h ^ (h >> 13) ^ k[-1]) * np.uint32(0xC2B2AE35)
+        h = h ^ (h >> 16)
+        draw = (h & hi_mask) | jnp.arange(adm.shape[0], dtype=jnp.uint32)
+        return (jnp.max(jnp.where(adm, draw, 0)) & ~hi_mask).astype(jnp.int32)
 
     def one(scene, key):
         gs = init_game(scene)

@@ -2,7 +2,8 @@
 
 Layout (R, O, P from `Limits`), in order: `look`, `inventory`, then R ids each of `go to r`, `open r`, `close r`,
 `examine r`, `put <held> in/on r`, `heat <held> with r`, `cool <held> with r`, `clean <held> with r`; then O*P ids
-`take o from <the receptacle of rank j at the agent's location>` (id = base + o*P + j); then O ids each of `use o`,
+`take o from <the receptacle of rank j at the agent's location>` (id = base + j*O + o: rank-major, so the mask's
+block is P rows of O objects, which vectorises over objects); then O ids each of `use o`,
 `slice o with <held>`, `examine o`; last, one `noop` id that is never admissible (what unknown strings map to:
 the engine answers `Nothing happens.`).
 """
@@ -14,13 +15,16 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from . import bits
 from .scene import OBJ_STATIC, Limits
 
-__all__ = ["Layout", "KINDS", "admissible_mask", "command_text", "admissible_commands"]
+__all__ = ["Layout", "KINDS", "LAYOUT_VERSION", "admissible_mask", "command_text", "admissible_commands"]
 
 KINDS = ("look", "inventory", "goto", "open", "close", "examine_r", "put", "heat", "cool", "clean", "take", "use",
          "slice", "examine_o", "noop")
 _S = {k: i for i, k in enumerate(OBJ_STATIC)}
+# Bumped whenever command ids change meaning (cached stages that store ids key on it). 2: `take` ids rank-major.
+LAYOUT_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +56,14 @@ class Layout:
         arg = action - jnp.asarray(self.offsets, jnp.int32)[kind]
         return kind, arg
 
+    def take_id(self, o, j):
+        """Command id of `take <object o> from <the receptacle of rank j here>` (ints or int arrays)."""
+        return self.offsets[KINDS.index("take")] + j * self.limits.max_objects + o
+
+    def take_split(self, arg):
+        """(object, rank) of a `take` command's argument (the id minus the take block's offset)."""
+        return arg % self.limits.max_objects, arg // self.limits.max_objects
+
     def split_host(self, action: int):
         kind = int(np.searchsorted(np.asarray(self.offsets), action, side="right") - 1)
         return KINDS[kind], action - self.offsets[kind]
@@ -75,11 +87,10 @@ def admissible_mask(scene, gs, layout: Layout):
     slots = scene.loc_slots[gs.loc]
     slot_ok = slots >= 0
     sr = jnp.maximum(slots, 0)
-    in_slot = gs.in_recep[:, sr] & (slot_ok & visible[sr])[None, :]
-    take = in_slot & (scene.obj_static[:, _S["pickupable"]] & ~held_any)[:, None]
-    in_here = gs.in_recep[:, sr] & slot_ok[None, :]   # bool[O, P]: in a receptacle at the agent's location
-    use = scene.obj_static[:, _S["toggleable"]] & jnp.any(in_here, axis=1)
-    slc = hs[_S["knife"]] & scene.obj_static[:, _S["sliceable"]] & gs.obj_at[:, gs.loc]
+    in_slot = bits.columns_t(gs.in_recep_bits, sr)   # bool[P, O]: in the receptacle of each rank here
+    take = in_slot & (slot_ok & visible[sr])[:, None] & (scene.obj_static[:, _S["pickupable"]] & ~held_any)[None, :]
+    use = scene.obj_static[:, _S["toggleable"]] & bits.any_in(gs.in_recep_bits, bits.pack(here))
+    slc = hs[_S["knife"]] & scene.obj_static[:, _S["sliceable"]] & bits.column(gs.obj_at_bits, gs.loc)
     exo = jnp.arange(lim.max_objects) == gs.held
     t = jnp.ones((1,), bool)
     return jnp.concatenate([t, t, goto, opn, cls, here, put, heat, cool, clean, take.reshape(-1), use, slc, exo,
@@ -95,9 +106,8 @@ def command_text(info, layout: Layout, action: int, loc: int, held: int) -> str 
     fmt = dict(info.phrases.commands).get(kind)
     if fmt is None:
         return None
-    P = layout.limits.max_per_location
     if kind == "take":
-        o, j = divmod(arg, P)
+        o, j = layout.take_split(arg)
         here = [r for r in info.receptacles if info.recep_loc[r] == info.locations[loc]]
         if o >= len(info.objects) or j >= len(here):
             return None

@@ -7,6 +7,10 @@ id and returns the new state, the feedback tokens and the admissible mask. Every
 TextWorld details the twin reproduces: deleting `inReceptacle(o, r)` (a pickup) leaves an explicit fact
 `not_inreceptacle(o, r)`, which `look` lists (`Next to it, you see ...`) once per such fact at the agent's
 location; `not_istoggled` is never created, so an untoggled lamp is "nothing special".
+
+The three object relations (inReceptacle, not_inreceptacle, objectAtLocation) are bit-packed (`bits.py`): a step reads
+and writes a few words per object instead of gathering and scattering bools. `GameState.in_recep` and the others
+still read as bool arrays.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from . import bits
 from .commands import KINDS, Layout, admissible_mask
 from .scene import OBJ_STATIC, STATE_COLS, Scene, TextSpec
 from .text import assemble, render_list
@@ -30,28 +35,49 @@ _SEG = 24  # static length of a literal/entity segment of a template
 
 @struct.dataclass
 class GameState:
-    """Dynamic state of one game (R, O, NL from `Limits`).
+    """Dynamic state of one game (R, O, NL from `Limits`; W_R, W_L = ceil(R / 32), ceil(NL / 32)).
 
     Attributes:
       loc: int32[] agent location; held: int32[] held object (-1 none); opened: bool[R];
-      in_recep: bool[O, R] inReceptacle; not_in: bool[O, R] TextWorld's not_inreceptacle facts;
-      obj_at: bool[O, NL] objectAtLocation; props: bool[O, len(STATE_COLS)]; won: bool[].
+      in_recep_bits: uint32[O, W_R] inReceptacle, packed (`bits.py`; read it as `in_recep`, bool[O, R]);
+      not_in_bits: uint32[O, W_R] TextWorld's not_inreceptacle facts (`not_in`, bool[O, R]);
+      obj_at_bits: uint32[O, W_L] objectAtLocation (`obj_at`, bool[O, NL]);
+      props: bool[O, len(STATE_COLS)]; won: bool[];
+      num_receptacles, num_locations: R and NL (static).
     """
 
     loc: jax.Array
     held: jax.Array
     opened: jax.Array
-    in_recep: jax.Array
-    not_in: jax.Array
-    obj_at: jax.Array
+    in_recep_bits: jax.Array
+    not_in_bits: jax.Array
+    obj_at_bits: jax.Array
     props: jax.Array
     won: jax.Array
+    num_receptacles: int = struct.field(pytree_node=False)
+    num_locations: int = struct.field(pytree_node=False)
+
+    @property
+    def in_recep(self):
+        """bool[O, R] inReceptacle (unpacked)."""
+        return bits.unpack(self.in_recep_bits, self.num_receptacles)
+
+    @property
+    def not_in(self):
+        """bool[O, R] not_inreceptacle (unpacked)."""
+        return bits.unpack(self.not_in_bits, self.num_receptacles)
+
+    @property
+    def obj_at(self):
+        """bool[O, NL] objectAtLocation (unpacked)."""
+        return bits.unpack(self.obj_at_bits, self.num_locations)
 
 
 def init_game(scene: Scene) -> GameState:
     gs = GameState(loc=scene.agent_loc, held=jnp.int32(-1), opened=jnp.zeros_like(scene.recep_valid),
-                   in_recep=scene.in_recep, not_in=jnp.zeros_like(scene.in_recep), obj_at=scene.obj_at,
-                   props=scene.props, won=jnp.bool_(False))
+                   in_recep_bits=scene.in_recep_bits, not_in_bits=jnp.zeros_like(scene.in_recep_bits),
+                   obj_at_bits=scene.obj_at_bits, props=scene.props, won=jnp.bool_(False),
+                   num_receptacles=scene.recep_valid.shape[-1], num_locations=scene.loc_name.shape[-1])
     return gs.replace(won=goal_reached(scene, gs))
 
 
@@ -65,17 +91,21 @@ def goal_reached(scene: Scene, gs: GameState):
     return jnp.where(scene.goal_light, _light_goal(scene, gs), place)
 
 
+def _here_bits(scene: Scene, gs: GameState):
+    """uint32[W_R]: the receptacles at the agent's location, packed."""
+    return bits.pack(scene.recep_valid & (scene.recep_loc == gs.loc))
+
+
 def _light_goal(scene: Scene, gs: GameState):
     """bool[]: a light goal's condition (a lit lamp at the agent's location, a goal object in hand)."""
-    slots = scene.loc_slots[gs.loc]
-    in_here = jnp.any(gs.in_recep[:, jnp.maximum(slots, 0)] & (slots >= 0)[None, :], axis=1)
+    in_here = bits.any_in(gs.in_recep_bits, _here_bits(scene, gs))
     lamp = scene.obj_lamp & gs.props[:, _P["istoggled"]] & in_here
     holds = (gs.held >= 0) & scene.obj_goal[jnp.maximum(gs.held, 0)]
     return jnp.any(lamp) & holds
 
 
 def _goal_after(scene: Scene, gs: GameState, new: GameState, kind, o, ok, max_memberships: int):
-    """bool[]: won after a step, checked incrementally (O(O) instead of O(O*R)).
+    """bool[]: won after a step, checked incrementally.
 
     A place goal can only become true in a receptacle holding the object the step changed: the put, heated,
     cooled or cleaned (held) object, or the sliced one. Such an object is in at most `max_memberships`
@@ -85,14 +115,12 @@ def _goal_after(scene: Scene, gs: GameState, new: GameState, kind, o, ok, max_me
     changed = jnp.where(kind == _K["slice"], o, jnp.maximum(gs.held, 0))
     can_change = ok & ((kind == _K["put"]) | (kind == _K["heat"]) | (kind == _K["cool"]) | (kind == _K["clean"])
                        | (kind == _K["slice"]))
-    member = new.in_recep[changed]
-    rank = jnp.cumsum(member) - 1
-    cols = jnp.zeros((max_memberships,), jnp.int32).at[jnp.where(member, rank, max_memberships)].set(
-        jnp.arange(member.shape[0], dtype=jnp.int32), mode="drop")
-    col_ok = jnp.arange(max_memberships) < jnp.sum(member)
-    props_ok = jnp.all(new.props[:, :4] | ~scene.goal_props[None, :], axis=1)
-    good = scene.obj_goal & props_ok
-    count = jnp.sum(new.in_recep[:, cols] & good[:, None], axis=0)
+    cols, col_ok = bits.first_set(new.in_recep_bits[changed], max_memberships)
+    need = scene.goal_props
+    good = scene.obj_goal
+    for c in range(4):  # the goal's state properties (isclean, ishot, iscool, issliced columns)
+        good = good & (new.props[:, c] | ~need[c])
+    count = jnp.sum(bits.columns(new.in_recep_bits, cols) & good[:, None], axis=0)
     place = can_change & jnp.any(col_ok & scene.recep_goal[cols] & (count >= scene.goal_count))
     return gs.won | jnp.where(scene.goal_light, _light_goal(scene, new), place)
 
@@ -105,9 +133,10 @@ def _apply(scene: Scene, gs: GameState, kind, o, r, ok):
     loc = jnp.where(is_("goto"), scene.recep_loc[r], gs.loc)
     opened = gs.opened.at[r].set(jnp.where(is_("open"), True, jnp.where(is_("close"), False, gs.opened[r])))
     mo = jnp.where(take, o, h)  # the object moved by take/put
-    in_recep = gs.in_recep.at[mo, r].set(jnp.where(take, False, jnp.where(put, True, gs.in_recep[mo, r])))
-    not_in = gs.not_in.at[mo, r].set(jnp.where(take, True, jnp.where(put, False, gs.not_in[mo, r])))
-    obj_at = gs.obj_at.at[mo, gs.loc].set(jnp.where(take, False, jnp.where(put, True, gs.obj_at[mo, gs.loc])))
+    moves = take | put
+    in_recep = bits.assign(gs.in_recep_bits, mo, r, put, moves)
+    not_in = bits.assign(gs.not_in_bits, mo, r, take, moves)
+    obj_at = bits.assign(gs.obj_at_bits, mo, gs.loc, put, moves)
     held = jnp.where(take, o, jnp.where(put, -1, gs.held))
     # state properties: heat/cool/clean act on the held object, use/slice on o
     target = jnp.where(is_("use") | is_("slice"), o, h)
@@ -119,8 +148,8 @@ def _apply(scene: Scene, gs: GameState, kind, o, r, ok):
     row = jnp.where((is_("clean") & c("isclean")) | (is_("use") & c("istoggled")) | (is_("slice") & c("issliced")),
                     True, row)
     props = gs.props.at[target].set(row)
-    return gs.replace(loc=loc, held=held, opened=opened, in_recep=in_recep, not_in=not_in, obj_at=obj_at,
-                      props=props)
+    return gs.replace(loc=loc, held=held, opened=opened, in_recep_bits=in_recep, not_in_bits=not_in,
+                      obj_at_bits=obj_at, props=props)
 
 
 # ---- feedback text -----------------------------------------------------------------------------------------------
@@ -195,7 +224,7 @@ def _lists(scene, gs, spec, list_kind, r, o, max_tokens):
     here = scene.recep_valid & (scene.recep_loc == gs.loc)
     objs = jnp.select(
         [list_kind == _L_IN_R, list_kind == _L_HELD, list_kind == _L_INNER],
-        [gs.in_recep[:, r], jnp.arange(O) == gs.held, (scene.inner_of == o) & scene.obj_valid],
+        [bits.column(gs.in_recep_bits, r), jnp.arange(O) == gs.held, (scene.inner_of == o) & scene.obj_valid],
         jnp.zeros((O,), bool))
     receps = jnp.select([list_kind == _L_HERE_PLAIN, list_kind == _L_HERE, list_kind == _L_ALL],
                         [here, here, scene.recep_valid], jnp.zeros((R,), bool))
@@ -208,9 +237,10 @@ def _lists(scene, gs, spec, list_kind, r, o, max_tokens):
     l1, n1 = render_list(pick(scene.obj_name, scene.recep_name), pick(scene.obj_num, scene.recep_num),
                          pick(scene.obj_indef, jnp.full((R,), spec.indef, jnp.int32)), pick(objs, receps),
                          width=jnp.where(list_kind == _L_HERE_PLAIN, 3, 5), **kw)
-    slots = scene.loc_slots[gs.loc]
-    cnt = jnp.sum(gs.not_in[:, jnp.maximum(slots, 0)] & (slots >= 0)[None, :], axis=1) * gs.obj_at[:, gs.loc]
-    l2, n2 = render_list(scene.obj_name, scene.obj_num, scene.obj_indef, cnt, width=5, repeat=slots.shape[0], **kw)
+    # the floor list: each not_inreceptacle fact at a receptacle here, for objects at this location
+    cnt = bits.count_in(gs.not_in_bits, bits.pack(here)) * bits.column(gs.obj_at_bits, gs.loc)
+    l2, n2 = render_list(scene.obj_name, scene.obj_num, scene.obj_indef, cnt, width=5,
+                         repeat=scene.loc_slots.shape[1], **kw)
     return l1, n1, l2, n2
 
 
@@ -236,13 +266,13 @@ def _ents(scene, gs, r, o, k):
 def _resolve(scene: Scene, gs: GameState, action, layout: Layout):
     """(kind, object argument, receptacle, object the feedback names) of a command id in state gs."""
     lim = layout.limits
-    P = lim.max_per_location
     kind, arg = layout.split(action)
     is_take = kind == _K["take"]
-    slot_r = scene.loc_slots[gs.loc, jnp.where(is_take, arg % P, 0)]
+    take_o, take_j = layout.take_split(arg)
+    slot_r = scene.loc_slots[gs.loc, jnp.where(is_take, jnp.clip(take_j, 0, lim.max_per_location - 1), 0)]
     r = jnp.where(is_take, slot_r, jnp.clip(arg, 0, lim.max_receptacles - 1))
     r = jnp.maximum(r, 0)
-    o_arg = jnp.clip(jnp.where(is_take, arg // P, arg), 0, lim.max_objects - 1)
+    o_arg = jnp.clip(jnp.where(is_take, take_o, arg), 0, lim.max_objects - 1)
     uses_held = (kind == _K["put"]) | (kind == _K["heat"]) | (kind == _K["cool"]) | (kind == _K["clean"])
     o = jnp.where(uses_held, jnp.maximum(gs.held, 0), o_arg)
     return kind, o_arg, r, o

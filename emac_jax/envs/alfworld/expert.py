@@ -41,7 +41,6 @@ def _first(mask):
 def _plan(scene: Scene, gs, layout: Layout, known_in):
     """The next command given which (object, receptacle) memberships are known (bool[O, R])."""
     R = scene.recep_valid.shape[0]
-    P = layout.limits.max_per_location
     adm = admissible_mask(scene, gs, layout)
     here = scene.recep_valid & (scene.recep_loc == gs.loc)
     visible = ~scene.recep_openable | gs.opened
@@ -97,7 +96,7 @@ def _plan(scene: Scene, gs, layout: Layout, known_in):
     flat = jnp.where(any_here, cand_in_here, cand_in).reshape(-1)
     k, found = _first(flat)
     o, r = k // R, k % R
-    take_id = layout.id("take") + o * P + scene.recep_rank[r]
+    take_id = layout.take_id(o, scene.recep_rank[r])
     fetch = jnp.where(found, go_use(r, adm[take_id], take_id), layout.id("look"))
     act = jnp.where(holding, act_holding, fetch)
     act = jnp.where(gs.won, layout.id("look"), act)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from . import bits
 from .scene import STATE_COLS, Scene
 
 __all__ = ["render_image", "MIN_SIZE", "MAX_SIZE"]
@@ -107,7 +108,7 @@ def render_image(scene: Scene, gs, *, size: int):
     tab_mask = _box(xx, yy, 0.06, 0.08, 0.94, 0.14) & (tab_r >= 0) & any_here
     img = jnp.where(tab_mask[..., None], _color(scene.recep_name[jnp.maximum(tab_r, 0)]), img)
     # objects inside, first 16 by index, in a 4x4 grid
-    inside = gs.in_recep[:, r0] & visible & any_here
+    inside = bits.column(gs.in_recep_bits, r0) & visible & any_here
     rank = jnp.cumsum(inside) - 1
     n_cells = _GRID * _GRID
     cell_obj = jnp.full((n_cells,), -1, jnp.int32).at[jnp.where(inside, rank, n_cells)].set(
@@ -131,7 +132,7 @@ def render_image(scene: Scene, gs, *, size: int):
     img = jnp.where(hd[..., None], jnp.array([0.0, 0.0, 0.0]), img)
     # a lit lamp here
     lit = jnp.any(scene.obj_static[:, 4] & gs.props[:, STATE_COLS.index("istoggled")]
-                  & jnp.any(gs.in_recep & here[None, :], axis=1))
+                  & bits.any_in(gs.in_recep_bits, bits.pack(here)))
     glow = ((xx - 0.1) ** 2 + (yy - 0.06) ** 2 < 0.06 ** 2) & lit
     img = jnp.where(glow[..., None], jnp.array([1.0, 0.95, 0.3]), img)
     return jnp.clip(img * 255.0 + 0.5, 0, 255).astype(jnp.uint8)

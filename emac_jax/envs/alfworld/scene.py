@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from . import bits
 from .info import GameInfo, compile_info
 from .pddl import GameFormatError, parse_game_file
 from .phrases import Phrases
@@ -80,7 +81,9 @@ class Scene:
       obj_goal: bool[O] objects that satisfy the goal's type and static conditions; obj_lamp: bool[O] (light goal);
       can_put: bool[O, R] canContain(receptacle type, object type); inner_of: int32[O] the object whose inside holds
         this one (inReceptacleObject), -1 none;
-      agent_loc: int32[]; in_recep: bool[O, R]; obj_at: bool[O, NL]; props: bool[O, len(STATE_COLS)] initial state;
+      agent_loc: int32[]; in_recep_bits: uint32[O, ceil(R / 32)] and obj_at_bits: uint32[O, ceil(NL / 32)], the
+        initial inReceptacle and objectAtLocation packed (`bits.py`; read them as `in_recep`, bool[O, R], and
+        `obj_at`, bool[O, NL]); props: bool[O, len(STATE_COLS)] initial state;
       goal_light: bool[] light goal (else place); goal_count: int32[]; goal_props: bool[4] needed (clean, hot, cool,
         sliced); task: int32[Lt]; task_len: int32[].
     """
@@ -110,14 +113,24 @@ class Scene:
     can_put: jax.Array
     inner_of: jax.Array
     agent_loc: jax.Array
-    in_recep: jax.Array
-    obj_at: jax.Array
+    in_recep_bits: jax.Array
+    obj_at_bits: jax.Array
     props: jax.Array
     goal_light: jax.Array
     goal_count: jax.Array
     goal_props: jax.Array
     task: jax.Array
     task_len: jax.Array
+
+    @property
+    def in_recep(self):
+        """bool[O, R] initial inReceptacle (unpacked)."""
+        return bits.unpack(self.in_recep_bits, self.recep_valid.shape[-1])
+
+    @property
+    def obj_at(self):
+        """bool[O, NL] initial objectAtLocation (unpacked)."""
+        return bits.unpack(self.obj_at_bits, self.loc_name.shape[-1])
 
 
 def _tokens_of(template, vocab: Vocab):
@@ -293,7 +306,8 @@ def compile_scene(info: GameInfo, vocab: Vocab, limits: Limits) -> Scene:
         recep_goal=flags["goal"], loc_slots=loc_slots, loc_name=loc_name, loc_num=loc_num, obj_valid=obj_valid,
         obj_name=obj_name, obj_num=obj_num, obj_k=obj_k, obj_indef=np.where(obj_valid, vocab.id("a"), 0).astype(np.int32),
         obj_static=obj_static, obj_goal=obj_goal, obj_lamp=obj_lamp, can_put=can_put, inner_of=inner_of,
-        agent_loc=np.int32(loc_index[info.agent_loc]), in_recep=in_recep, obj_at=obj_at, props=props,
+        agent_loc=np.int32(loc_index[info.agent_loc]), in_recep_bits=bits.pack_np(in_recep),
+        obj_at_bits=bits.pack_np(obj_at), props=props,
         goal_light=np.bool_(g.kind == "light"), goal_count=np.int32(g.count),
         goal_props=np.array([p in g.props for p in ("isclean", "ishot", "iscool", "issliced")]),
         task=task_pad, task_len=np.int32(len(task)))
