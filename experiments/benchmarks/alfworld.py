@@ -33,6 +33,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--data", default=os.environ.get("ALFWORLD_DATA"))
     ap.add_argument("--batches", default="", help="comma-separated batch sizes (default per --quick)")
+    ap.add_argument("--modes", default="symbolic,text,image",
+                    help="comma-separated twin modes to time (symbolic, text, image); the ratio needs text")
     ap.add_argument("--host-devices", type=int, default=_cores(),
                     help="CPU runs: split the batch over this many XLA host devices, one per core (default: every "
                          "core; 1 runs one device)")
@@ -158,14 +160,20 @@ def main(argv=None):
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}) x {len(jax.local_devices())}, "
           f"games: {len(paths)}, steps per run: {n_steps}")
     best = {}
-    for mode in ("symbolic", "text", "image"):
+    modes = [m for m in args.modes.split(",") if m]
+    unknown = sorted(set(modes) - {"symbolic", "text", "image"})
+    if unknown:
+        sys.exit(f"--modes: unknown mode(s) {unknown}; choose from symbolic, text, image")
+    for mode in modes:
         for b in batches:
             if args.quick and mode == "image" and b > 1024:
                 continue
             sps = bench_twin(games, mode, b, n_steps)
             best[mode] = max(best.get(mode, 0.0), sps)
-            print(f"twin {mode:8s} batch {b:5d}: {sps:12.0f} steps/s", flush=True)
-    if real_engine_available():
+            print(f"twin {mode:8s} batch {b:6d}: {sps:12.0f} steps/s", flush=True)
+    if "text" not in best:
+        print("ratio_vs_textworld: not measured (--modes has no text)")
+    elif real_engine_available():
         real_sps, load_s = bench_real(paths[: 5 if args.quick else 10], 40 if args.quick else 100)
         print(f"real engine: {real_sps:.1f} steps/s (random admissible), {load_s:.2f} s per game load")
         print(f"ratio_vs_textworld: {best['text'] / real_sps:.0f}")

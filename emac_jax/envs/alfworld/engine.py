@@ -81,12 +81,17 @@ def init_game(scene: Scene) -> GameState:
     return gs.replace(won=goal_reached(scene, gs))
 
 
+def _count_dtype(n: int):
+    """The narrowest integer type that counts to n (XLA's CPU backend sums int8 lanes 4x faster than int32)."""
+    return jnp.int8 if n < 128 else jnp.int32
+
+
 def goal_reached(scene: Scene, gs: GameState):
     """bool[]: the PDDL goal holds in `gs`."""
     need = scene.goal_props
     props_ok = jnp.all(gs.props[:, :4] | ~need[None, :], axis=1)
     good = scene.obj_goal & props_ok
-    count = jnp.sum(gs.in_recep & good[:, None], axis=0)
+    count = jnp.sum(gs.in_recep & good[:, None], axis=0, dtype=_count_dtype(good.shape[0]))
     place = jnp.any(scene.recep_goal & (count >= scene.goal_count))
     return jnp.where(scene.goal_light, _light_goal(scene, gs), place)
 
@@ -120,7 +125,7 @@ def _goal_after(scene: Scene, gs: GameState, new: GameState, kind, o, ok, max_me
     good = scene.obj_goal
     for c in range(4):  # the goal's state properties (isclean, ishot, iscool, issliced columns)
         good = good & (new.props[:, c] | ~need[c])
-    count = jnp.sum(bits.columns(new.in_recep_bits, cols) & good[:, None], axis=0)
+    count = jnp.sum(bits.columns(new.in_recep_bits, cols) & good[:, None], axis=0, dtype=_count_dtype(good.shape[0]))
     place = can_change & jnp.any(col_ok & scene.recep_goal[cols] & (count >= scene.goal_count))
     return gs.won | jnp.where(scene.goal_light, _light_goal(scene, new), place)
 

@@ -34,18 +34,22 @@ def render_list(name, num, indef, mask, *, width, sep: int, last_sep: int, empty
     cnt = mask.astype(jnp.int32)
     ends = jnp.cumsum(cnt)
     n = ends[-1] if c else jnp.int32(0)
-    if repeat == 1:  # item k is the candidate of rank k
+    fields = jnp.stack([name, num, indef], axis=1).astype(jnp.int32)  # [C, 3]
+    if repeat == 1:  # item k is the candidate of rank k: scatter its fields to row k
         slot = jnp.where(mask, ends - 1, n_items)
-        item = jnp.zeros((n_items,), jnp.int32).at[slot].set(jnp.arange(c, dtype=jnp.int32), mode="drop")
+        tab = jnp.zeros((n_items, 3), jnp.int32).at[slot].set(fields, mode="drop")
     else:  # item k is the candidate c with ends[c - 1] <= k < ends[c]: the count of runs ending at or before k
         runs = jnp.zeros((n_items,), jnp.int32).at[ends].add(1, mode="drop")
         item = jnp.minimum(jnp.cumsum(runs), max(c - 1, 0))
-    # Tokens item by item (n_items gathers per field, not max_tokens), flattened: position q of a width-w list is
-    # token q % w of item q // w, and n_items * w > max_tokens, so the first max_tokens cover every position.
+        tab = jnp.zeros((n_items, 3), jnp.int32).at[jnp.arange(n_items)].set(fields[item])
+    # The item table comes out of a scatter, which XLA never fuses into its consumers: the position-level reads
+    # below are loads, where a gathered table would be re-gathered for each of the max_tokens positions.
+    # Tokens item by item, flattened: position q of a width-w list is token q % w of item q // w, and
+    # n_items * w > max_tokens, so the first max_tokens cover every position.
     k = jnp.arange(n_items)
     sep_k = jnp.where(k == n - 2, last_sep, sep)
-    nm, nu = name[item], num[item]
-    tok5 = jnp.stack([indef[item], jnp.full_like(item, join), nm, nu, sep_k], axis=1).reshape(-1)[:max_tokens]
+    nm, nu, ind = tab[:, 0], tab[:, 1], tab[:, 2]
+    tok5 = jnp.stack([ind, jnp.full_like(ind, join), nm, nu, sep_k], axis=1).reshape(-1)[:max_tokens]
     if static_width == 5:
         tok = tok5
     else:
