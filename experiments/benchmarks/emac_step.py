@@ -64,10 +64,15 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="the tiny setting (this CPU, under 10 minutes)")
     ap.add_argument("--iters", type=int, default=3, help="timed iterations per driver (after one warm-up)")
     ap.add_argument("--json", default="", help="also write the figures to this JSON file")
+    ap.add_argument("--num-envs", type=int, default=0,
+                    help="environments per iteration (default: the setting's, 16); the host loop's time grows with it")
     args = ap.parse_args(argv)
     name = "quick" if args.quick else "small"
-    setting = SETTINGS[name]
-    cfg, senv, kw = tiny_emac(name, iterations=8, buffer_capacity=256)
+    setting = dict(SETTINGS[name])
+    if args.num_envs < 0:
+        ap.error(f"--num-envs must be positive; got {args.num_envs}")
+    setting["num_envs"] = args.num_envs or setting["num_envs"]
+    cfg, senv, kw = tiny_emac(name, iterations=8, buffer_capacity=256, num_envs=setting["num_envs"])
     physics_per_skill = sum(setting["skill"].values())
     init, fused = make_emac(cfg, senv, **kw)
     _, host = make_emac_host_loop(cfg, senv, **kw)
@@ -105,7 +110,7 @@ def main(argv=None):
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
-    print("| driver | ms/iteration | iterations/s | skills/s |")
+    print(f"| driver ({setting['num_envs']} envs) | ms/iteration | iterations/s | skills/s |")
     print("|---|---:|---:|---:|")
     for label, r in rows.items():
         print(f"| {label} | {r['seconds_per_iteration'] * 1e3:.1f} | {r['iterations_per_s']:.2f} | "
