@@ -25,7 +25,7 @@ from .commands import KINDS, Layout, admissible_mask
 from .scene import OBJ_STATIC, STATE_COLS, Scene, TextSpec
 from .text import assemble, render_list
 
-__all__ = ["GameState", "init_game", "game_step", "symbolic_step", "intro_text", "goal_reached"]
+__all__ = ["GameState", "init_game", "game_step", "symbolic_step", "intro_text", "goal_reached", "goal_objects"]
 
 _K = {k: i for i, k in enumerate(KINDS)}
 _S = {k: i for i, k in enumerate(OBJ_STATIC)}
@@ -86,11 +86,15 @@ def _count_dtype(n: int):
     return jnp.int8 if n < 128 else jnp.int32
 
 
+def goal_objects(scene: Scene, gs: GameState):
+    """bool[O]: objects of the goal's type and static conditions whose state has the goal's properties (clean, hot,
+    cool, sliced) in `gs`."""
+    return scene.obj_goal & jnp.all(gs.props[:, :4] | ~scene.goal_props[None, :], axis=1)
+
+
 def goal_reached(scene: Scene, gs: GameState):
     """bool[]: the PDDL goal holds in `gs`."""
-    need = scene.goal_props
-    props_ok = jnp.all(gs.props[:, :4] | ~need[None, :], axis=1)
-    good = scene.obj_goal & props_ok
+    good = goal_objects(scene, gs)
     count = jnp.sum(gs.in_recep & good[:, None], axis=0, dtype=_count_dtype(good.shape[0]))
     place = jnp.any(scene.recep_goal & (count >= scene.goal_count))
     return jnp.where(scene.goal_light, _light_goal(scene, gs), place)
@@ -121,10 +125,7 @@ def _goal_after(scene: Scene, gs: GameState, new: GameState, kind, o, ok, max_me
     can_change = ok & ((kind == _K["put"]) | (kind == _K["heat"]) | (kind == _K["cool"]) | (kind == _K["clean"])
                        | (kind == _K["slice"]))
     cols, col_ok = bits.first_set(new.in_recep_bits[changed], max_memberships)
-    need = scene.goal_props
-    good = scene.obj_goal
-    for c in range(4):  # the goal's state properties (isclean, ishot, iscool, issliced columns)
-        good = good & (new.props[:, c] | ~need[c])
+    good = goal_objects(scene, new)
     count = jnp.sum(bits.columns(new.in_recep_bits, cols) & good[:, None], axis=0, dtype=_count_dtype(good.shape[0]))
     place = can_change & jnp.any(col_ok & scene.recep_goal[cols] & (count >= scene.goal_count))
     return gs.won | jnp.where(scene.goal_light, _light_goal(scene, new), place)

@@ -23,6 +23,7 @@ import numpy as np
 from flax import struct
 
 from .commands import Layout, admissible_commands, admissible_mask
+from .engine import goal_objects
 from .env import jit_reset_to, jit_step
 from .scene import OBJ_STATIC, STATE_COLS, Scene
 
@@ -47,8 +48,7 @@ def _plan(scene: Scene, gs, layout: Layout, known_in):
     holding = gs.held >= 0
     h = jnp.maximum(gs.held, 0)
     need = scene.goal_props
-    props_ok = jnp.all(gs.props[:, :4] | ~need[None, :], axis=1)
-    good = scene.obj_goal & props_ok
+    good = goal_objects(scene, gs)
     count = jnp.sum(gs.in_recep & good[:, None], axis=0)
     # target receptacle: the goal receptacle holding most good objects (ties: first)
     score = jnp.where(scene.recep_goal, count, -1)
