@@ -55,6 +55,8 @@ def cached_corpus(workdir: pathlib.Path, name: str, config: dict, build) -> Corp
 def lora_round(model, params, retro, *, steps: int, lr: float, seed: int = 0):
     """LoRA rank 8 on q_proj/v_proj, `steps` AdamW steps (warm-up, linear decay) on the verified replans."""
     adapters = lora.lora_init(jax.random.key(seed), params, rank=8, alpha=16, targets=r"(q_proj|v_proj)")
+    if steps == 0:  # memory P only (the adapters start at zero: the base LM)
+        return adapters, {}
     return finetune_adapters(model, params, adapters, ex.retro_batch(retro), steps=steps, learning_rate=lr)
 
 
@@ -186,13 +188,16 @@ def main():
     ap.add_argument("--lm", default="expert", choices=["tiny", "expert", "small"], help="TAMP's LM")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
+    ap.add_argument("--lora-steps", type=int, default=30,
+                    help="AdamW steps of the LoRA round between the trials (0: memory P only, no fine-tune)")
     args = ap.parse_args()
+    if args.lora_steps < 0:
+        ap.error(f"--lora-steps={args.lora_steps} must be >= 0")
     q = args.quick
     args.corpus_envs = 32 if q else 128
     args.lm_steps = 200 if q else 800
     args.episodes = 24 if q else 128
     args.episode_steps = 8 if q else 12
-    args.lora_steps = 30
     args.lora_lr = 1e-3
     rows = {}
     if args.domain in ("tamp", "all"):

@@ -286,6 +286,64 @@ def test_retrospect_finds_failure_replans_and_verifies(setup, starts, tuned):
     assert np.asarray(ex.retro_batch(both).weight).tolist() == [1, 0]
 
 
+def _replays_to_a_win(world, env, state, plan_tokens, n_steps):
+    """Executes a memory plan's commands (`step k: ...`) from `state`: does the task succeed?"""
+    acts, ok, _ = tw.plan_actions(world, plan_tokens, n_steps)
+    step = jax.jit(env.step)
+    for a in np.asarray(acts)[np.asarray(ok)]:
+        state = step(state, int(a))
+    return bool(state.metrics["won"])
+
+
+def test_retrospect_closed_loop_and_sampled_replans(setup, starts, tuned):
+    """ExpertSpec.replan_closed: a replan shorter than the way to the goal verifies when the expert goes on closed
+    loop after it (the kept plan is every command executed); replan_samples: more tries, the greedy one first."""
+    import dataclasses
+
+    world, spec, model, params, env = setup
+    base, adapters, _ = tuned
+    s0 = jax.tree.map(lambda x: x[0], starts)
+    s1, plan, rest, *_ = _replan_row(world, spec, env, s0)
+    states = jax.tree.map(lambda a, b: jnp.stack([a, b, b, b]), s0, s1)
+    traj = ex.Trajectory(states=states, actions=jnp.array([WRONG, 0, 0], jnp.int32),
+                         ok=jnp.array([False, True, True]), live=jnp.array([True, False, False]),
+                         success=jnp.bool_(False), matched=jnp.ones((3,), bool))
+    _, cl = world.commands()
+    one_step = 1 + int(cl[plan[0]])  # room for the replan's first step only (marker + command)
+    open_ = dataclasses.replace(spec, plan_len=one_step)
+    closed = dataclasses.replace(open_, replan_closed=True, memory_plan_len=40)  # a memory plan of every step
+    retro = lambda sp, a: jax.jit(lambda: ex.retrospect(model, params, a, sp, world, env.step, traj, None,  # noqa
+                                                        jax.random.key(0)))()
+    r_open, r_closed = retro(open_, adapters), retro(closed, adapters)
+    assert int(r_open.steps) == 1 and not bool(r_open.verified)  # 1 of the 5 commands the task needs
+    assert bool(r_closed.verified) and len(plan) <= int(r_closed.steps) <= spec.replan_steps
+    first = world.decode(np.asarray(r_closed.plan)).split(" step ")[0]
+    assert first == "step 1: " + world.decode(world.command_tokens[plan[0]])  # the replan's own step, then on
+    assert _replays_to_a_win(world, env, s1, r_closed.plan, spec.replan_steps)  # the kept plan is what ran
+    # sampled tries: on the tuned expert's 4-command episodes (two of the four fail) the greedy try is the
+    # one-sample result and the extra tries only add
+    run = jax.jit(jax.vmap(lambda s, k: ex.run_expert(model, params, adapters, spec, world, env.step, s, None, k, 4)))
+    trajs = run(starts, jax.random.split(jax.random.key(3), 4))
+    assert 0 < int(np.sum(trajs.success)) < 4
+
+    def retro_all(sp):
+        f = lambda tr, k: ex.retrospect(model, params, adapters, sp, world, env.step, tr, None, k)  # noqa: E731
+        return jax.jit(jax.vmap(f))(trajs, jax.random.split(jax.random.key(4), 4))
+
+    wide = dataclasses.replace(spec, replan_closed=True, replan_samples=12, replan_temperature=1.0, memory_plan_len=40)
+    r1, r12 = retro_all(dataclasses.replace(wide, replan_samples=1)), retro_all(wide)
+    v1, v12 = np.asarray(r1.verified), np.asarray(r12.verified)
+    assert np.all(v12 >= v1) and v12.sum() > v1.sum(), (v1, v12)
+    np.testing.assert_array_equal(np.asarray(r12.replan)[v1], np.asarray(r1.replan)[v1])  # greedy kept when it wins
+    for i in np.flatnonzero(v12):
+        after = jax.tree.map(lambda x: x[i, int(r12.fail_step[i]) + 1], trajs.states)
+        assert _replays_to_a_win(world, env, after, r12.plan[i], spec.replan_steps), i
+    with pytest.raises(ValueError, match="replan_samples=0"):
+        dataclasses.replace(spec, replan_samples=0)
+    with pytest.raises(ValueError, match="replan_temperature=0.0"):
+        dataclasses.replace(spec, replan_samples=2, replan_temperature=0.0)
+
+
 def test_bad_input(setup):
     world, spec, model, params, _ = setup
     long_obs = " ".join(["door 0 is open ."] * 20)

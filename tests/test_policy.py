@@ -32,7 +32,7 @@ def _obs(seed=0, admissible=(True, False, True, False, True)):
                        admissible=jnp.array(admissible))
 
 
-ACT = jax.jit(P.act, static_argnames=("model", "spec", "greedy", "temperature", "fallback"))
+ACT = jax.jit(P.act, static_argnames=("model", "spec", "greedy", "temperature", "fallback", "candidates"))
 HIST = jnp.array([[7, 8, 0, 0], [9, 10, 11, 0], [0, 0, 0, 0]], jnp.int32)
 
 
@@ -155,6 +155,13 @@ def test_act_invalid_flag_and_jit_equals_nojit(vlm):
                                                                     ex.response, average=True))(params))
         ok = np.asarray(obs.admissible) & (np.asarray(LENS) > 0)
         assert int(af) == int(np.argmax(np.where(ok, scores, -np.inf)))
+        # "nearest": the same, over the admissible commands most like what it said (all of them: "score" again;
+        # one: the nearest by shared tokens, unscored)
+        an, _ = ACT(model, params, SPEC, *args, fallback="nearest", candidates=TABLE.shape[0])
+        assert int(an) == int(af)
+        near = P.fallback_candidates(said, P.tokens_length(said), TABLE, LENS, jnp.asarray(ok), 1)
+        a1, _ = ACT(model, params, SPEC, *args, fallback="nearest", candidates=1)
+        assert int(a1) == int(near[0]) and ok[int(a1)]
     # sampling is deterministic under a key
     s1 = ACT(model, params, SPEC, *args, greedy=False)
     s2 = ACT(model, params, SPEC, *args, greedy=False)
@@ -206,8 +213,11 @@ def test_bad_inputs_name_the_fix(vlm):
         P.act(model, params, SPEC, bad, HIST, jnp.int32(0), TABLE, LENS, jax.random.key(0))
     with pytest.raises(ValueError, match="history"):
         P.agent_prompt(SPEC, _obs(), HIST[:2], jnp.int32(0))
-    with pytest.raises(ValueError, match="fallback"):
-        P.act(model, params, SPEC, _obs(), HIST, jnp.int32(0), TABLE, LENS, jax.random.key(0), fallback="nearest")
+    with pytest.raises(ValueError, match="fallback='closest'; valid: invalid, score, nearest"):
+        P.act(model, params, SPEC, _obs(), HIST, jnp.int32(0), TABLE, LENS, jax.random.key(0), fallback="closest")
+    with pytest.raises(ValueError, match="candidates=0"):
+        P.act(model, params, SPEC, _obs(), HIST, jnp.int32(0), TABLE, LENS, jax.random.key(0), fallback="nearest",
+              candidates=0)
 
 
 def test_tabletop_command_table_spells_the_dictionary():

@@ -357,13 +357,6 @@ def alfworld_plan(env, world: tw.TextWorld, state, carry, num_steps: int):
     return toks, lens, acts
 
 
-def _alf_plan_tokens(world, toks, lens, start_step, length, eos=True):
-    """plan_tokens over per-step command texts (int32[S, K], int32[S]; 0 = no step)."""
-    s = lens.shape[0]
-    return tw.plan_tokens(world, jnp.where(lens > 0, jnp.arange(s), -1), start_step, length, commands=(toks, lens),
-                          eos=eos)
-
-
 def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int, epsilon: float,
                  memory_prob: float, plan_steps: int):
     from emac_jax.envs.alfworld.expert import init_search, searching_policy
@@ -399,19 +392,19 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
         use_mem = (t > 0) & (jax.random.uniform(ks[0]) < memory_prob)
         mem = jax.tree.map(lambda m: jnp.where(use_mem, m, jnp.zeros_like(m)), entries)
         toks, lens, _ = alfworld_plan(env, world, state, search, plan_steps)
-        target, tn, kept = _alf_plan_tokens(world, toks, lens, 1, spec.plan_len)
+        target, tn, kept = tw.rows_plan_tokens(world, toks, lens, 1, spec.plan_len)
         p, pn = ex.expert_prompt(spec, state.obs, mem, hist)
         plan_r = ex.make_row(p, pn, target, tn, L)
         # an inadmissible command: the twin says "Nothing happens.", the state (and so the plan) is unchanged
         ct, cl = commands(state)
         a_bad, obs_bad, any_bad = impossible(ks[1], state, cl)
-        target_r, tn_r, kept_r = _alf_plan_tokens(world, toks, lens, t + 1, spec.plan_len)
+        target_r, tn_r, kept_r = tw.rows_plan_tokens(world, toks, lens, t + 1, spec.plan_len)
         p, pn = ex.replan_prompt(spec, obs_bad, ct[a_bad], cl[a_bad], t, None, hist)
         replan_r = ex.make_row(p, pn, target_r, tn_r, L)
         first = entries.replace(
             feedback=entries.feedback.at[0].set(tw.feedback_tokens(world, obs_bad.text, obs_bad.text_len,
                                                                    spec.feedback_len)),
-            plan=entries.plan.at[0].set(_alf_plan_tokens(world, toks, lens, 1, spec.memory_plan_len, eos=False)[0]))
+            plan=entries.plan.at[0].set(tw.rows_plan_tokens(world, toks, lens, 1, spec.memory_plan_len, eos=False)[0]))
         entries = jax.tree.map(lambda a, b: jnp.where(t == 0, a, b), first, entries)
         # act: the searching expert, or with probability epsilon a random admissible command
         ps = state.pipeline_state

@@ -31,9 +31,11 @@ admissible ids whose text shares the most tokens with what it said (`fallback_ca
 is always admissible. A trajectory's first failing step is the first live step whose action did not execute
 (`world.ok_key`); a failed episode without one (it ran out of steps) is replanned from its last state. A replan
 is executed open loop from the state after the failing step (`replan_steps` steps at most) and verified when the
-task succeeds with every executed step matching a command.
+task succeeds with every executed step matching a command; with `ExpertSpec.replan_closed` the expert goes on
+closed loop after the replan's last admissible step, and with `replan_samples > 1` more replans are sampled and
+the first that verifies is kept (Reflexion's tries, in one vmapped program).
 The Eq. 3 row of a verified replan is the plan prompt at that state (state s_t and goal g) with the executed
-steps, renumbered from 1, as the target.
+steps, renumbered from 1, as the target; its memory entry holds the executed steps, numbered from the failing one.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from flax import struct
 from emac_jax.agents import textworld as tw
 from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import Memory, MemoryEntries, push
-from emac_jax.agents.tokens import TokenSpace, history_pieces, pack, push_history
+from emac_jax.agents.tokens import TokenSpace, fallback_candidates, history_pieces, pack, push_history
 from emac_jax.envs.alfworld.noise import replace_tokens
 from emac_jax.envs.core import Observation
 from emac_jax.lora import with_lora
@@ -71,6 +73,15 @@ class ExpertSpec:
       memory_len: tokens of the prompt's memory section. feedback_len / memory_plan_len: Lf / Lp of `Memory`.
       capacity: memory entries per task. max_candidates: admissible commands scored when a step matches none.
       replan_steps: most steps of a replan executed to verify it.
+      replan_closed: how a replan is executed to verify it. False (the paper's reading): its own steps, open loop,
+        until one names no command (the replan is then unverified unless the task is already done). True: its steps
+        while each names an admissible command, then the expert goes on closed loop (its plan prompt at each state,
+        the episode's commands in the history, the memory entries), `replan_steps` commands in all; the replan
+        kept is every command executed. For experts whose plans are shorter than the way to the goal (ALFWorld's
+        4-command plans).
+      replan_samples: replans drawn per failed episode (Reflexion-style tries, all executed): the first greedy (or
+        beam search), the others sampled at `replan_temperature` (closed-loop steps too); the first that verifies
+        is kept, else the greedy one.
       history_len: past commands of the episode the prompts show (0: none, the tabletop default; ALFWorld needs
         them, being partially observable). At most space.max_steps.
       fail_on_cycle: `retrospect`'s failing step is also the first step that brings the episode back where it was:
@@ -91,11 +102,29 @@ class ExpertSpec:
     replan_steps: int = 8
     history_len: int = 0
     fail_on_cycle: bool = False
+    replan_closed: bool = False
+    replan_samples: int = 1
+    replan_temperature: float = 1.0
 
     def __post_init__(self):
+        if not isinstance(self.replan_steps, int) or self.replan_steps < 1:
+            raise ValueError(f"ExpertSpec.replan_steps={self.replan_steps!r} must be an int >= 1.")
+        if not isinstance(self.replan_samples, int) or self.replan_samples < 1:
+            raise ValueError(f"ExpertSpec.replan_samples={self.replan_samples!r} must be an int >= 1 (1: the greedy "
+                             "replan only).")
+        if self.replan_samples > 1 and not float(self.replan_temperature) > 0:
+            raise ValueError(f"ExpertSpec.replan_temperature={self.replan_temperature!r} must be > 0 when "
+                             f"replan_samples={self.replan_samples} > 1 (the extra replans are sampled).")
         if not 0 <= self.history_len <= self.space.max_steps:
             raise ValueError(f"ExpertSpec.history_len={self.history_len} must lie in [0, space.max_steps="
                              f"{self.space.max_steps}] (each past command is numbered with a step marker).")
+
+    def prompt_shapes(self) -> dict:
+        """The fields that decide prompts and plan targets (what a corpus of rows depends on, e.g. stage A's cache
+        key); the acting and retrospection knobs (max_candidates, replan_*, fail_on_cycle) are left out."""
+        keep = ("space", "prompt_len", "plan_len", "memory_len", "feedback_len", "memory_plan_len", "capacity",
+                "history_len")
+        return {k: getattr(self, k) for k in keep}
 
     @property
     def row_len(self) -> int:
@@ -243,19 +272,6 @@ def score_commands(model: DecoderLM, params, adapters, spec: ExpertSpec, prompt,
     return lp_step + body + stop
 
 
-def fallback_candidates(step_tokens, step_len, ct, cl, admissible, m: int):
-    """int32[m]: the admissible command ids most like what the LM said (the most tokens of its first step found in
-    the command's text; ties, and any room left, by id; inadmissible ids last). With a large, state-dependent
-    command space (ALFWorld: look, inventory and the `go to`s come first by id) the first m admissible ids would
-    leave out the `take` or `put` the LM was trying to say."""
-    k = ct.shape[-1]
-    said = jnp.where(jnp.arange(step_tokens.shape[0]) < step_len, step_tokens, -1)
-    in_cmd = jnp.where(jnp.arange(k)[None] < cl[:, None], ct, -2)  # [A, K]
-    overlap = jnp.sum(jnp.any(in_cmd[:, :, None] == said[None, None, :], axis=2), axis=1)  # [A]
-    score = jnp.where(admissible, overlap, -1)
-    return jnp.argsort(-score, stable=True)[:m].astype(jnp.int32)
-
-
 def _act(model, params, adapters, spec, world, obs, memory_entries, key, commands, temperature, history=None):
     ct, cl = world.commands() if commands is None else commands
     k = ct.shape[-1]
@@ -363,28 +379,6 @@ class Retrospection:
     plan_mask: jax.Array
 
 
-def _renumber(space: TokenSpace, plan_toks, n_steps, start, length: int, eos: bool):
-    """The first `n_steps` steps of plan tokens with markers renumbered from `start`, optionally + `<eos>`; steps
-    that do not fit whole in `length` are dropped. Returns (int32[length], int32[])."""
-    plan_toks = jnp.asarray(plan_toks, jnp.int32)
-    is_marker = space.is_step(plan_toks)
-    stop = jnp.cumsum((plan_toks >= space.env_vocab) & ~is_marker) > 0
-    seg = jnp.cumsum(is_marker & ~stop) - 1
-    keep = (seg >= 0) & (seg < n_steps) & ~stop & (plan_toks != 0)
-    # whole steps only: a step whose end would pass `length` (with the EOS) is dropped with the ones after it
-    n = plan_toks.shape[0]
-    seg_c = jnp.clip(seg, 0, n - 1)
-    seg_len = jnp.zeros((n,), jnp.int32).at[seg_c].add(keep.astype(jnp.int32))
-    keep &= jnp.cumsum(seg_len)[seg_c] + int(eos) <= length
-    flat = jnp.where(is_marker, space.step(start + seg), plan_toks)
-    if eos:
-        flat = jnp.concatenate([flat, space.ids("<eos>")])
-        keep = jnp.concatenate([keep, jnp.ones((1,), bool)])
-    pos = jnp.where(keep, jnp.cumsum(keep) - 1, length)
-    out = jnp.zeros((length,), jnp.int32).at[pos].set(flat, mode="drop")
-    return out, jnp.minimum(jnp.sum(keep), length).astype(jnp.int32)
-
-
 def trajectory_commands(world: tw.TextWorld, traj: Trajectory, commands_fn: Callable | None = None):
     """int32[T, K]: the text of each step's command of a trajectory, each in its own state's table."""
     if commands_fn is None:
@@ -408,8 +402,8 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
                traj: Trajectory, memory_entries, key, *, commands_fn: Callable | None = None,
                beam_size: int = 1) -> Retrospection:
     """Finds the first failing step of `traj`, replans from there with the environment's feedback in the prompt,
-    executes the replan from the state after the failing step (`env_step`, lax.scan) and verifies it."""
-    space = spec.space
+    executes the replan from the state after the failing step (`env_step`, lax.scan) and verifies it
+    (`spec.replan_closed`, `spec.replan_samples`: how, and how many tries)."""
     t_max = traj.actions.shape[0]
     bad = traj.live & ~traj.ok
     if spec.fail_on_cycle:
@@ -420,40 +414,71 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
     s_before, s_after = at(t), at(jnp.minimum(t + 1, t_max))
     ct, cl = world.commands() if commands_fn is None else commands_fn(s_before)
     a = traj.actions[t]
+    k = ct.shape[-1]
     if spec.history_len:  # the commands before step i, read back from the trajectory
         done = trajectory_commands(world, traj, commands_fn)
         before = lambda i: history_before(done, i, spec.history_len)  # noqa: E731
+        hist_after = before(t + 1)
     else:
         before = lambda i: None  # noqa: E731
+        hist_after = (jnp.zeros((0, k), jnp.int32), jnp.int32(0))
     prompt, n = replan_prompt(spec, s_after.obs, ct[a], cl[a], t, memory_entries, before(t))
-    replan = _generate(model, params, adapters, spec, prompt, n, key, beam_size=beam_size, temperature=0.0,
-                       max_new=spec.plan_len)
-    S = spec.replan_steps
-    k = ct.shape[-1]
-    seg_t, seg_n, present = tw.segments(space, replan, S, k)
 
-    def body(carry, i):
-        state, won, broken, used = carry
-        ct_i, cl_i = world.commands() if commands_fn is None else commands_fn(state)
-        act, ok = tw.match_command(seg_t[i], seg_n[i], ct_i, cl_i)
-        go = ~won & ~broken & present[i] & ok
-        nxt = env_step(state, act)
-        state = _select(go, nxt, state)
-        won = won | (go & nxt.metrics[world.success_key].astype(bool))
-        broken = broken | (~won & ~go)
-        return (state, won, broken, used + go.astype(jnp.int32)), None
+    def attempt(key, temperature: float, beam: int):
+        replan = _generate(model, params, adapters, spec, prompt, n, key, beam_size=beam, temperature=temperature,
+                           max_new=spec.plan_len)
+        return (replan,) + _execute(model, params, adapters, spec, world, env_step, s_after, replan, k, hist_after,
+                                    memory_entries, jax.random.fold_in(key, 1), temperature, commands_fn)
 
-    (_, won, _, used), _ = jax.lax.scan(body, (s_after, jnp.bool_(False), jnp.bool_(False), jnp.int32(0)),
-                                        jnp.arange(S))
+    replan, won, used, rows, lens = attempt(key, 0.0, beam_size)
+    if spec.replan_samples > 1:  # more tries, sampled; the first that verifies is kept (else the greedy one)
+        keys = jax.random.split(jax.random.fold_in(key, 2), spec.replan_samples - 1)
+        more = jax.vmap(lambda kk: attempt(kk, float(spec.replan_temperature), 1))(keys)
+        every = jax.tree.map(lambda x, y: jnp.concatenate([x[None], y]), (replan, won, used, rows, lens), more)
+        pick = jnp.argmax(every[1])
+        replan, won, used, rows, lens = jax.tree.map(lambda x: x[pick], every)
     failed = ~traj.success
     verified = failed & won
     feedback = tw.feedback_tokens(world, s_after.obs.text, s_after.obs.text_len, spec.feedback_len)
-    mem_plan, _ = _renumber(space, replan, used, t + 1, spec.memory_plan_len, eos=False)
-    target, tn = _renumber(space, replan, used, 1, spec.plan_len, eos=True)
+    mem_plan, _, _ = tw.rows_plan_tokens(world, rows, lens, t + 1, spec.memory_plan_len, eos=False)
+    target, tn, _ = tw.rows_plan_tokens(world, rows, lens, 1, spec.plan_len)
     p_toks, p_n = expert_prompt(spec, s_after.obs, memory_entries, before(t + 1))
     toks, att, lm = make_row(p_toks, p_n, target, tn, spec.row_len)
     return Retrospection(failed=failed, verified=verified, fail_step=t, feedback=feedback, plan=mem_plan,
                          replan=replan, steps=used, tokens=toks, attention=att, plan_mask=lm)
+
+
+def _execute(model, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env_step, state0, replan, k: int,
+             hist0, memory_entries, key, temperature: float, commands_fn):
+    """Executes a replan from `state0` for `spec.replan_steps` steps at most (see `ExpertSpec.replan_closed`).
+    Returns (won bool[], steps executed int32[], the executed commands' texts int32[S, K] and lengths int32[S],
+    0 after the last)."""
+    S = spec.replan_steps
+    seg_t, seg_n, present = tw.segments(spec.space, replan, S, k)
+
+    def body(carry, i):
+        state, won, on_plan, going, hist = carry
+        ct_i, cl_i = world.commands() if commands_fn is None else commands_fn(state)
+        act, ok = tw.match_command(seg_t[i], seg_n[i], ct_i, cl_i)
+        if spec.replan_closed:  # the replan's steps while admissible, then the expert closed loop
+            on_plan = on_plan & present[i] & ok & state.obs.admissible[act]
+            a_c, _, _ = _act(model, params, adapters, spec, world, state.obs, memory_entries,
+                             jax.random.fold_in(key, i), (ct_i, cl_i), temperature, hist)
+            act = jnp.where(on_plan, act, a_c)
+            go = going & ~won
+        else:  # the replan's own steps only; one that names no command ends the execution
+            on_plan = on_plan & present[i] & ok
+            go = going & ~won & on_plan
+        nxt = env_step(state, act)
+        state = _select(go, nxt, state)
+        won = won | (go & nxt.metrics[world.success_key].astype(bool))
+        row, n = jnp.where(go, ct_i[act], 0), jnp.where(go, cl_i[act], 0)
+        hist = _select(go, push_history(*hist, ct_i[act]), hist)
+        return (state, won, on_plan, go, hist), (row, n, go)
+
+    init = (state0, jnp.bool_(False), jnp.bool_(True), jnp.bool_(True), hist0)
+    (_, won, _, _, _), (rows, lens, went) = jax.lax.scan(body, init, jnp.arange(S))
+    return won, jnp.sum(went).astype(jnp.int32), rows, lens.astype(jnp.int32)
 
 
 def cycle_steps(traj: Trajectory) -> jax.Array:

@@ -13,7 +13,9 @@ tokens of command id `a`, `command_len[a] = 0` for ids that name nothing): `act`
 "nothing happens" as it does for a real agent's mistyped command (`env_action` maps -1 to an inadmissible id, which
 both of this package's environments answer so), and the DPO step then learns from the expert's preferred action.
 `fallback="score"` instead picks, among the *admissible* commands, the one the VLM scores highest (an option for
-evaluations that want every step to act; it costs `A` extra scored sequences).
+evaluations that want every step to act; it costs `A` extra scored sequences); `fallback="nearest"` scores only the
+`candidates` admissible commands sharing the most tokens with what the VLM said (`tokens.fallback_candidates`, as
+the expert's own fallback), for large command spaces (ALFWorld's).
 
 Sequence layout for scoring (`vlm_sequence_logprobs`, `dpo.PreferenceBatch`, behaviour cloning): right-padded
 `[prompt, response, pad...]` of static length `T = prompt_len + action_len + 1`, `attention` False on padding and
@@ -33,14 +35,14 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from emac_jax.agents.tokens import TokenSpace, history_pieces, pack, push_history, tokens_length
+from emac_jax.agents.tokens import TokenSpace, fallback_candidates, history_pieces, pack, push_history, tokens_length
 from emac_jax.envs.core import Observation
 from emac_jax.nn.vlm import VLM, vlm_generate, vlm_sequence_logprobs
 
 __all__ = ["PolicySpec", "SequenceExample", "agent_prompt", "act", "match_command", "env_action", "push_history",
            "preference_example", "bc_example", "caption_example", "command_table", "action_len", "tokens_length"]
 
-FALLBACKS = ("invalid", "score")
+FALLBACKS = ("invalid", "score", "nearest")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,7 +245,7 @@ def _score_commands(model: VLM, params, spec, obs, history, history_len, command
 
 def act(model: VLM, params, spec: PolicySpec, obs: Observation, history: jax.Array, history_len: jax.Array,
         command_tokens: jax.Array, command_len: jax.Array, key: jax.Array, *, greedy: bool = True,
-        temperature: float = 1.0, fallback: str = "invalid") -> tuple[jax.Array, jax.Array]:
+        temperature: float = 1.0, fallback: str = "invalid", candidates: int = 8) -> tuple[jax.Array, jax.Array]:
     """pi_theta for one environment (vmap for batches): decode the action text, map it to a command id.
 
     Args:
@@ -251,7 +253,8 @@ def act(model: VLM, params, spec: PolicySpec, obs: Observation, history: jax.Arr
       command_tokens: int32[A, K]; command_len: int32[A] (from `command_table`).
       key: PRNG key (used when `greedy=False`: temperature sampling).
       fallback: "invalid" (default): -1 when the text is no command. "score": the admissible command the VLM
-        scores highest instead (length-averaged log-prob).
+        scores highest instead (length-averaged log-prob). "nearest": the same over the `candidates` admissible
+        commands with the most tokens of what it said.
 
     Returns:
       (action int32[] command id or -1, action_tokens int32[K]: the generated text up to `<eos>`, 0-padded; what
@@ -259,6 +262,9 @@ def act(model: VLM, params, spec: PolicySpec, obs: Observation, history: jax.Arr
     """
     if fallback not in FALLBACKS:
         raise ValueError(f"act: fallback={fallback!r}; valid: {', '.join(FALLBACKS)}.")
+    if fallback == "nearest" and (not isinstance(candidates, int) or candidates < 1):
+        raise ValueError(f"act: candidates={candidates!r} must be an int >= 1 (admissible commands scored by the "
+                         "'nearest' fallback).")
     size = model.config.vit.image_size
     if obs.image.shape != (size, size, 3):
         raise ValueError(f"act: `obs.image` has shape {obs.image.shape}; the VLM's ViT takes [{size}, {size}, 3] "
@@ -275,10 +281,17 @@ def act(model: VLM, params, spec: PolicySpec, obs: Observation, history: jax.Arr
     action = match_command(spec.space, gen, command_tokens, command_len, obs.admissible)
     said = gen[:k]
     said = jnp.where(jnp.cumsum(said == eos) > 0, 0, said)
+    ok = obs.admissible & (command_len > 0)
     if fallback == "score":
         scores = _score_commands(model, params, spec, obs, history, history_len, command_tokens, command_len)
-        ok = obs.admissible & (command_len > 0)
         best = jnp.argmax(jnp.where(ok, scores, -jnp.inf)).astype(jnp.int32)
+        action = jnp.where((action < 0) & jnp.any(ok), best, action)
+    elif fallback == "nearest":
+        cand = fallback_candidates(said, tokens_length(said), command_tokens, command_len, ok,
+                                   min(candidates, command_tokens.shape[0]))
+        scores = _score_commands(model, params, spec, obs, history, history_len, command_tokens[cand],
+                                 command_len[cand])
+        best = cand[jnp.argmax(jnp.where(ok[cand], scores, -jnp.inf))].astype(jnp.int32)
         action = jnp.where((action < 0) & jnp.any(ok), best, action)
     return action, said
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from emac_jax.agents.tokens import SPECIALS, TokenSpace
 
-__all__ = ["TextWorld", "plan_actions", "plan_tokens", "first_step", "match_command", "feedback_tokens",
+__all__ = ["TextWorld", "plan_actions", "plan_tokens", "rows_plan_tokens", "first_step", "match_command", "feedback_tokens",
            "segments", "alfworld_command_tokens"]
 
 
@@ -294,6 +294,15 @@ def plan_tokens(world: TextWorld, actions, start_step, length: int, commands=Non
     pos = jnp.where(fmask, jnp.cumsum(fmask) - 1, length)
     out = jnp.zeros((length,), jnp.int32).at[pos].set(flat, mode="drop")
     return out, jnp.sum(fmask).astype(jnp.int32), jnp.sum(keep).astype(jnp.int32)
+
+
+def rows_plan_tokens(world: TextWorld, rows, lens, start_step, length: int, *, eos: bool = True):
+    """`plan_tokens` of per-step command texts rows int32[S, K] / lens int32[S] (0: no step; a step after one ends
+    the plan): for commands read from state-dependent tables (ALFWorld's). Returns as `plan_tokens`."""
+    lens = jnp.asarray(lens, jnp.int32)
+    s = lens.shape[0]
+    return plan_tokens(world, jnp.where(lens > 0, jnp.arange(s), -1), start_step, length, commands=(rows, lens),
+                       eos=eos)
 
 
 # ------------------------------------------------------------------------------------------------ ALFWorld

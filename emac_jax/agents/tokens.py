@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["SPECIALS", "TokenSpace", "pack", "segment", "tokens_length", "push_history", "history_pieces"]
+__all__ = ["SPECIALS", "TokenSpace", "pack", "segment", "tokens_length", "push_history", "history_pieces",
+           "fallback_candidates"]
 
 SPECIALS = ("<bos>", "<eos>", "<task>", "<obs>", "<hist>", "<act>", "<plan>", "<mem>", "<feedback>", "<replan>",
             "<yes>", "<no>", "<fail>", "<caption>")
@@ -170,3 +171,17 @@ def history_pieces(space: TokenSpace, history: jax.Array, history_len: jax.Array
         pieces.append((jnp.reshape(space.step(i + 1), (1,)), live.astype(jnp.int32)))
         pieces.append((history[j], jnp.where(live, lens[j], 0)))
     return pieces
+
+
+# ------------------------------------------------------------------------------------------ command matching
+def fallback_candidates(step_tokens, step_len, ct, cl, admissible, m: int):
+    """int32[m]: the admissible command ids most like what a model said (the most tokens of its first step found
+    in the command's text; ties, and any room left, by id; inadmissible ids last). With a large, state-dependent
+    command space (ALFWorld: look, inventory and the `go to`s come first by id) the first m admissible ids would
+    leave out the `take` or `put` the LM was trying to say."""
+    k = ct.shape[-1]
+    said = jnp.where(jnp.arange(step_tokens.shape[0]) < step_len, step_tokens, -1)
+    in_cmd = jnp.where(jnp.arange(k)[None] < cl[:, None], ct, -2)  # [A, K]
+    overlap = jnp.sum(jnp.any(in_cmd[:, :, None] == said[None, None, :], axis=2), axis=1)  # [A]
+    score = jnp.where(admissible, overlap, -1)
+    return jnp.argsort(-score, stable=True)[:m].astype(jnp.int32)

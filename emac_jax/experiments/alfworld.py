@@ -178,7 +178,7 @@ def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bo
             for c, (init, real) in enumerate(starts):
                 t = stages.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41),
                                    jnp.int32(stages.MODES["policy"]), num_envs=size, num_steps=T, init_state=init,
-                                   visual_noise=visual_noise)
+                                   visual_noise=visual_noise, fallback=config.eval.get("fallback", "invalid"))
                 bar.update(1)
                 won.append(np.asarray(t.won)[:real]), steps.append(np.asarray(t.steps)[:real])
                 if keep_frames and i == 0 and name == next(iter(games.evals)):
@@ -408,6 +408,10 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     if any(not 0.0 <= float(r) <= 1.0 for r in e.noise_rates) or e.noise_games < 0 or e.expert_trials < 0:
         raise ValueError(f"alfworld: config.eval.noise_rates={tuple(e.noise_rates)} must be rates in [0, 1], "
                          f"noise_games={e.noise_games} and expert_trials={e.expert_trials} >= 0 (0 skips the curve).")
+    from emac_jax.agents.policy import FALLBACKS
+
+    if e.get("fallback", "invalid") not in FALLBACKS:
+        raise ValueError(f"alfworld: config.eval.fallback={e.fallback!r}; valid: {', '.join(FALLBACKS)}.")
     from emac_jax.envs.alfworld import data_root
 
     data_root()  # a clear error when ALFWORLD_DATA is unset or wrong, before anything compiles

@@ -36,9 +36,13 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # history_len commands (ReAct's interaction so far, commands only), ~8 tokens each. Plans of plan_len = 40
     # tokens: about 4 commands. fail_on_cycle: retrospection's failing step is the first return to where the
     # episode was (every ALFWorld command the expert picks executes; its failures are going back and forth).
+    # Replans are verified closed loop (a 4-command plan rarely reaches the goal; after its steps the expert goes
+    # on, replan_steps commands in all) and tried replan_samples times (greedy, then sampled): measured on 16
+    # valid_seen games, 1 of 14 failed episodes verified (0 with one open-loop try of 12 steps).
     c.expert = ml_collections.ConfigDict(dict(prompt_len=256, plan_len=40, memory_len=48, feedback_len=12,
-                                              memory_plan_len=32, max_candidates=8, replan_steps=12, history_len=8,
-                                              fail_on_cycle=True))
+                                              memory_plan_len=32, max_candidates=8, replan_steps=16, history_len=8,
+                                              fail_on_cycle=True, replan_closed=True, replan_samples=4,
+                                              replan_temperature=1.0))
     # Stage A: the expert's prior from the searching expert's plans (agents.corpus.alfworld_corpus): num_envs
     # episodes of num_steps commands (epsilon: random detours), each row's target the searching expert's next
     # plan_steps commands. The plan's later commands name places the prompt cannot know (where the objects turn
@@ -64,8 +68,12 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     ))
     # The robustness figure (success vs noise rate; () skips it) and the expert-vs-EMAC+ curve (0 skips it), both on
     # noise_games of the split (the task types taking turns; 0: all). CPU: 16 games, ~5 min for both.
+    # fallback: what a VLM agent's command that names no command does in the evaluation (`policy.act`): "invalid"
+    # (the twin answers "Nothing happens."), or "nearest" (the admissible command it scores highest among the 8
+    # that share the most tokens with what it said).
     c.eval = ml_collections.ConfigDict(dict(text_expert=True, gif=True, noise_rates=(0.0, 0.1, 0.2, 0.3, 0.4, 0.5),
-                                            noise_games=0 if big else 16, expert_trials=5 if big else 3))
+                                            noise_games=0 if big else 16, expert_trials=5 if big else 3,
+                                            fallback="invalid"))
     # rows: EMAC+, w/ CE loss, w/o LLM re-planning (no Eq. 3 fine-tune); the BC start and the text-only expert are
     # evaluated beside them
     c.rows = ("emac", "ce", "frozen_llm")
