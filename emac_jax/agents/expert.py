@@ -473,7 +473,8 @@ def _execute(model, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env
         state = _select(go, nxt, state)
         won = won | (go & nxt.metrics[world.success_key].astype(bool))
         row, n = jnp.where(go, ct_i[act], 0), jnp.where(go, cl_i[act], 0)
-        hist = _select(go, push_history(*hist, ct_i[act]), hist)
+        if spec.replan_closed:  # only the closed-loop prompts read the history
+            hist = _select(go, push_history(*hist, ct_i[act]), hist)
         return (state, won, on_plan, go, hist), (row, n, go)
 
     init = (state0, jnp.bool_(False), jnp.bool_(True), jnp.bool_(True), hist0)

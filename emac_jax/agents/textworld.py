@@ -30,8 +30,8 @@ import numpy as np
 
 from emac_jax.agents.tokens import SPECIALS, TokenSpace
 
-__all__ = ["TextWorld", "plan_actions", "plan_tokens", "rows_plan_tokens", "first_step", "match_command", "feedback_tokens",
-           "segments", "alfworld_command_tokens"]
+__all__ = ["TextWorld", "plan_actions", "plan_tokens", "rows_plan_tokens", "first_step", "match_command",
+           "feedback_tokens", "segments", "alfworld_command_tokens"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -218,7 +218,8 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
     a = config.stage_a
     t0 = time.perf_counter()
     key = cache_key({"env": config_to_dict(config.env), "stage_a": config_to_dict(a), "seed": config.seed,
-                     "espec": config_to_dict(envs.espec.prompt_shapes()), **({} if data_key is None else {"data": data_key})})
+                     "espec": config_to_dict(envs.espec.prompt_shapes()),
+                     **({} if data_key is None else {"data": data_key})})
     path = pathlib.Path(workdir) / "stages" / f"corpus-{key}.npz"
     if path.exists():  # the corpus is a function of the config: built once
         corpus = Corpus.load(path)
