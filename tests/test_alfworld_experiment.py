@@ -81,6 +81,36 @@ def test_alfworld_corpus_labels_are_the_searching_experts_plans(games):
     with pytest.raises(ValueError, match="TextWorld.for_alfworld"):
         alfworld_corpus(env, dataclasses.replace(world, templates=None), spec, key, **kw)
 
+    # agent rows (the VLM's prompt: task, own history, <act> -> the privileged expert's command + <eos>), one per
+    # live state after the plan and replan rows; the other rows are unchanged
+    from emac_jax.agents.policy import PolicySpec
+    from emac_jax.envs.alfworld.expert import privileged_policy
+
+    aspec = PolicySpec.for_env(env, world.space, history_len=2)
+    with_agent = alfworld_corpus(env, world, spec, key, agent_spec=aspec, **kw)
+    ak = np.asarray(with_agent.kind)
+    assert ak.tolist()[:3] == [0, 2, 3] and (ak == 3).sum() == (ak == 2).sum() == len(corpus) // 2
+    rest = np.flatnonzero(ak != 3)
+    t = corpus.tokens.shape[1]
+    np.testing.assert_array_equal(np.asarray(with_agent.tokens)[rest][:, :t], corpus.tokens)
+    agent = [world.decode(with_agent.tokens[i][: int(with_agent.attention[i].sum())]) for i in np.flatnonzero(ak == 3)]
+    s0 = env.reset(jax.random.split(jax.random.split(key, kw["num_envs"])[0])[0])
+    ct, cl = ex.tw.alfworld_command_tokens(world, s0.pipeline_state.scene, s0.pipeline_state.game, env.layout)
+    a0 = int(privileged_policy(s0.pipeline_state.scene, s0.pipeline_state.game, env.layout))
+    first = world.env_decode(np.asarray(ct[a0])[: int(cl[a0])])
+    assert agent[0].endswith(f"<hist> <act> {first} <eos>") and agent[0].startswith("<bos> <task> "), agent[0]
+    fresh = ReferenceGame(games.infos[stats["games"][0]])
+    fresh.reset()
+    assert first in fresh.admissible(), (first, fresh.admissible())
+    for step, text in enumerate(agent[: kw["num_steps"]]):  # episode 0: the history is the commands taken
+        assert text.split(" <act> ")[0].endswith(hist(step)), (step, text)
+        m = np.asarray(with_agent.loss_mask[np.flatnonzero(ak == 3)[step]])
+        target = world.decode(with_agent.tokens[np.flatnonzero(ak == 3)[step]][m])
+        assert target == text.split(" <act> ")[1] and "step" not in target, target
+    with pytest.raises(ValueError, match="history_len"):
+        alfworld_corpus(env, world, spec, key, agent_spec=PolicySpec.for_env(env, world.space, history_len=30),
+                        **kw)
+
 
 @needs_data
 def test_game_subsets_share_the_vocab_and_match_the_full_set(games):

@@ -47,6 +47,47 @@ def test_rows_are_plan_format_with_target_only_loss(built):
             assert "<mem> <fail> step 1:" in text
 
 
+def test_agent_rows_are_the_vlm_prompt_to_the_experts_skill(built):
+    """With `agent_spec`, every live state adds the VLM agent's row: `<bos> <task> x <hist> (step i: a)* <act>` ->
+    the scripted expert's skill + `<eos>` (loss on those), the history the skills taken; other rows unchanged (the
+    ALFWorld corpus's agent rows: tests/test_alfworld_experiment.py, with exact histories)."""
+    from emac_jax.agents.policy import PolicySpec
+    from emac_jax.envs.tabletop.experts import expert_action
+
+    senv, world, spec, c, _ = built
+    aspec = PolicySpec.for_env(senv, world.space, history_len=2)
+    key, kw = jax.random.key(0), dict(num_envs=3, num_steps=2, extra_tasks=1)  # the fixture's corpus, c
+    with_agent = cp.tamp_corpus(senv, world, spec, key, agent_spec=aspec, **kw)
+    kind = np.asarray(with_agent.kind)
+    rest = np.flatnonzero(kind != 3)
+    np.testing.assert_array_equal(np.asarray(with_agent.tokens)[rest][:, :c.tokens.shape[1]], c.tokens)
+    rows = np.flatnonzero(kind == 3)
+    assert len(rows) >= 3  # at least every episode's first state
+    ct, cl = world.commands()
+    skills = {world.env_decode(np.asarray(ct[a])[: int(cl[a])]) for a in range(ct.shape[0])}
+    texts = []
+    for i in rows:
+        n = int(with_agent.attention[i].sum())
+        toks, m = np.asarray(with_agent.tokens[i][:n]), np.asarray(with_agent.loss_mask[i][:n])
+        prompt, target = world.decode(toks[~m]), world.decode(toks[m])
+        assert prompt.startswith("<bos> <task> ") and prompt.endswith("<act>"), prompt
+        assert target.endswith(" <eos>") and target[: -len(" <eos>")] in skills, target
+        texts.append((prompt, target[: -len(" <eos>")]))
+    # episode 0's first state: the reset's expert skill, with an empty history
+    s0 = jax.jit(senv.reset)(jax.random.split(jax.random.split(key, 3)[0], 3)[0])
+    a0 = int(jax.jit(lambda s: expert_action(senv, s))(s0))
+    assert texts[0][1] == world.env_decode(np.asarray(ct[a0])[: int(cl[a0])]), texts[0]
+    assert texts[0][0].endswith("<hist> <act>")
+    # the next state's history is the skill taken there (the expert's, or with epsilon a random one)
+    later = [p for p, _ in texts if "<hist> step 1: " in p]
+    assert later and all(p.split("<hist> step 1: ")[1][: -len(" <act>")].split(" step 2: ")[0] in skills
+                         for p in later), later
+    with pytest.raises(ValueError, match="action_len"):
+        cp.tamp_corpus(senv, world, spec, key, agent_spec=PolicySpec(
+            space=world.space, prompt_len=aspec.prompt_len + 1, action_len=aspec.action_len + 1, history_len=0,
+            task_len=aspec.task_len), **kw)
+
+
 def test_deterministic_by_seed(built):
     senv, world, spec, c, _ = built
     again = cp.tamp_corpus(senv, world, spec, jax.random.key(0), num_envs=3, num_steps=2, extra_tasks=1)

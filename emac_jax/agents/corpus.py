@@ -29,6 +29,14 @@ until the game is won or `plan_steps` commands, each command spelled with the co
 taken in. Failure rows: at every state one inadmissible command (the twin answers `Nothing happens.`, the state is
 unchanged) followed by the replan. With `spec.history_len > 0` every prompt shows the episode's commands so far
 (`expert.history_section`), as the expert reads them when it acts (`expert.run_expert`).
+
+Agent rows (`agent_spec`, the VLM agent's `policy.PolicySpec`; both domains): at every visited live state, the
+agent's own prompt, `<bos> <task> x <hist> step 1: a ... <act>`, with the episode's last commands as its history,
+followed by the privileged expert's next command and `<eos>` (stage C's behaviour-cloning sequence,
+`policy.bc_example`; no observation: inside the VLM the visual tokens supply it). The VLM's LM is stage A's, frozen;
+without these rows it has only read the plan format and answers `<act>` with plan fragments (`the white block
+step 3:`), which no projection trained for 100 steps turns into commands: measured in `experiments/results/
+rt1_tamp.md`, Run 8.
 """
 
 from __future__ import annotations
@@ -53,7 +61,7 @@ __all__ = ["Corpus", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpu
 @struct.dataclass
 class Corpus:
     """N rows: tokens int32[N, T] (unshifted, right-padded), attention bool[N, T], loss_mask bool[N, T] (the plan
-    tokens), kind int32[N] (0 plan, 1 plan with memory, 2 replan)."""
+    tokens), kind int32[N] (0 plan, 1 plan with memory, 2 replan, 3 agent action)."""
 
     tokens: jax.Array
     attention: jax.Array
@@ -97,6 +105,27 @@ def _finish(rows, valid, kind, multiple: int = 16) -> Corpus:
     used = int(att.sum(1).max()) if len(toks) else 1
     t = min(toks.shape[1], -(-used // multiple) * multiple)
     return Corpus(tokens=toks[:, :t], attention=att[:, :t], loss_mask=lm[:, :t], kind=kind.astype(np.int32))
+
+
+def _agent_row(agent_spec, obs, hist, hlen, action_tokens, action_len, length: int):
+    """The VLM agent's behaviour-cloning sequence (`policy.bc_example`: task, own history, `<act>` -> the expert's
+    action + `<eos>`; no observation: in the VLM the visual tokens supply it), as a corpus row of `length`."""
+    from emac_jax.agents.policy import bc_example
+
+    ex_ = bc_example(agent_spec, obs, hist, hlen, action_tokens, action_len)
+    pad = lambda x: jnp.pad(x, (0, length - x.shape[0]))  # noqa: E731
+    return pad(ex_.tokens), pad(ex_.attention), pad(ex_.response)
+
+
+def _check_agent_spec(fn: str, agent_spec, spec: ex.ExpertSpec, k: int) -> None:
+    if agent_spec is None:
+        return
+    if agent_spec.action_len != k:
+        raise ValueError(f"{fn}: agent_spec.action_len={agent_spec.action_len} but the world's commands are {k} "
+                         "tokens wide; build it with PolicySpec.for_env(env, world.space).")
+    if agent_spec.seq_len > spec.row_len:
+        raise ValueError(f"{fn}: the agent's rows ({agent_spec.seq_len} tokens: agent_spec.seq_len) do not fit the "
+                         f"corpus rows ({spec.row_len}: spec.row_len); shorten the agent's history_len.")
 
 
 # ---------------------------------------------------------------------------------------------------- TAMP
@@ -209,7 +238,7 @@ def _with_task(senv, obs, task):
 
 
 def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int, epsilon: float,
-             extra_tasks: int, memory_prob: float, plan_steps: int):
+             extra_tasks: int, memory_prob: float, plan_steps: int, agent_spec=None):
     from emac_jax.envs.tabletop import experts, tasks
 
     plan_of = _PLANS[senv.domain]
@@ -255,7 +284,8 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
         plan=jnp.zeros((c, spec.memory_plan_len), jnp.int32).at[0].set(mem_plan),
         mask=jnp.arange(c) == 0)
 
-    def body(state, xs):
+    def body(carry, xs):
+        state, hist, hlen = carry
         t, k = xs
         ks = jax.random.split(k, 5 + extra_tasks)
         live = state.done == 0
@@ -277,6 +307,10 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
         # act: the expert, or with probability epsilon a random admissible skill
         rand = jax.random.categorical(ks[2], jnp.where(obs.admissible, 0.0, -jnp.inf)).astype(jnp.int32)
         e_act = experts.expert_action(senv, state)
+        ct, cl = world.commands()
+        if agent_spec is not None:  # the VLM's format: task + own history -> the expert's action (stage C's label)
+            out.append(_agent_row(agent_spec, obs, hist, hlen, ct[e_act], cl[e_act], L))
+            ok.append(live & (cl[e_act] > 0)), kinds.append(jnp.int32(3))
         own = plan_of(senv, lut, data, rows_tab[task], 1, start_of(state))[0]
         agree = ~live | (own == e_act) | (own < 0)
         act = jnp.where(jax.random.uniform(ks[3]) < epsilon, rand, e_act)
@@ -284,23 +318,27 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
         failed = live & ~nxt.info["skill_success"]
         r, v = replan_row(nxt.obs, nxt.pipeline_state, task, act, t, start_of(state))
         out.append(r), ok.append(failed & v & (nxt.done == 0)), kinds.append(jnp.int32(2))
-        state = jax.tree.map(lambda a, b: jnp.where(live, a, b), nxt, state)
+        new_hist = push_history(hist, hlen, ct[act])
+        state, hist, hlen = jax.tree.map(lambda a, b: jnp.where(live, a, b), (nxt, *new_hist), (state, hist, hlen))
         stack = lambda *xs: jnp.stack(xs)  # noqa: E731
-        return state, (jax.tree.map(stack, *out), jnp.stack(ok), jnp.stack(kinds), agree)
+        return (state, hist, hlen), (jax.tree.map(stack, *out), jnp.stack(ok), jnp.stack(kinds), agree)
 
-    _, (rows, ok, kinds, agree) = jax.lax.scan(body, s0, (jnp.arange(num_steps), jax.random.split(k_run, num_steps)))
+    h = 0 if agent_spec is None else agent_spec.history_len
+    init = (s0, jnp.zeros((h, world.max_command_len), jnp.int32), jnp.int32(0))
+    _, (rows, ok, kinds, agree) = jax.lax.scan(body, init, (jnp.arange(num_steps), jax.random.split(k_run, num_steps)))
     return rows, ok, kinds, agree
 
 
 def skill_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_envs: int = 32, num_steps: int = 6,
                  epsilon: float = 0.3, extra_tasks: int = 3, memory_prob: float = 0.3, plan_steps: int = 8,
-                 return_stats: bool = False):
+                 agent_spec=None, return_stats: bool = False):
     """A corpus from `num_envs` vmapped episodes of `num_steps` skills (see the module docstring) of a tabletop
     `SkillEnv` of a domain in `CORPUS_DOMAINS` (`render=False` saves the camera's cost): TAMP plans from `tamp_plan`,
     pushing plans from `push_plan`, manipulation plans (one skill per task) from `manipulation_plan`.
 
-    Rows per visited live state: 1 + extra_tasks plan rows, 1 impossible-skill replan, and 1 replan after a
-    physically failed skill. Deterministic in `key`. With `return_stats`, returns `(corpus, stats)`;
+    Rows per visited live state: 1 + extra_tasks plan rows, 1 impossible-skill replan, 1 replan after a
+    physically failed skill, and with `agent_spec` (the VLM agent's `PolicySpec`) 1 agent row (see the module
+    docstring). Deterministic in `key`. With `return_stats`, returns `(corpus, stats)`;
     `stats["expert_agreement"]` is the fraction of visited live states where the plan's first step equals
     `expert_action`.
     """
@@ -313,11 +351,12 @@ def skill_corpus(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_env
         raise ValueError(f"skill_corpus: spec.history_len={spec.history_len}, but the tabletop corpora have no "
                          "command history (their text worlds are Markov: `describe` states the whole scene); use "
                          "ExpertSpec(history_len=0).")
-    ck = (id(senv), world, spec, num_steps, epsilon, extra_tasks, memory_prob, plan_steps)
+    _check_agent_spec("skill_corpus", agent_spec, spec, world.max_command_len)
+    ck = (id(senv), world, spec, num_steps, epsilon, extra_tasks, memory_prob, plan_steps, agent_spec)
     fn = _JIT.get(ck)
     if fn is None:
         fn = _JIT[ck] = jax.jit(jax.vmap(lambda k: _episode(senv, world, spec, k, num_steps, epsilon,
-                                                            extra_tasks, memory_prob, plan_steps)))
+                                                            extra_tasks, memory_prob, plan_steps, agent_spec)))
     rows, ok, kinds, agree = fn(jax.random.split(key, num_envs))
     corpus = _finish(rows, ok, kinds)
     if return_stats:
@@ -358,8 +397,8 @@ def alfworld_plan(env, world: tw.TextWorld, state, carry, num_steps: int):
 
 
 def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int, epsilon: float,
-                 memory_prob: float, plan_steps: int):
-    from emac_jax.envs.alfworld.expert import init_search, searching_policy
+                 memory_prob: float, plan_steps: int, agent_spec=None):
+    from emac_jax.envs.alfworld.expert import init_search, privileged_policy, searching_policy
 
     L = spec.row_len
     layout = env.layout
@@ -385,7 +424,7 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
                              plan=jnp.zeros((c, spec.memory_plan_len), jnp.int32), mask=jnp.arange(c) == 0)
 
     def body(carry, xs):
-        state, search, entries, hist = carry
+        state, search, entries, hist, ahist = carry
         t, k = xs
         ks = jax.random.split(k, 4)
         live = state.done == 0
@@ -413,25 +452,33 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
         rand = jax.random.categorical(ks[2], jnp.where(ok, 0.0, -jnp.inf)).astype(jnp.int32)
         act = jnp.where((jax.random.uniform(ks[3]) < epsilon) & jnp.any(ok), rand, e_act)
         nxt = env.step(state, act)
-        state, hist = jax.tree.map(lambda a, b: jnp.where(live, a, b), (nxt, push_history(*hist, ct[act])),
-                                   (state, hist))
-        rows = jax.tree.map(lambda *x: jnp.stack(x), plan_r, replan_r)
-        valid = jnp.stack([live & (kept > 0), live & any_bad & (kept_r > 0)])
-        kinds = jnp.stack([jnp.where(use_mem, 1, 0), jnp.int32(2)])
-        return (state, search, entries, hist), (rows, valid, kinds, state.done > 0)
+        rows, valid, kinds = [plan_r, replan_r], [live & (kept > 0), live & any_bad & (kept_r > 0)], [
+            jnp.where(use_mem, 1, 0), jnp.int32(2)]
+        if agent_spec is not None:  # the VLM's format: task + own history -> the privileged expert (stage C's label)
+            a_star = privileged_policy(ps.scene, ps.game, layout)
+            rows.append(_agent_row(agent_spec, state.obs, *ahist, ct[a_star], cl[a_star], L))
+            valid.append(live & (cl[a_star] > 0)), kinds.append(jnp.int32(3))
+        state, hist, ahist = jax.tree.map(lambda a, b: jnp.where(live, a, b),
+                                          (nxt, push_history(*hist, ct[act]), push_history(*ahist, ct[act])),
+                                          (state, hist, ahist))
+        rows = jax.tree.map(lambda *x: jnp.stack(x), *rows)
+        return (state, search, entries, hist, ahist), (rows, jnp.stack(valid), jnp.stack(kinds), state.done > 0)
 
     hist0 = (jnp.zeros((spec.history_len, world.max_command_len), jnp.int32), jnp.int32(0))
-    _, (rows, ok, kinds, won) = jax.lax.scan(body, (s0, c0, entries0, hist0),
+    h = 0 if agent_spec is None else agent_spec.history_len
+    ahist0 = (jnp.zeros((h, world.max_command_len), jnp.int32), jnp.int32(0))
+    _, (rows, ok, kinds, won) = jax.lax.scan(body, (s0, c0, entries0, hist0, ahist0),
                                              (jnp.arange(num_steps), jax.random.split(k_run, num_steps)))
     return rows, ok, kinds, (won[-1], s0.info["game"])
 
 
 def alfworld_corpus(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_envs: int = 32, num_steps: int = 24,
                     epsilon: float = 0.2, memory_prob: float = 0.3, plan_steps: int = 12,
-                    return_stats: bool = False):
+                    agent_spec=None, return_stats: bool = False):
     """A corpus from `num_envs` vmapped episodes of `num_steps` commands in the ALFWorld twin `env` (an
     `AlfworldEnv`; each episode a random game of its set; see the module docstring). Rows per visited live state:
-    one plan row and one inadmissible-command replan. Deterministic in `key`. With `return_stats`, returns
+    one plan row, one inadmissible-command replan and, with `agent_spec` (the VLM agent's `PolicySpec`), one
+    agent row. Deterministic in `key`. With `return_stats`, returns
     `(corpus, stats)`: `stats["episodes_won"]`, the fraction of episodes the (epsilon-perturbed) expert won;
     `stats["games"]`, each episode's game (its index in `env.games`)."""
     from emac_jax.agents.policy import _is_alfworld
@@ -443,12 +490,13 @@ def alfworld_corpus(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_e
     if world.templates is None:
         raise ValueError("alfworld_corpus: `world` has no ALFWorld command templates; build it with "
                          "TextWorld.for_alfworld(games) of the same games.")
+    _check_agent_spec("alfworld_corpus", agent_spec, spec, world.max_command_len)
     text_only = AlfworldEnv(env.games, render=False)  # the corpus needs no pixels
-    ck = ("alfworld", id(env.games), world, spec, num_steps, epsilon, memory_prob, plan_steps)
+    ck = ("alfworld", id(env.games), world, spec, num_steps, epsilon, memory_prob, plan_steps, agent_spec)
     fn = _JIT.get(ck)
     if fn is None:
         fn = _JIT[ck] = jax.jit(jax.vmap(lambda k: _alf_episode(text_only, world, spec, k, num_steps, epsilon,
-                                                                memory_prob, plan_steps)))
+                                                                memory_prob, plan_steps, agent_spec)))
     rows, ok, kinds, (won, game) = fn(jax.random.split(key, num_envs))
     corpus = _finish(rows, ok, kinds)
     if return_stats:

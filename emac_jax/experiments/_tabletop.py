@@ -210,6 +210,13 @@ def run_one_table(name: str, config, workdir, resume: bool, *, domain: str, row_
 
 
 # ------------------------------------------------------------------------------------------------- stage A
+def agent_rows_spec(config, envs: Envs):
+    """The VLM agent's `PolicySpec` when stage A's corpus holds agent rows (`config.stage_a.agent_rows`, default
+    True: the frozen LM inside the VLM then knows the agent's prompt, `<act>` -> a command, before stage C), else
+    None. Without them the LM has only seen the expert's plan format and answers `<act>` with no command."""
+    return envs.spec if config.stage_a.get("agent_rows", True) else None
+
+
 def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None, data_key=None) -> tuple[Any, dict]:
     """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training.
 
@@ -217,8 +224,10 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
     data_key: what else the corpus depends on (e.g. the game files), for its cache key."""
     a = config.stage_a
     t0 = time.perf_counter()
+    agent = agent_rows_spec(config, envs)
     key = cache_key({"env": config_to_dict(config.env), "stage_a": config_to_dict(a), "seed": config.seed,
                      "espec": config_to_dict(envs.espec.prompt_shapes()),
+                     **({} if agent is None else {"agent": config_to_dict(agent)}),
                      **({} if data_key is None else {"data": data_key})})
     path = pathlib.Path(workdir) / "stages" / f"corpus-{key}.npz"
     if path.exists():  # the corpus is a function of the config: built once
@@ -227,7 +236,7 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
         if corpus_fn is None:
             text_only = _env(config, tuple(config.env.id_objects), render=False)  # the corpus needs no camera
             corpus_fn = lambda k: skill_corpus(text_only, envs.world, envs.espec, k, num_envs=a.num_envs,  # noqa
-                                               num_steps=a.num_steps, epsilon=a.epsilon)
+                                               num_steps=a.num_steps, epsilon=a.epsilon, agent_spec=agent)
         corpus = corpus_fn(jax.random.key(config.seed + 11))
         path.parent.mkdir(parents=True, exist_ok=True)
         corpus.save(path)

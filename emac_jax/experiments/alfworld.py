@@ -138,7 +138,7 @@ def stage_a(config, envs, models, games: Games, workdir):
 
     def corpus_fn(key):
         return alfworld_corpus(envs.train, envs.world, envs.espec, key, num_envs=a.num_envs, num_steps=a.num_steps,
-                               epsilon=a.epsilon, plan_steps=a.plan_steps)
+                               epsilon=a.epsilon, plan_steps=a.plan_steps, agent_spec=tt.agent_rows_spec(config, envs))
 
     data_key = [os.path.realpath(p) for p in games.paths["train"]]  # any spelling of $ALFWORLD_DATA: one cache entry
     return tt.build_stage_a(config, envs, models, workdir, corpus_fn=corpus_fn, data_key=data_key)
