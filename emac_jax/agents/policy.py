@@ -6,9 +6,11 @@ last `H` actions, and writes the action text:
     prompt    <bos> <task> x_task <hist> step 1: a_{t-h} step 2: ... step h: a_{t-1} <act>
     response  a_t <eos>
 
-(`TokenSpace` ids; the step markers separate the past actions, oldest first). The action text is mapped to the
-environment's action dictionary by **exact token match** against a command table `int32[A, K]` (row `a` = the
-tokens of command id `a`, `command_len[a] = 0` for ids that name nothing): `act` returns the matching id, or
+(`TokenSpace` ids; the step markers separate the past actions, oldest first). The LM is stage A's, frozen; stage
+A's corpus holds this prompt too, followed by the expert's action (`agents.corpus`' agent rows), so the LM answers it
+with a command before the VLM has trained at all. The action text is mapped to the environment's action
+dictionary by **exact token match** against a command table `int32[A, K]` (row `a` = the tokens of command id `a`,
+`command_len[a] = 0` for ids that name nothing): `act` returns the matching id, or
 **-1 when the text is no command**. An invalid action is not repaired silently: the environment answers
 "nothing happens" as it does for a real agent's mistyped command (`env_action` maps -1 to an inadmissible id, which
 both of this package's environments answer so), and the DPO step then learns from the expert's preferred action.
