@@ -246,6 +246,7 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
     lut = jnp.asarray(experts.id_lookup(senv))
     rows_tab = jnp.asarray(senv.tasks.rows)
     L = spec.row_len
+    ct, cl = world.commands()  # the action dictionary's texts (constant)
 
     def start_of(state):
         return state.info["task_args"], state.info["pos0"]
@@ -259,7 +260,6 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
     def replan_row(obs_after, data_after, task, failed, t, start):
         acts = plan_of(senv, lut, data_after, rows_tab[task], plan_steps, start)
         target, tn, kept = tw.plan_tokens(world, acts, t + 1, spec.plan_len)
-        ct, cl = world.commands()
         p, pn = ex.replan_prompt(spec, obs_after, ct[failed], cl[failed], t, None)
         return ex.make_row(p, pn, target, tn, L), kept > 0
 
@@ -307,7 +307,6 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
         # act: the expert, or with probability epsilon a random admissible skill
         rand = jax.random.categorical(ks[2], jnp.where(obs.admissible, 0.0, -jnp.inf)).astype(jnp.int32)
         e_act = experts.expert_action(senv, state)
-        ct, cl = world.commands()
         if agent_spec is not None:  # the VLM's format: task + own history -> the expert's action (stage C's label)
             out.append(_agent_row(agent_spec, obs, hist, hlen, ct[e_act], cl[e_act], L))
             ok.append(live & (cl[e_act] > 0)), kinds.append(jnp.int32(3))

@@ -283,14 +283,11 @@ def act(model: VLM, params, spec: PolicySpec, obs: Observation, history: jax.Arr
     action = match_command(spec.space, gen, command_tokens, command_len, obs.admissible)
     said = gen[:k]
     said = jnp.where(jnp.cumsum(said == eos) > 0, 0, said)
-    ok = obs.admissible & (command_len > 0)
-    if fallback == "score":
-        scores = _score_commands(model, params, spec, obs, history, history_len, command_tokens, command_len)
-        best = jnp.argmax(jnp.where(ok, scores, -jnp.inf)).astype(jnp.int32)
-        action = jnp.where((action < 0) & jnp.any(ok), best, action)
-    elif fallback == "nearest":
-        cand = fallback_candidates(said, tokens_length(said), command_tokens, command_len, ok,
-                                   min(candidates, command_tokens.shape[0]))
+    if fallback != "invalid":  # the admissible command the VLM scores highest, among every id or the nearest ones
+        ok = obs.admissible & (command_len > 0)
+        a = command_tokens.shape[0]
+        cand = (jnp.arange(a) if fallback == "score" else
+                fallback_candidates(said, tokens_length(said), command_tokens, command_len, ok, min(candidates, a)))
         scores = _score_commands(model, params, spec, obs, history, history_len, command_tokens[cand],
                                  command_len[cand])
         best = cand[jnp.argmax(jnp.where(ok[cand], scores, -jnp.inf))].astype(jnp.int32)
