@@ -39,6 +39,25 @@ def test_bad_values_fail_before_compiling(tmp_path):
     assert not (tmp_path / "stages").exists()
 
 
+def test_config_expert_sets_the_experts_retrospection(tmp_path):
+    from emac_jax.agents import expert as ex
+    from emac_jax.agents.tokens import TokenSpace
+    from emac_jax.experiments import _tabletop as tt
+
+    space = TokenSpace(env_vocab=40, max_steps=8)
+    c = configs.get_config("cpu")
+    assert tt.expert_spec(c, space) == ex.ExpertSpec(space)  # the default: the paper's open-loop, one-try replans
+    c.expert.replan_closed, c.expert.replan_samples = True, 4
+    e = tt.expert_spec(c, space)
+    assert e.replan_closed and e.replan_samples == 4 and e.prompt_shapes() == ex.ExpertSpec(space).prompt_shapes()
+    c.expert.replan_tries = 2
+    with pytest.raises(ValueError, match=r"config.expert has unknown key\(s\) \['replan_tries'\]"):
+        tt.expert_spec(c, space)
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['replan_tries'\]"):
+        rt1_tamp.main(c, tmp_path, False)
+    assert not (tmp_path / "stages").exists()
+
+
 @pytest.mark.parametrize("preset", manip_configs.PRESETS)
 def test_rt1_manipulation_config_is_the_manipulation_scene(preset):
     c = manip_configs.get_config(preset)

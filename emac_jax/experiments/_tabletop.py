@@ -92,8 +92,23 @@ def make_envs(config) -> Envs:
     ood = _env(config, tuple(ood_objects)) if ood_objects else None
     world = TextWorld.for_tabletop(train)
     spec = pol.PolicySpec.for_env(train, world.space, history_len=config.emac.history_len)
-    espec = ex.ExpertSpec(world.space)
-    return Envs(train=train, ood=ood, world=world, spec=spec, espec=espec)
+    return Envs(train=train, ood=ood, world=world, spec=spec, espec=expert_spec(config, world.space))
+
+
+def expert_kwargs(config) -> dict:
+    """`config.expert` as `ExpertSpec` keyword arguments (absent: {}, the defaults); an unknown key raises a
+    ValueError naming it and the known fields."""
+    kw = dict(config.get("expert", None) or {})
+    known = [f.name for f in dataclasses.fields(ex.ExpertSpec) if f.name != "space"]
+    bad = sorted(set(kw) - set(known))
+    if bad:
+        raise ValueError(f"config.expert has unknown key(s) {bad}: ExpertSpec's fields are {known}.")
+    return kw
+
+
+def expert_spec(config, space) -> ex.ExpertSpec:
+    """The expert's `ExpertSpec` over `space` from `config.expert` (`expert_kwargs`)."""
+    return ex.ExpertSpec(space, **expert_kwargs(config))
 
 
 def build_models(config, envs: Envs) -> Models:
@@ -124,6 +139,7 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
         raise ValueError(f"config.seeds={config.seeds} must be >= 1.")
     for c in (config,) if check is None else tuple(check):
         validate_config(emac_cfg(c))
+        expert_kwargs(c)
     compilation_cache()
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)

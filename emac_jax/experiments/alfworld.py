@@ -94,18 +94,16 @@ def load_splits(config, workdir) -> Games:
 
 
 def make_envs(config, games: Games):
-    from emac_jax.agents import expert as ex
     from emac_jax.agents import policy as pol
     from emac_jax.agents.textworld import TextWorld
     from emac_jax.envs.alfworld import AlfworldEnv
-    from emac_jax.experiments._tabletop import Envs
+    from emac_jax.experiments import _tabletop as tt
 
     train = AlfworldEnv(games.train)
     # step markers for the longest plan: a replan from the corpus' last step, stage_a.plan_steps (<= 16) ahead
     world = TextWorld.for_alfworld(games.all, max_steps=max(config.env.max_steps, config.stage_a.num_steps) + 16)
     spec = pol.PolicySpec.for_env(train, world.space, history_len=config.emac.history_len)
-    espec = ex.ExpertSpec(world.space, **config.expert.to_dict())
-    return Envs(train=train, ood=None, world=world, spec=spec, espec=espec)
+    return tt.Envs(train=train, ood=None, world=world, spec=spec, espec=tt.expert_spec(config, world.space))
 
 
 def task_types(games) -> list[str]:

@@ -36,6 +36,11 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # 7B weights can be downloaded: load real ones with emac_jax.hub for the paper's LLM.)
     c.model = ml_collections.ConfigDict(dict(vision={"cpu": "tiny", "gpu": "small", "paper": "paper"}[preset],
                                              lm="small" if big else "expert"))
+    # The expert M_l's retrospection (agents.expert.ExpertSpec fields; the prompts keep ExpertSpec's shapes): a failed
+    # episode's replan is verified by executing its own skills open loop (the paper's reading), one try. Closed-loop,
+    # sampled replans (ALFWorld's config): --config.expert.replan_closed=True --config.expert.replan_samples=4.
+    c.expert = ml_collections.ConfigDict(dict(replan_steps=8, replan_closed=False, replan_samples=1,
+                                              replan_temperature=1.0))
     # Stage A: the expert's prior from scripted-expert corpora (agents.corpus.tamp_corpus). agent_rows: the corpus
     # also holds the VLM agent's format (task + own history, `<act>` -> the expert's skill), so the frozen LM inside
     # the VLM answers its prompt with a skill; without them pi_ref said no skill on 48 of 48 steps (results, Run 8).
