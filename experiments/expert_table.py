@@ -9,6 +9,7 @@ verified replans, and replay the same episodes (trial 2, with memory P in the pr
     python experiments/expert_table.py --quick                       # this CPU (the TAMP text world)
     ALFWORLD_DATA=../shared/alfworld python experiments/expert_table.py --domain alfworld
                                           # the paper's table: valid_seen and generated ALFWorld games
+    python experiments/expert_table.py --tamp-workdir runs/rt1_tamp  # the main job's expert M_l (its stage A)
 
 ALFWorld: the alfworld experiment's stage-A LM (built under --alfworld-workdir, default runs/alfworld, when missing:
 ~20 min on a 2-core CPU); trial 2 replays every game with its verified replan in memory P and the LoRA adapters.
@@ -87,23 +88,37 @@ def tamp(args, workdir: pathlib.Path) -> list[dict]:
     from emac_jax.envs.tabletop import physics
 
     t0 = time.time()
-    senv = tabletop.make_skill_env("tamp", render=False)
-    world = TextWorld.for_tabletop(senv)
-    spec = ex.ExpertSpec(world.space, prompt_len=256, plan_len=64, memory_len=80, replan_steps=8)
-    ccfg = dict(num_envs=args.corpus_envs, num_steps=6, epsilon=0.3, extra_tasks=3, memory_prob=0.3, seed=args.seed,
-                spec=repr(spec))
-    corpus = cached_corpus(workdir, "tamp", ccfg, lambda: tamp_corpus(
-        senv, world, spec, jax.random.key(args.seed), num_envs=ccfg["num_envs"], num_steps=6, epsilon=0.3,
-        extra_tasks=3, memory_prob=0.3))
-    print(f"[tamp] corpus {corpus.tokens.shape} rows by kind {np.bincount(np.asarray(corpus.kind)).tolist()} "
-          f"({time.time() - t0:.0f}s)", flush=True)
-    cfg = PretrainConfig(lm=expert_lm_config(world.space, args.lm), steps=args.lm_steps, batch_size=16)
-    t1 = time.time()
-    params = pretrain_lm(cfg, corpus, workdir=workdir, progress=True)
-    print(f"[tamp] stage A: {args.lm_steps} steps ({time.time() - t1:.0f}s)", flush=True)
-    model = DecoderLM(cfg.lm)
-    eenv = tabletop.make_skill_env("tamp", render=False, min_objects=3, max_objects=8)
-    T = args.episode_steps
+    if args.tamp_workdir:  # the main job's expert: rt1_tamp's stage A, ExpertSpec and episode length
+        from emac_jax.experiments import _tabletop as tt
+        from emac_jax.experiments.configs.rt1_tamp import get_config
+
+        c = get_config(args.preset)
+        envs = tt.make_envs(c)
+        models = tt.build_models(c, envs)
+        params, _ = tt.build_stage_a(c, envs, models, pathlib.Path(args.tamp_workdir))
+        senv, world, spec, model, T = envs.train, envs.world, envs.espec, models.lm, c.env.max_skill_steps
+        lm_name, steps = f"{c.model.lm}, rt1_tamp's stage A", c.stage_a.steps
+        eenv = tt._env(c, (c.env.id_objects[0], c.env.ood_objects[1]), render=False)
+        print(f"[tamp] rt1_tamp's stage A ready ({time.time() - t0:.0f}s)", flush=True)
+    else:
+        senv = tabletop.make_skill_env("tamp", render=False)
+        world = TextWorld.for_tabletop(senv)
+        spec = ex.ExpertSpec(world.space, prompt_len=256, plan_len=64, memory_len=80, replan_steps=8)
+        ccfg = dict(num_envs=args.corpus_envs, num_steps=6, epsilon=0.3, extra_tasks=3, memory_prob=0.3,
+                    seed=args.seed, spec=repr(spec))
+        corpus = cached_corpus(workdir, "tamp", ccfg, lambda: tamp_corpus(
+            senv, world, spec, jax.random.key(args.seed), num_envs=ccfg["num_envs"], num_steps=6, epsilon=0.3,
+            extra_tasks=3, memory_prob=0.3))
+        print(f"[tamp] corpus {corpus.tokens.shape} rows by kind {np.bincount(np.asarray(corpus.kind)).tolist()} "
+              f"({time.time() - t0:.0f}s)", flush=True)
+        cfg = PretrainConfig(lm=expert_lm_config(world.space, args.lm), steps=args.lm_steps, batch_size=16)
+        t1 = time.time()
+        params = pretrain_lm(cfg, corpus, workdir=workdir, progress=True)
+        print(f"[tamp] stage A: {args.lm_steps} steps ({time.time() - t1:.0f}s)", flush=True)
+        model = DecoderLM(cfg.lm)
+        lm_name, steps = args.lm, args.lm_steps
+        eenv = tabletop.make_skill_env("tamp", render=False, min_objects=3, max_objects=8)
+        T = args.episode_steps
 
     def episode(params, adapters, entries, key):
         s0 = eenv.reset(key)
@@ -133,7 +148,7 @@ def tamp(args, workdir: pathlib.Path) -> list[dict]:
     groups = {"p1 grasp (3-5 blocks, in-dist.)": (fam == 0) & ~ood, "p2 stack (3-5 blocks, in-dist.)": (fam == 1) & ~ood,
               "p1 grasp (6-8 blocks, OOD)": (fam == 0) & ood, "p2 stack (6-8 blocks, OOD)": (fam == 1) & ood}
     rows = _rows(groups, b, a)
-    print_table(f"TAMP text world (LM {args.lm}, {args.lm_steps} steps; {args.episodes} episodes of {T} skills; "
+    print_table(f"TAMP text world (LM {lm_name}, {steps} steps; {args.episodes} episodes of {T} skills; "
                 f"{time.time() - t0:.0f}s)", rows)
     return rows
 
@@ -184,7 +199,11 @@ def main():
     ap.add_argument("--workdir", default="runs/expert_table", help="TAMP: the corpus and LM cache")
     ap.add_argument("--alfworld-workdir", default="runs/alfworld",
                     help="ALFWorld: the stage-A cache (the alfworld experiment's default workdir: its LM is reused)")
-    ap.add_argument("--preset", default="cpu", choices=["cpu", "gpu", "paper"], help="ALFWorld's config preset")
+    ap.add_argument("--tamp-workdir", default=None,
+                    help="TAMP: the main job's expert instead of this script's own: rt1_tamp's stage A from this run "
+                         "directory (e.g. runs/rt1_tamp; built there when missing), its ExpertSpec and episode length")
+    ap.add_argument("--preset", default="cpu", choices=["cpu", "gpu", "paper"],
+                    help="ALFWorld's (and with --tamp-workdir rt1_tamp's) config preset")
     ap.add_argument("--lm", default="expert", choices=["tiny", "expert", "small"], help="TAMP's LM")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
