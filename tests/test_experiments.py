@@ -249,3 +249,18 @@ def test_rt1_planning_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
     assert "| EMAC+ (paper) | 60.0 | 42.5 | 30.2 |" in table and "30 demonstrations for stage C" in table
     for name in ("table.json", "curves.png", "task1.gif", "task2.gif", "task3.gif", "config.json"):
         assert (tmp_path / name).exists(), name
+
+
+def test_tamp_teacher_rejects_a_bad_override_before_compiling(tmp_path, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tamp_teacher", ROOT / "experiments" / "tamp_teacher.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    with pytest.raises(SystemExit):
+        mod.main([str(tmp_path), "--config.stage_a.stepz=600"])
+    assert "'stepz' is not a key of config.stage_a" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mod.main([str(tmp_path), "--stage_a.steps=600"])
+    assert "overrides are --config.<key>=<value>" in capsys.readouterr().err
+    assert not (tmp_path / "stages").exists()
