@@ -36,6 +36,8 @@ def test_bad_values_fail_before_compiling(tmp_path):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.num_envs=eight", f"--workdir={tmp_path}"])
     with pytest.raises(ValueError, match=r"unknown preset 'huge'"):
         rt1_tamp.cli(["rt1_tamp", "--config.preset=huge"])
+    with pytest.raises(SystemExit, match=r"rt1_tamp: a --config override names no key of the config: 'num_envz'"):
+        rt1_tamp.cli(["rt1_tamp", "--config.emac.num_envz=4", f"--workdir={tmp_path}"])
     assert not (tmp_path / "stages").exists()
 
 
@@ -251,16 +253,16 @@ def test_rt1_planning_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
         assert (tmp_path / name).exists(), name
 
 
-def test_tamp_teacher_rejects_a_bad_override_before_compiling(tmp_path, capsys):
+def test_tamp_teacher_rejects_a_bad_override_before_compiling(tmp_path):
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("tamp_teacher", ROOT / "experiments" / "tamp_teacher.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    with pytest.raises(SystemExit):
-        mod.main([str(tmp_path), "--config.stage_a.stepz=600"])
-    assert "'stepz' is not a key of config.stage_a" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        mod.main([str(tmp_path), "--stage_a.steps=600"])
-    assert "overrides are --config.<key>=<value>" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match=r"tamp_teacher: a --config override names no key of the config: 'stepz'"):
+        mod.cli(["tamp_teacher", f"--workdir={tmp_path}", "--config.stage_a.stepz=600"])
+    with pytest.raises(SystemExit, match=r"tamp_teacher: Unknown command line flag 'stage_a.steps'"):
+        mod.cli(["tamp_teacher", f"--workdir={tmp_path}", "--stage_a.steps=600"])
+    with pytest.raises(SystemExit, match=r"--episodes"):
+        mod.cli(["tamp_teacher", f"--workdir={tmp_path}", "--episodes=many"])
     assert not (tmp_path / "stages").exists()

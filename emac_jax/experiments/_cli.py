@@ -16,19 +16,32 @@ def preset_from_argv(argv) -> str:
     return "cpu"
 
 
-def run_cli(name: str, get_config, main, argv=None, *, workdir: str):
-    """Parses `argv` (default `sys.argv`) and calls `main(config, pathlib.Path(workdir), resume)`."""
+def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict | None = None):
+    """Parses `argv` (default `sys.argv`) and calls `main(config, pathlib.Path(workdir), resume, **extra values)`.
+
+    `extra`: {flag: (default int, help)}, integer flags of the command beside the config's (e.g. a script's episode
+    count). A `--config.<key>` that is no key of the config, or a flag that does not exist, exits with the message
+    naming it."""
     from absl import flags
     from ml_collections import config_flags
 
     argv = list(sys.argv if argv is None else argv)
     flags_ = flags.FlagValues()
-    config_flags.DEFINE_config_dict("config", get_config(preset_from_argv(argv[1:])), f"{name} config",
-                                    flag_values=flags_, sys_argv=argv)
+    config = get_config(preset_from_argv(argv[1:]))
+    try:  # the config's overrides are applied here: a key the config lacks raises (with "did you mean")
+        config_flags.DEFINE_config_dict("config", config, f"{name} config", flag_values=flags_, sys_argv=argv)
+    except (AttributeError, KeyError) as e:
+        msg = e
+        while isinstance(msg, BaseException) and msg.args:  # ml_collections wraps its KeyError's text twice
+            msg = msg.args[0]
+        raise SystemExit(f"{name}: a --config override names no key of the config: {msg}") from None
     flags.DEFINE_string("workdir", workdir, "run directory", flag_values=flags_)
     flags.DEFINE_bool("resume", False, "continue the run in --workdir", flag_values=flags_)
+    for flag, (default, help_) in (extra or {}).items():
+        flags.DEFINE_integer(flag, default, help_, flag_values=flags_)
     try:
         flags_(argv)
     except flags.Error as e:
         raise SystemExit(f"{name}: {e}") from None
-    return main(flags_.config, pathlib.Path(flags_.workdir), flags_.resume)
+    return main(flags_.config, pathlib.Path(flags_.workdir), flags_.resume,
+                **{flag: flags_[flag].value for flag in (extra or {})})
