@@ -209,15 +209,19 @@ def main():
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
     ap.add_argument("--lora-steps", type=int, default=30,
                     help="AdamW steps of the LoRA round between the trials (0: memory P only, no fine-tune)")
+    ap.add_argument("--lora-lr", type=float, default=1e-3,
+                    help="peak learning rate of the LoRA round (linear warm-up over a tenth of the steps, then linear "
+                         "decay to 0; the paper's ALFWorld row: 2e-4 for 40 epochs)")
     args = ap.parse_args()
     if args.lora_steps < 0:
         ap.error(f"--lora-steps={args.lora_steps} must be >= 0")
+    if not args.lora_lr > 0:
+        ap.error(f"--lora-lr={args.lora_lr} must be > 0")
     q = args.quick
     args.corpus_envs = 32 if q else 128
     args.lm_steps = 200 if q else 800
     args.episodes = 24 if q else 128
     args.episode_steps = 8 if q else 12
-    args.lora_lr = 1e-3
     rows = {}
     if args.domain in ("tamp", "all"):
         rows["tamp"] = tamp(args, pathlib.Path(args.workdir))

@@ -60,6 +60,21 @@ def test_config_expert_sets_the_experts_retrospection(tmp_path):
     assert not (tmp_path / "stages").exists()
 
 
+def test_evaluation_gives_every_task_family_as_many_episodes():
+    from emac_jax.experiments import _tabletop as tt
+
+    c = configs.get_config("cpu")  # tamp: p1, p2 in turn, continued across the rounds
+    per = [np.asarray(tt.eval_families(c, r)) for r in range(c.eval.rounds)]
+    assert all(f.shape == (c.eval.num_envs,) for f in per)
+    counts = np.bincount(np.concatenate(per), minlength=2)
+    assert counts.sum() == c.eval.num_envs * c.eval.rounds and counts.max() - counts.min() <= 1
+    p = planning_configs.get_config("cpu")  # push: tasks 1-3, 30 episodes: 10 each
+    np.testing.assert_array_equal(np.bincount(np.asarray(tt.eval_families(p, 0)), minlength=3), [10, 10, 10])
+    p.eval.num_envs = 8
+    np.testing.assert_array_equal(np.asarray(tt.eval_families(p, 1)), [2, 0, 1, 2, 0, 1, 2, 0])
+    assert tt.eval_families(manip_configs.get_config("cpu"), 0) is None  # one family: resets draw as elsewhere
+
+
 @pytest.mark.parametrize("preset", manip_configs.PRESETS)
 def test_rt1_manipulation_config_is_the_manipulation_scene(preset):
     c = manip_configs.get_config(preset)

@@ -119,6 +119,7 @@ def test_stage_c_raises_expert_likelihood_projection_only_and_caches(setup, demo
 
 def test_one_compiled_rollout_serves_other_starting_layouts(setup):
     from emac_jax.envs import tabletop
+    from emac_jax.experiments._tabletop import task_families
 
     env, model, params, spec = setup
     key, mode = jax.random.key(5), jnp.int32(S.MODES["policy"])
@@ -135,6 +136,18 @@ def test_one_compiled_rollout_serves_other_starting_layouts(setup):
     start = jax.jit(jax.vmap(few.reset))(jax.random.split(k_reset, NUM_ENVS))
     np.testing.assert_array_equal(c.obs.text[:, 0], start.obs.text)
     assert not np.array_equal(c.obs.text[:, 0], a.obs.text[:, 0])
+    # resets with a task family each (p2, p1, p2, p1): the same scenes the key draws without them, in the same scan
+    fams = jnp.asarray([1, 0, 1, 0], jnp.int32)
+    f = S.rollout(env, model, spec, params, key, mode, families=fams, **kw)
+    assert S._rollout_from._cache_size() == n
+    np.testing.assert_array_equal(f.obs.text[:, 0], a.obs.text[:, 0])  # the scene described: the same
+    np.testing.assert_array_equal(task_families(env, f.obs.task[:, 0]), np.asarray(fams))
+    # in scenes of one block no stack task is open: asked for p2, they fall back to p1
+    f1 = S.rollout(env, model, spec, params, key, mode, init_env=few, families=fams, **kw)
+    np.testing.assert_array_equal(f1.obs.text[:, 0], c.obs.text[:, 0])
+    np.testing.assert_array_equal(task_families(few, f1.obs.task[:, 0]), np.zeros(4))
+    with pytest.raises(ValueError, match=r"families must be int32\[num_envs=4\]"):
+        S.rollout(env, model, spec, params, key, mode, families=jnp.zeros(3, jnp.int32), **kw)
     # another camera is other dynamics (observations): refused, naming both
     other = tabletop.make_skill_env("tamp", num_objects=3, min_objects=3, max_objects=3, image_size=16,
                                     max_skill_steps=NUM_STEPS)

@@ -152,3 +152,28 @@ def test_push_tasks_are_drawn_equally_often_and_never_already_achieved():
     assert left not in ids
     share = np.bincount(tt.rows[ids, 0], minlength=3) / len(ids)
     np.testing.assert_allclose(share, 1 / 3, atol=0.04)  # task 1 (4 rows), task 2 (1), task 3 (1 open of 2)
+
+
+def test_a_task_family_can_be_asked_for_and_falls_back_when_it_has_no_open_row():
+    h = 0.02
+    # push: task 3 "left" is already together (achieved); tasks 1 and 2 are open
+    setup = {0: ((-0.2, 0.0, h), UP), 2: ((-0.15, 0.02, h), UP), 4: ((-0.18, -0.05, 0.016), UP),
+             1: ((0.2, 0.1, 0.016), UP), 3: ((0.15, -0.1, h), UP), 5: ((0.25, 0.0, 0.018), UP),
+             6: ((0.1, 0.15, h), UP), 7: ((0.2, -0.15, 0.018), UP)}
+    _, info, data = _state("push", setup)
+    d = skills.make_dictionary(info, "push")
+    tt = tasks.make_tasks(info, "push", d)
+    draw = jax.jit(jax.vmap(lambda k, f: tasks.sample_task(k, data, info, tt, "push", jnp.asarray(d.table), f)))
+    keys = jax.random.split(jax.random.key(1), 600)
+    free = np.asarray(jax.jit(jax.vmap(lambda k: tasks.sample_task(k, data, info, tt, "push",
+                                                                  jnp.asarray(d.table))))(keys))
+    # -1 is "any family": the same draws as without the argument
+    np.testing.assert_array_equal(np.asarray(draw(keys, jnp.full(600, -1, jnp.int32))), free)
+    for fam in range(3):
+        ids = np.asarray(draw(keys, jnp.full(600, fam, jnp.int32)))
+        assert (tt.rows[ids, 0] == fam).all(), fam
+    # task 3's only open row is "right": asked for task 3, every draw is it; the achieved "left" never comes
+    ids = np.asarray(draw(keys, jnp.full(600, 2, jnp.int32)))
+    assert {tuple(tt.rows[i]) for i in ids} == {(2, 1, 0)}
+    # a family with no row at all (there is no family 5) falls back to all families' rows
+    np.testing.assert_array_equal(np.asarray(draw(keys, jnp.full(600, 5, jnp.int32))), free)

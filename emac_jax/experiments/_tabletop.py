@@ -498,8 +498,11 @@ def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
     if questions and _vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene) not in ahead:
         ahead.submit(_vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene),
                      lambda: vqa.compile_vqa_dataset(envs.train, ev.vqa_scenes, ev.vqa_per_scene))
+    balanced = eval_families(config, 0) is not None
+    if balanced:  # the evaluation's resets set the task families (the other stages' resets draw them)
+        ahead.submit("reset id", lambda: stages.compile_reset(envs.train, num_envs=ev.num_envs, families=True))
     if envs.ood is not None:
-        ahead.submit("reset ood", lambda: stages.compile_reset(envs.ood, num_envs=ev.num_envs))
+        ahead.submit("reset ood", lambda: stages.compile_reset(envs.ood, num_envs=ev.num_envs, families=balanced))
         if questions:
             ahead.submit(_vqa_job("ood", ev.vqa_scenes, ev.vqa_per_scene),
                          lambda: vqa.compile_vqa_dataset(envs.ood, ev.vqa_scenes, ev.vqa_per_scene))
@@ -516,6 +519,18 @@ def task_families(senv, obs_task: jax.Array) -> np.ndarray:
     return np.asarray(senv.tasks.rows)[ids, 0].reshape(np.asarray(obs_task).shape[:-1])
 
 
+def eval_families(config, round_: int) -> jax.Array | None:
+    """int32[eval.num_envs]: the task family of each episode of evaluation round `round_`, in turn across the
+    rounds (tamp p1, p2, p1, ...; push tasks 1-3), so that every family gets as many episodes (within one) and
+    each agent is scored on the same scenes and tasks; None for a domain with one family (manipulation), whose
+    resets then draw as in the other stages."""
+    n = len(FAMILY_NAMES[domain_of(config)])
+    if n < 2:
+        return None
+    e = config.eval.num_envs
+    return jnp.asarray((np.arange(e) + round_ * e) % n, jnp.int32)
+
+
 def params_of(state, i):
     """The full VLM params of row-seed `i` of a stacked EmacState."""
     vs = jax.tree.map(lambda x: x[i], state.vlm)
@@ -526,7 +541,8 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
     """Per params: task success (%) per family (tamp: p1, p2; push: task1-task3; manipulation: skill) and VQA
     accuracy (%) per question family of the domain (tamp: q1-q4; manipulation: affordance, failure_detection; push:
     none), as `{split}/{name}` on in-distribution scenes ("id") and, when the config has them, out-of-distribution
-    ones ("ood")."""
+    ones ("ood"). The episodes' task families take turns (`eval_families`): each family gets as many episodes, in
+    the same scenes and tasks for every agent."""
     from tqdm.auto import tqdm
 
     ev = config.eval
@@ -545,8 +561,7 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
             _AHEAD.wait(_vqa_job(split, ev.vqa_scenes, ev.vqa_per_scene))
             vbatch = vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
         _AHEAD.wait(_rollout_job(ev.num_envs, config.env.max_skill_steps))
-        if split == "ood":
-            _AHEAD.wait("reset ood")
+        _AHEAD.wait(f"reset {split}")
         for i, p in enumerate(params_list):
             fam, won = [], []
             # several fresh batches through envs.train's compiled rollout (the one stages B, C use); the ood
@@ -554,7 +569,8 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
             for r in range(ev.rounds):
                 t = stages.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41 + r),
                                    jnp.int32(stages.MODES["policy"]), num_envs=ev.num_envs,
-                                   num_steps=config.env.max_skill_steps, init_env=senv)
+                                   num_steps=config.env.max_skill_steps, init_env=senv,
+                                   families=eval_families(config, r))
                 bar.update(1)
                 fam.append(task_families(senv, np.asarray(t.obs.task[:, 0])))
                 won.append(np.asarray(t.won))

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import hashlib
 import os
 import pathlib
@@ -170,7 +171,7 @@ def expert_fn(env):
 # ----------------------------------------------------------------------------------------------- rollouts
 def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_envs: int, num_steps: int,
             greedy: bool = True, fallback: str = "invalid", init_env=None, init_state=None,
-            visual_noise=None) -> Trajectory:
+            visual_noise=None, families=None) -> Trajectory:
     """`num_envs` episodes (vmapped resets) of `num_steps` steps (`lax.scan`) under a policy chosen by `mode`.
 
     Args:
@@ -182,6 +183,9 @@ def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_env
         the episodes then run in `env`'s compiled rollout, so evaluating on other layouts compiles only a reset.
       init_state: a batch of start `State`s (leading axis num_envs) instead of resets, e.g. every ALFWorld game of
         a set once: `jax.vmap(env.reset_to)(games.scenes)` (the twin's step reads the game from the state).
+      families: None, or int32[num_envs]: the task family of each reset (`env.reset(rng, family)`, the tabletop's
+        `SkillEnv`; -1: any), in the scenes the same key draws without it, e.g. an evaluation with as many episodes
+        of each family. The reset compiles once more; the scan is shared.
       visual_noise: None, or a rate in [0, 1] (float or traced float32[]): pi_theta sees images under the paper's
         noise (`envs.alfworld.noise.noisy_image`: crop, enlarge, random patch, each w.p. the rate); the recorded
         `obs` stay clean. One compiled program serves every rate; None compiles none of it.
@@ -199,9 +203,19 @@ def rollout(env, model: VLM, spec: pol.PolicySpec, params, key, mode, *, num_env
         n = int(jax.tree.leaves(init_state.obs)[0].shape[0])
         if n != num_envs:
             raise ValueError(f"rollout: init_state holds {n} environments but num_envs={num_envs}.")
+        if families is not None:
+            raise ValueError("rollout: families sets the tasks of resets; with init_state nothing is reset.")
         state = init_state
     else:
-        state = _reset_batch(env if init_env is None else init_env, k_reset, num_envs=num_envs)
+        start = env if init_env is None else init_env
+        if families is not None:
+            families = jnp.asarray(families, jnp.int32)
+            if families.shape != (num_envs,):
+                raise ValueError(f"rollout: families must be int32[num_envs={num_envs}] (got shape {families.shape}).")
+            if "family" not in inspect.signature(start.reset).parameters:
+                raise ValueError(f"rollout: families needs an environment whose reset takes a family; "
+                                 f"{type(start).__name__}.reset does not.")
+        state = _reset_batch(start, k_reset, families, num_envs=num_envs)
     rate = None if visual_noise is None else jnp.asarray(visual_noise, jnp.float32)
     if rate is not None and (rate.shape != () or isinstance(visual_noise, (int, float))
                              and not 0.0 <= visual_noise <= 1.0):
@@ -224,15 +238,20 @@ def compile_rollout(env, model: VLM, spec: pol.PolicySpec, params, *, num_envs: 
                         greedy=greedy, fallback=fallback).compile()
 
 
-def compile_reset(env, *, num_envs: int) -> None:
-    """Compiles the vmapped reset `rollout` starts from (e.g. of `init_env`) without running it (through the
-    persistent compilation cache, a later `rollout` then loads it)."""
-    _reset_batch.lower(env, jax.random.key(0), num_envs=num_envs).compile()
+def compile_reset(env, *, num_envs: int, families: bool = False) -> None:
+    """Compiles the vmapped reset `rollout` starts from (e.g. of `init_env`; with `families`, the one that sets each
+    episode's task family) without running it (through the persistent compilation cache, a later `rollout` then
+    loads it)."""
+    fams = jax.ShapeDtypeStruct((num_envs,), jnp.int32) if families else None
+    _reset_batch.lower(env, jax.random.key(0), fams, num_envs=num_envs).compile()
 
 
 @functools.partial(jax.jit, static_argnames=("env", "num_envs"))
-def _reset_batch(env, key, *, num_envs: int):
-    return jax.vmap(env.reset)(jax.random.split(key, num_envs))
+def _reset_batch(env, key, families=None, *, num_envs: int):
+    keys = jax.random.split(key, num_envs)
+    if families is None:
+        return jax.vmap(env.reset)(keys)
+    return jax.vmap(env.reset)(keys, families)
 
 
 @functools.partial(jax.jit, static_argnames=("env", "model", "spec", "num_steps", "greedy", "fallback"))

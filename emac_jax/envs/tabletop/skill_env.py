@@ -109,10 +109,12 @@ class SkillEnv:
         )
 
     # ------------------------------------------------------------------------------------------------ API
-    def reset(self, rng: jax.Array) -> State:
+    def reset(self, rng: jax.Array, family: jax.Array | int | None = None) -> State:
+        """A fresh scene and a task valid in it; `family` (None or -1: any) fixes the task's family
+        (`tasks.sample_task`) in the same scene the key draws without it."""
         k_data, k_task, k_next = jax.random.split(rng, 3)
         data, _ = self.env.init_data(k_data)
-        task = tasks.sample_task(k_task, data, self.info, self.tasks, self.domain, self.table)
+        task = tasks.sample_task(k_task, data, self.info, self.tasks, self.domain, self.table, family)
         row = jnp.asarray(self.tasks.rows)[task]
         info = {
             "rng": k_next,

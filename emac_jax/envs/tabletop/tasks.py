@@ -170,8 +170,12 @@ def affordance(data: mjx.Data, info: SceneInfo, table: jax.Array) -> jax.Array:
 
 # ------------------------------------------------------------------------------------------------ sampling
 def sample_task(rng: jax.Array, data: mjx.Data, info: SceneInfo, tasks: TaskTable, domain: str,
-                table: jax.Array) -> jax.Array:
-    """int32[]: a task id valid in this scene (its objects present, not already achieved)."""
+                table: jax.Array, family: jax.Array | int | None = None) -> jax.Array:
+    """int32[]: a task id valid in this scene (its objects present, not already achieved).
+
+    `family` (int or traced int32[]; None or -1: any) restricts the draw to that task family's rows (tamp 0 p1,
+    1 p2; push 0-2 tasks 1-3), e.g. for evaluations with as many episodes of each family; a scene where that family
+    has no valid row draws from all families, as without it. Within the family the weights are the same."""
     rows = jnp.asarray(tasks.rows)
     pres = physics.present(data, info)
     fam, a, b = rows[:, 0], rows[:, 1], rows[:, 2]
@@ -196,6 +200,10 @@ def sample_task(rng: jax.Array, data: mjx.Data, info: SceneInfo, tasks: TaskTabl
     else:
         aff = affordance(data, info, table)
         logits = jnp.where(aff[a], 0.0, -jnp.inf)
+    if family is not None:
+        family = jnp.asarray(family, jnp.int32)
+        only = jnp.where(fam == family, logits, -jnp.inf)
+        logits = jnp.where((family >= 0) & jnp.any(only > -jnp.inf), only, logits)
     return jax.random.categorical(rng, logits).astype(jnp.int32)
 
 
