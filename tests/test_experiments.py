@@ -60,6 +60,50 @@ def test_config_expert_sets_the_experts_retrospection(tmp_path):
     assert not (tmp_path / "stages").exists()
 
 
+def test_a_members_key_depends_on_its_row_and_seed_only(monkeypatch):
+    """Seed 0 of a 3-seed run is the 1-seed run, and a sweep's settings share each seed's keys: the members program
+    hands each member the split of the iteration key that its row and seed name, whatever else runs beside it."""
+    import jax
+    import jax.numpy as jnp
+    import ml_collections
+
+    from emac_jax.experiments import _tabletop as tt
+
+    class FakeState(dict):  # what the program needs of an EmacState: switches, hyper, a pytree
+        def with_switches(self, **kw):
+            return self
+
+        def with_hyper(self, **kw):
+            return self
+
+    jax.tree_util.register_pytree_node(FakeState, lambda s: ((s["x"],), None), lambda _, c: FakeState(x=c[0]))
+    monkeypatch.setattr(tt, "emac_cfg", lambda c, loss=None: None)
+    monkeypatch.setattr(tt, "make_emac", lambda *a, **k: (
+        lambda key, lm, vlm_params: FakeState(x=jnp.zeros(2, jnp.uint32)),
+        lambda state, key: (FakeState(x=jax.random.key_data(key)), {})))
+    lm = type("L", (), {"init": staticmethod(lambda k, x: {"params": {}})})()
+    models = type("M", (), {"vlm": None, "lm": lm})()
+    envs = type("E", (), {"train": None, "world": None, "espec": None})()
+
+    def keys(rows, seeds, key=jax.random.key(7)):
+        cfg = ml_collections.ConfigDict(dict(rows=rows, seeds=seeds, seed=0))
+        members = tt.row_members(cfg)
+        step, make_state = tt.members_program(cfg, envs, models, None, None, members)
+        out = np.asarray(step(make_state(), key)[0]["x"])
+        return {(m["row"], m["seed"]): tuple(out[i]) for i, m in enumerate(members)}
+
+    one, three = keys(("emac", "abla", "frozen_llm"), 1), keys(("emac", "abla", "frozen_llm"), 3)
+    assert len(set(three.values())) == 9  # every member its own key
+    assert all(three[k] == v for k, v in one.items())  # seed 0 of three seeds: the 1-seed run's keys
+    assert keys(("frozen_llm",), 2) == {k: v for k, v in three.items() if k[0] == "frozen_llm" and k[1] < 2}
+    sweep = [dict(label=f"lr={lr}", row="emac", seed=s, hyper={}) for lr in (1, 2) for s in range(2)]
+    cfg = ml_collections.ConfigDict(dict(rows=("emac",), seeds=2, seed=0))
+    step, make_state = tt.members_program(cfg, envs, models, None, None, sweep)
+    out = np.asarray(step(make_state(), jax.random.key(7))[0]["x"])
+    np.testing.assert_array_equal(out[:2], out[2:])  # the settings share the seeds' keys
+    assert tuple(out[1]) == three[("emac", 1)]
+
+
 def test_evaluation_gives_every_task_family_as_many_episodes():
     from emac_jax.experiments import _tabletop as tt
 

@@ -396,7 +396,7 @@ def alfworld_plan(env, world: tw.TextWorld, state, carry, num_steps: int):
 
 
 def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int, epsilon: float,
-                 memory_prob: float, plan_steps: int, agent_spec=None):
+                 memory_prob: float, plan_steps: int, agent_spec=None, agent_label: str = "privileged"):
     from emac_jax.envs.alfworld.expert import init_search, privileged_policy, searching_policy
 
     L = spec.row_len
@@ -453,8 +453,8 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
         nxt = env.step(state, act)
         rows, valid, kinds = [plan_r, replan_r], [live & (kept > 0), live & any_bad & (kept_r > 0)], [
             jnp.where(use_mem, 1, 0), jnp.int32(2)]
-        if agent_spec is not None:  # the VLM's format: task + own history -> the privileged expert (stage C's label)
-            a_star = privileged_policy(ps.scene, ps.game, layout)
+        if agent_spec is not None:  # the VLM's format: task + own history -> the expert's next command
+            a_star = privileged_policy(ps.scene, ps.game, layout) if agent_label == "privileged" else e_act
             rows.append(_agent_row(agent_spec, state.obs, *ahist, ct[a_star], cl[a_star], L))
             valid.append(live & (cl[a_star] > 0)), kinds.append(jnp.int32(3))
         state, hist, ahist = jax.tree.map(lambda a, b: jnp.where(live, a, b),
@@ -473,11 +473,13 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
 
 def alfworld_corpus(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_envs: int = 32, num_steps: int = 24,
                     epsilon: float = 0.2, memory_prob: float = 0.3, plan_steps: int = 12,
-                    agent_spec=None, return_stats: bool = False):
+                    agent_spec=None, agent_label: str = "privileged", return_stats: bool = False):
     """A corpus from `num_envs` vmapped episodes of `num_steps` commands in the ALFWorld twin `env` (an
     `AlfworldEnv`; each episode a random game of its set; see the module docstring). Rows per visited live state:
     one plan row, one inadmissible-command replan and, with `agent_spec` (the VLM agent's `PolicySpec`), one
-    agent row. Deterministic in `key`. With `return_stats`, returns
+    agent row, labelled with the privileged expert's next command (`agent_label="privileged"`, stage C's label) or
+    the searching expert's (`"searching"`, the plan rows' first command). Deterministic in `key`. With
+    `return_stats`, returns
     `(corpus, stats)`: `stats["episodes_won"]`, the fraction of episodes the (epsilon-perturbed) expert won;
     `stats["games"]`, each episode's game (its index in `env.games`)."""
     from emac_jax.agents.policy import _is_alfworld
@@ -490,12 +492,16 @@ def alfworld_corpus(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, *, num_e
         raise ValueError("alfworld_corpus: `world` has no ALFWorld command templates; build it with "
                          "TextWorld.for_alfworld(games) of the same games.")
     _check_agent_spec("alfworld_corpus", agent_spec, spec, world.max_command_len)
+    if agent_label not in ("privileged", "searching"):
+        raise ValueError(f"alfworld_corpus: agent_label must be 'privileged' or 'searching' (got {agent_label!r}).")
     text_only = AlfworldEnv(env.games, render=False)  # the corpus needs no pixels
-    ck = ("alfworld", id(env.games), world, spec, num_steps, epsilon, memory_prob, plan_steps, agent_spec)
+    ck = ("alfworld", id(env.games), world, spec, num_steps, epsilon, memory_prob, plan_steps, agent_spec,
+          agent_label)
     fn = _JIT.get(ck)
     if fn is None:
         fn = _JIT[ck] = jax.jit(jax.vmap(lambda k: _alf_episode(text_only, world, spec, k, num_steps, epsilon,
-                                                                memory_prob, plan_steps, agent_spec)))
+                                                                memory_prob, plan_steps, agent_spec,
+                                                                agent_label)))
     rows, ok, kinds, (won, game) = fn(jax.random.split(key, num_envs))
     corpus = _finish(rows, ok, kinds)
     if return_stats:

@@ -412,9 +412,11 @@ def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, membe
     for m in members:
         if m["row"] not in ROWS:
             raise ValueError(f"unknown row {m['row']!r}; valid: {', '.join(ROWS)}.")
+    if not jax.config.jax_threefry_partitionable:
+        raise ValueError("members_program: each member's key is a split of the iteration key by its row and seed "
+                         "(member_key_index), which needs jax_threefry_partitionable (JAX's default); turn it on.")
     init, step = make_emac(emac_cfg(config, loss), envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
                            world=envs.world, expert_spec=envs.espec)
-    n = len(members)
     vstep = jax.vmap(step)
 
     def make_state(lm=lm_params, vlm=pi_ref):
@@ -428,10 +430,23 @@ def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, membe
             states.append(st.with_hyper(**m.get("hyper", {})))
         return jax.tree.map(lambda *x: jnp.stack(x), *states)
 
+    ids = jnp.asarray([member_key_index(m) for m in members], jnp.int32)
+    top = int(ids.max()) + 1
+
     def batched(state, key):
-        return vstep(state, jax.random.split(key, n))
+        return vstep(state, jax.random.split(key, top)[ids])
 
     return jax.jit(batched, donate_argnums=0), make_state
+
+
+def member_key_index(member: dict) -> int:
+    """Which of an iteration key's splits a member's EMAC+ step takes: a function of its row and seed only
+    (`seed * len(ROWS) + ROWS position`), so a member runs the same whatever else runs beside it: seed 0 of a
+    `--config.seeds=3` run is the 1-seed run, a row added or dropped leaves the others as they were, and a sweep's
+    settings share each seed's keys (common random numbers; the value hyperparameters are what differs). Splits
+    of one key do not depend on their number (JAX's partitionable threefry, its default), so `split(key, N)[j]` is
+    the same for every N > j."""
+    return int(member["seed"]) * len(ROWS) + list(ROWS).index(member["row"])
 
 
 # ------------------------------------------------------------------------------------------ compiling ahead

@@ -63,7 +63,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, learning_rate=1e-3, warmup_steps=2,
         history_len=2, lora_steps=4, lora_lr=1e-3,
     ))
-    # Evaluation: fresh scenes per planning family (p1, p2) and distribution; VQA questions per family.
+    # Evaluation: rounds x num_envs fresh scenes per distribution, the planning families (p1, p2) in turn (as many
+    # episodes of each: _tabletop.eval_families); VQA questions per family.
     # (vqa_scenes: as stage B's, or both >= 256, so that both share one compiled question sampler: vqa_dataset
     # samples in chunks of min(256, scenes))
     c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 8, rounds=4 if big else 2,
