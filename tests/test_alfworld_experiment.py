@@ -110,6 +110,23 @@ def test_alfworld_corpus_labels_are_the_searching_experts_plans(games):
     with pytest.raises(ValueError, match="history_len"):
         alfworld_corpus(env, world, spec, key, agent_spec=PolicySpec.for_env(env, world.space, history_len=30),
                         **kw)
+    # agent_label="searching": the agent rows' command is the searching expert's, the first of each state's plan
+    # row (the privileged expert's goes straight to where the object is); prompts and other rows unchanged
+    searching = alfworld_corpus(env, world, spec, key, agent_spec=aspec, agent_label="searching", **kw)
+    np.testing.assert_array_equal(np.asarray(searching.kind), ak)
+    np.testing.assert_array_equal(np.asarray(searching.tokens)[rest], np.asarray(with_agent.tokens)[rest])
+    rows3, rows0 = np.flatnonzero(ak == 3), np.flatnonzero(ak <= 1)  # plan rows: kind 0, or 1 with memory P
+
+    def target(c, i):
+        return world.decode(np.asarray(c.tokens[i])[np.asarray(c.loss_mask[i])])
+
+    plan_first = [target(searching, i).split(" step 2:")[0].removeprefix("step 1: ").removesuffix(" <eos>")
+                  for i in rows0[: len(rows3)]]
+    got = [target(searching, i).removesuffix(" <eos>") for i in rows3]
+    assert got[: kw["num_steps"]] == plan_first[: kw["num_steps"]], (got[:4], plan_first[:4])
+    assert got != [target(with_agent, i).removesuffix(" <eos>") for i in rows3]
+    with pytest.raises(ValueError, match="agent_label"):
+        alfworld_corpus(env, world, spec, key, agent_spec=aspec, agent_label="oracle", **kw)
 
 
 @needs_data
