@@ -136,16 +136,21 @@ def test_push_task_2_sorts_colours_into_corners():
     assert not success(far)
 
 
-def test_push_tasks_are_drawn_equally_often_and_never_already_achieved():
+def _push_left_side_together():
+    """A push scene whose left side's three blocks are already together (task 3 "left" is achieved) and whose
+    right side's are spread out; no colour pair touches and no colour sits in a corner (tasks 1 and 2 are open).
+    Returns (info, data, dictionary, task table)."""
     h = 0.02
-    # the left side's three blocks are already together (task 3 "left" is achieved), the right side's spread out;
-    # no colour pair touches and no colour sits in a corner (tasks 1 and 2 are open)
     setup = {0: ((-0.2, 0.0, h), UP), 2: ((-0.15, 0.02, h), UP), 4: ((-0.18, -0.05, 0.016), UP),
              1: ((0.2, 0.1, 0.016), UP), 3: ((0.15, -0.1, h), UP), 5: ((0.25, 0.0, 0.018), UP),
              6: ((0.1, 0.15, h), UP), 7: ((0.2, -0.15, 0.018), UP)}
     _, info, data = _state("push", setup)
     d = skills.make_dictionary(info, "push")
-    tt = tasks.make_tasks(info, "push", d)
+    return info, data, d, tasks.make_tasks(info, "push", d)
+
+
+def test_push_tasks_are_drawn_equally_often_and_never_already_achieved():
+    info, data, d, tt = _push_left_side_together()
     draw = jax.jit(jax.vmap(lambda k: tasks.sample_task(k, data, info, tt, "push", jnp.asarray(d.table))))
     ids = np.asarray(draw(jax.random.split(jax.random.key(0), 3000)))
     left = [i for i, r in enumerate(tt.rows) if tuple(r) == (2, 0, 0)][0]
@@ -155,14 +160,7 @@ def test_push_tasks_are_drawn_equally_often_and_never_already_achieved():
 
 
 def test_a_task_family_can_be_asked_for_and_falls_back_when_it_has_no_open_row():
-    h = 0.02
-    # push: task 3 "left" is already together (achieved); tasks 1 and 2 are open
-    setup = {0: ((-0.2, 0.0, h), UP), 2: ((-0.15, 0.02, h), UP), 4: ((-0.18, -0.05, 0.016), UP),
-             1: ((0.2, 0.1, 0.016), UP), 3: ((0.15, -0.1, h), UP), 5: ((0.25, 0.0, 0.018), UP),
-             6: ((0.1, 0.15, h), UP), 7: ((0.2, -0.15, 0.018), UP)}
-    _, info, data = _state("push", setup)
-    d = skills.make_dictionary(info, "push")
-    tt = tasks.make_tasks(info, "push", d)
+    info, data, d, tt = _push_left_side_together()  # task 3 "left" achieved; tasks 1 and 2 open
     draw = jax.jit(jax.vmap(lambda k, f: tasks.sample_task(k, data, info, tt, "push", jnp.asarray(d.table), f)))
     keys = jax.random.split(jax.random.key(1), 600)
     free = np.asarray(jax.jit(jax.vmap(lambda k: tasks.sample_task(k, data, info, tt, "push",
