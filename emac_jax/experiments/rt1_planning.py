@@ -38,8 +38,8 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
         return (f"\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}: {e.num_objects} blocks, "
                 f"episodes of {e.max_skill_steps} skills, {config.stage_c.num_envs} demonstrations for stage C), "
                 f"success of the VLM's own episodes on {config.eval.num_envs * config.eval.rounds} fresh scenes, the "
-                f"three tasks in turn (as many episodes of each). The paper's rows are its Table 3 (Language-Table scenes, 10 "
-                f"demonstrations per task). Wall time {wall / 60:.1f} min.")
+                f"three tasks in turn (as many episodes of each). The paper's rows are its Table 3 (Language-Table "
+                f"scenes, 10 demonstrations per task). Wall time {wall / 60:.1f} min.")
 
     return tt.run_one_table(
         "rt1_planning", config, workdir, resume, domain="push", row_names=ROW_NAMES, columns=COLUMNS,

@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
 import hashlib
+import inspect
 import os
 import pathlib
 from typing import Any
