@@ -41,6 +41,23 @@ def test_bad_values_fail_before_compiling(tmp_path):
     assert not (tmp_path / "stages").exists()
 
 
+@pytest.mark.parametrize("flag", ["--help", "-h"])
+def test_help_prints_the_usage_the_flags_and_every_config_key(flag, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        rt1_tamp.cli(["rt1_tamp", "--config.preset=gpu", flag, f"--workdir={tmp_path}"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("The paper's Table 2 (RT-1 TAMP)") and "--resume" in out and "--workdir=<dir>" in out
+    # every leaf key of the chosen preset's config, with its value there
+    c = configs.get_config("gpu")
+    assert "Config keys (preset gpu):" in out
+    for key, value in [("emac.learning_rate", c.emac.learning_rate), ("stage_a.steps", c.stage_a.steps),
+                               ("model.vision", c.model.vision), ("rows", c.rows)]:
+        assert any(ln.split() and ln.split()[0] == key and ln.strip().endswith(repr(value))
+                   for ln in out.splitlines()), key
+    assert not (tmp_path / "stages").exists()
+
+
 def test_config_expert_sets_the_experts_retrospection(tmp_path):
     from emac_jax.agents import expert as ex
     from emac_jax.agents.tokens import TokenSpace

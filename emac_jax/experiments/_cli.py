@@ -16,18 +16,53 @@ def preset_from_argv(argv) -> str:
     return "cpu"
 
 
+HELP_FLAGS = ("-h", "--help", "--helpshort", "--helpfull")
+
+
+def _flat(config, prefix: str = ""):
+    """(dotted key, value) of every leaf of a ConfigDict, in its order."""
+    import ml_collections
+
+    for k, v in config.items():
+        if isinstance(v, ml_collections.ConfigDict):
+            yield from _flat(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def help_text(name: str, config, main, *, workdir: str, extra: dict | None = None) -> str:
+    """What `--help` prints: the experiment's docstring, its flags, and every config key with its value under the
+    chosen preset (each one a `--config.<key>=<value>` override)."""
+    doc = (sys.modules[main.__module__].__doc__ or "").strip()
+    lines = [doc, "", "Flags:",
+             f"  --workdir=<dir>          run directory (default: {workdir})",
+             "  --resume                 continue the run in --workdir",
+             *[f"  --{flag}=<int>{' ' * max(1, 17 - len(flag))}{help_} (default: {default})"
+               for flag, (default, help_) in (extra or {}).items()],
+             "  --config.preset=<name>   the scale, picked first: cpu (default), gpu, paper",
+             "  --config.<key>=<value>   any key below",
+             "", f"Config keys (preset {config.preset}):"]
+    keys = list(_flat(config))
+    width = max(len(k) for k, _ in keys)
+    lines += [f"  {k.ljust(width)}  {v!r}" for k, v in keys]
+    return "\n".join(lines)
+
+
 def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict | None = None):
     """Parses `argv` (default `sys.argv`) and calls `main(config, pathlib.Path(workdir), resume, **extra values)`.
 
     `extra`: {flag: (default int, help)}, integer flags of the command beside the config's (e.g. a script's episode
     count). A `--config.<key>` that is no key of the config, or a flag that does not exist, exits with the message
-    naming it."""
+    naming it; `--help` (or `-h`) prints the experiment's docstring, its flags and its config keys, and exits."""
     from absl import flags
     from ml_collections import config_flags
 
     argv = list(sys.argv if argv is None else argv)
     flags_ = flags.FlagValues()
     config = get_config(preset_from_argv(argv[1:]))
+    if any(a in HELP_FLAGS for a in argv[1:]):
+        print(help_text(name, config, main, workdir=workdir, extra=extra))
+        raise SystemExit(0)
     try:  # the config's overrides are applied here: a key the config lacks raises (with "did you mean")
         config_flags.DEFINE_config_dict("config", config, f"{name} config", flag_values=flags_, sys_argv=argv)
     except (AttributeError, KeyError) as e:
