@@ -62,7 +62,7 @@ def cli(argv=None) -> dict:
     from emac_jax.experiments.configs.rt1_tamp import get_config
 
     return run_cli("tamp_teacher", get_config, main, argv, workdir="runs/rt1_tamp",
-                   extra={"episodes": (64, "episodes per distribution"), "seed": (7, "the scenes' key")})
+                   extra={"episodes": (64, "episodes per distribution"), "seed": (7, "the scenes' key")}, runs=False)
 
 
 if __name__ == "__main__":

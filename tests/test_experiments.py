@@ -58,6 +58,37 @@ def test_help_prints_the_usage_the_flags_and_every_config_key(flag, tmp_path, ca
     assert not (tmp_path / "stages").exists()
 
 
+def test_a_second_run_into_a_run_directory_needs_resume_or_overwrite(tmp_path, monkeypatch):
+    from emac_jax.experiments import _cli
+
+    for d in ("emac/checkpoints/3", "stages/lm-0/checkpoints/100", "stages/stage_b-0/60"):
+        (tmp_path / d).mkdir(parents=True)
+    (tmp_path / "emac" / "metrics.jsonl").write_text("{}\n")
+    calls = []
+    monkeypatch.setattr(rt1_tamp, "main", lambda config, workdir, resume: calls.append((workdir, resume)))
+    argv = ["rt1_tamp", f"--workdir={tmp_path}"]
+    with pytest.raises(SystemExit, match=r"already holds EMAC\+ runs \(emac/\)\. Pass --resume .* --overwrite"):
+        rt1_tamp.cli(argv)
+    with pytest.raises(SystemExit, match="pass one"):
+        rt1_tamp.cli(argv + ["--resume", "--overwrite"])
+    assert calls == [] and (tmp_path / "emac" / "checkpoints" / "3").is_dir()
+    rt1_tamp.cli(argv + ["--resume"])  # continues: nothing deleted
+    assert calls == [(tmp_path, True)] and (tmp_path / "emac" / "metrics.jsonl").exists()
+    rt1_tamp.cli(argv + ["--overwrite"])  # the EMAC+ run goes, the cached stages stay
+    assert calls[-1] == (tmp_path, False) and not (tmp_path / "emac").exists()
+    assert (tmp_path / "stages" / "lm-0" / "checkpoints" / "100").is_dir()
+    assert _cli.held_runs(tmp_path) == []
+    rt1_tamp.cli(argv)  # and now a plain second run starts
+    assert len(calls) == 3
+    # a command that only reads a run's stages (runs=False) has no --overwrite and is not stopped by the runs
+    (tmp_path / "emac" / "checkpoints" / "1").mkdir(parents=True)
+    _cli.run_cli("reader", configs.get_config, lambda config, workdir, resume: calls.append("reader"), argv,
+                 workdir="runs/x", runs=False)
+    assert calls[-1] == "reader"
+    with pytest.raises(SystemExit, match="overwrite"):
+        _cli.run_cli("reader", configs.get_config, lambda *a: None, argv + ["--overwrite"], workdir="x", runs=False)
+
+
 def test_config_expert_sets_the_experts_retrospection(tmp_path):
     from emac_jax.agents import expert as ex
     from emac_jax.agents.tokens import TokenSpace

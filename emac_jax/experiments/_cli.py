@@ -30,13 +30,15 @@ def _flat(config, prefix: str = ""):
             yield f"{prefix}{k}", v
 
 
-def help_text(name: str, config, main, *, workdir: str, extra: dict | None = None) -> str:
+def help_text(name: str, config, main, *, workdir: str, extra: dict | None = None, runs: bool = True) -> str:
     """What `--help` prints: the experiment's docstring, its flags, and every config key with its value under the
     chosen preset (each one a `--config.<key>=<value>` override)."""
     doc = (sys.modules[main.__module__].__doc__ or "").strip()
     lines = [doc, "", "Flags:",
              f"  --workdir=<dir>          run directory (default: {workdir})",
              "  --resume                 continue the run in --workdir",
+             *(["  --overwrite              start the EMAC+ runs in --workdir again (keeps its cached stages)"]
+               if runs else []),
              *[f"  --{flag}=<int>{' ' * max(1, 17 - len(flag))}{help_} (default: {default})"
                for flag, (default, help_) in (extra or {}).items()],
              "  --config.preset=<name>   the scale, picked first: cpu (default), gpu, paper",
@@ -48,12 +50,45 @@ def help_text(name: str, config, main, *, workdir: str, extra: dict | None = Non
     return "\n".join(lines)
 
 
-def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict | None = None):
+def held_runs(workdir) -> list[pathlib.Path]:
+    """The EMAC+ runs a run directory holds: every folder with a non-empty `checkpoints/` outside `stages/` (whose
+    cached pretraining stages any later run may reuse)."""
+    root = pathlib.Path(workdir)
+    if not root.is_dir():
+        return []
+    return sorted(c.parent for c in root.rglob("checkpoints")
+                  if c.is_dir() and "stages" not in c.relative_to(root).parts and any(c.iterdir()))
+
+
+def _fresh_start(name: str, workdir, resume: bool, overwrite: bool) -> None:
+    """Before anything is built: a run directory that already holds EMAC+ runs needs --resume (continue them) or
+    --overwrite (delete them, keep the cached stages); the message names the runs and the choices."""
+    import shutil
+
+    if resume and overwrite:
+        raise SystemExit(f"{name}: --resume continues the runs in --workdir and --overwrite deletes them: pass one.")
+    held = held_runs(workdir)
+    if not held or resume:
+        return
+    if not overwrite:
+        names = ", ".join(str(d.relative_to(workdir)) + "/" for d in held)
+        raise SystemExit(f"{name}: {workdir} already holds EMAC+ runs ({names}). Pass --resume to continue them, "
+                         "--overwrite to start them again (the stages cached there are kept and reused), or another "
+                         "--workdir.")
+    for d in held:
+        shutil.rmtree(d)
+    print(f"{name}: --overwrite: removed {', '.join(str(d) for d in held)} (cached stages kept)", flush=True)
+
+
+def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict | None = None, runs: bool = True):
     """Parses `argv` (default `sys.argv`) and calls `main(config, pathlib.Path(workdir), resume, **extra values)`.
 
     `extra`: {flag: (default int, help)}, integer flags of the command beside the config's (e.g. a script's episode
     count). A `--config.<key>` that is no key of the config, or a flag that does not exist, exits with the message
-    naming it; `--help` (or `-h`) prints the experiment's docstring, its flags and its config keys, and exits."""
+    naming it; `--help` (or `-h`) prints the experiment's docstring, its flags and its config keys, and exits.
+    `runs`: the command writes EMAC+ runs into the run directory; a directory that already holds some then needs
+    `--resume` or `--overwrite`, checked before anything is built (a script that only reads a run's stages passes
+    False)."""
     from absl import flags
     from ml_collections import config_flags
 
@@ -61,7 +96,7 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
     flags_ = flags.FlagValues()
     config = get_config(preset_from_argv(argv[1:]))
     if any(a in HELP_FLAGS for a in argv[1:]):
-        print(help_text(name, config, main, workdir=workdir, extra=extra))
+        print(help_text(name, config, main, workdir=workdir, extra=extra, runs=runs))
         raise SystemExit(0)
     try:  # the config's overrides are applied here: a key the config lacks raises (with "did you mean")
         config_flags.DEFINE_config_dict("config", config, f"{name} config", flag_values=flags_, sys_argv=argv)
@@ -72,11 +107,16 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
         raise SystemExit(f"{name}: a --config override names no key of the config: {msg}") from None
     flags.DEFINE_string("workdir", workdir, "run directory", flag_values=flags_)
     flags.DEFINE_bool("resume", False, "continue the run in --workdir", flag_values=flags_)
+    if runs:
+        flags.DEFINE_bool("overwrite", False, "start the EMAC+ runs in --workdir again (their checkpoints and "
+                          "metrics are deleted; the cached stages are kept)", flag_values=flags_)
     for flag, (default, help_) in (extra or {}).items():
         flags.DEFINE_integer(flag, default, help_, flag_values=flags_)
     try:
         flags_(argv)
     except flags.Error as e:
         raise SystemExit(f"{name}: {e}") from None
+    if runs:
+        _fresh_start(name, pathlib.Path(flags_.workdir), flags_.resume, flags_.overwrite)
     return main(flags_.config, pathlib.Path(flags_.workdir), flags_.resume,
                 **{flag: flags_[flag].value for flag in (extra or {})})

@@ -3,6 +3,7 @@
     python -m emac_jax.experiments.rt1_tamp                          # CPU-scaled default (preset "cpu")
     python -m emac_jax.experiments.rt1_tamp --config.preset=gpu      # one GPU
     python -m emac_jax.experiments.rt1_tamp --workdir runs/x --resume
+    python -m emac_jax.experiments.rt1_tamp --config.emac.beta=0.5 --overwrite  # EMAC+ again on the cached stages
 
 Everything it needs is built on first use and cached under the run directory (stage A: the expert LM's prior on
 scripted-expert plans; stage B: vision-language alignment on captions and VQA pairs; stage C: behaviour cloning,
