@@ -52,7 +52,7 @@ def test_help_prints_the_usage_the_flags_and_every_config_key(flag, tmp_path, ca
     c = configs.get_config("gpu")
     assert "Config keys (preset gpu):" in out
     for key, value in [("emac.learning_rate", c.emac.learning_rate), ("stage_a.steps", c.stage_a.steps),
-                               ("model.vision", c.model.vision), ("rows", c.rows)]:
+                       ("model.vision", c.model.vision), ("rows", c.rows)]:
         assert any(ln.split() and ln.split()[0] == key and ln.strip().endswith(repr(value))
                    for ln in out.splitlines()), key
     assert not (tmp_path / "stages").exists()

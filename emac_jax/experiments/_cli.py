@@ -30,20 +30,27 @@ def _flat(config, prefix: str = ""):
             yield f"{prefix}{k}", v
 
 
-def help_text(name: str, config, main, *, workdir: str, extra: dict | None = None, runs: bool = True) -> str:
-    """What `--help` prints: the experiment's docstring, its flags, and every config key with its value under the
-    chosen preset (each one a `--config.<key>=<value>` override)."""
+def _command_flags(workdir: str, extra: dict | None, runs: bool) -> list[tuple[str, str, object, str]]:
+    """(name, absl kind, default, help) of the command's own flags, beside `--config.*`: what `run_cli` defines and
+    what `--help` lists."""
+    out = [("workdir", "string", workdir, "run directory"), ("resume", "bool", False, "continue the run in --workdir")]
+    if runs:
+        out.append(("overwrite", "bool", False, "start the EMAC+ runs in --workdir again (their checkpoints and "
+                    "metrics are deleted; the cached stages are kept)"))
+    return out + [(flag, "integer", default, help_) for flag, (default, help_) in (extra or {}).items()]
+
+
+def help_text(config, main, command_flags) -> str:
+    """What `--help` prints: the experiment's docstring, its flags (`_command_flags`), and every config key with its
+    value under the chosen preset (each one a `--config.<key>=<value>` override)."""
     doc = (sys.modules[main.__module__].__doc__ or "").strip()
-    lines = [doc, "", "Flags:",
-             f"  --workdir=<dir>          run directory (default: {workdir})",
-             "  --resume                 continue the run in --workdir",
-             *(["  --overwrite              start the EMAC+ runs in --workdir again (keeps its cached stages)"]
-               if runs else []),
-             *[f"  --{flag}=<int>{' ' * max(1, 17 - len(flag))}{help_} (default: {default})"
-               for flag, (default, help_) in (extra or {}).items()],
-             "  --config.preset=<name>   the scale, picked first: cpu (default), gpu, paper",
-             "  --config.<key>=<value>   any key below",
-             "", f"Config keys (preset {config.preset}):"]
+    meta = {"string": "=<dir>", "integer": "=<int>", "bool": ""}
+    lines = [doc, "", "Flags:"]
+    for flag, kind, default, help_ in command_flags:
+        lines.append(f"  {f'--{flag}{meta[kind]}':<24} {help_}" + ("" if kind == "bool" else f" (default: {default})"))
+    lines += ["  --config.preset=<name>   the scale, picked first: cpu (default), gpu, paper",
+              "  --config.<key>=<value>   any key below",
+              "", f"Config keys (preset {config.preset}):"]
     keys = list(_flat(config))
     width = max(len(k) for k, _ in keys)
     lines += [f"  {k.ljust(width)}  {v!r}" for k, v in keys]
@@ -95,8 +102,9 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
     argv = list(sys.argv if argv is None else argv)
     flags_ = flags.FlagValues()
     config = get_config(preset_from_argv(argv[1:]))
+    command_flags = _command_flags(workdir, extra, runs)
     if any(a in HELP_FLAGS for a in argv[1:]):
-        print(help_text(name, config, main, workdir=workdir, extra=extra, runs=runs))
+        print(help_text(config, main, command_flags))
         raise SystemExit(0)
     try:  # the config's overrides are applied here: a key the config lacks raises (with "did you mean")
         config_flags.DEFINE_config_dict("config", config, f"{name} config", flag_values=flags_, sys_argv=argv)
@@ -105,13 +113,8 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
         while isinstance(msg, BaseException) and msg.args:  # ml_collections wraps its KeyError's text twice
             msg = msg.args[0]
         raise SystemExit(f"{name}: a --config override names no key of the config: {msg}") from None
-    flags.DEFINE_string("workdir", workdir, "run directory", flag_values=flags_)
-    flags.DEFINE_bool("resume", False, "continue the run in --workdir", flag_values=flags_)
-    if runs:
-        flags.DEFINE_bool("overwrite", False, "start the EMAC+ runs in --workdir again (their checkpoints and "
-                          "metrics are deleted; the cached stages are kept)", flag_values=flags_)
-    for flag, (default, help_) in (extra or {}).items():
-        flags.DEFINE_integer(flag, default, help_, flag_values=flags_)
+    for flag, kind, default, help_ in command_flags:
+        getattr(flags, f"DEFINE_{kind}")(flag, default, help_, flag_values=flags_)
     try:
         flags_(argv)
     except flags.Error as e:
