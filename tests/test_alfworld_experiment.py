@@ -285,6 +285,8 @@ def test_alfworld_bad_input_fails_before_anything_compiles(tmp_path, monkeypatch
     monkeypatch.delenv("ALFWORLD_DATA", raising=False)
     with pytest.raises(ValueError, match="set ALFWORLD_DATA"):
         alfworld.main(configs.get_config("cpu"), tmp_path, False)
+    with pytest.raises(SystemExit, match="alfworld: no ALFWorld data: set ALFWORLD_DATA"):  # the command: no traceback
+        alfworld.cli(["alfworld", f"--workdir={tmp_path}"])
     with pytest.raises(ValueError, match="unknown preset"):
         configs.get_config("laptop")
 

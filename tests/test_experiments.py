@@ -30,11 +30,11 @@ def test_presets_share_one_rollout_shape(preset):
 
 
 def test_bad_values_fail_before_compiling(tmp_path):
-    with pytest.raises(ValueError, match=r"emac config: num_envs=0 must be a positive int"):
+    with pytest.raises(SystemExit, match=r"rt1_tamp: emac config: num_envs=0 must be a positive int"):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.num_envs=0", f"--workdir={tmp_path}"])
     with pytest.raises(SystemExit, match=r"config.emac.num_envs"):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.num_envs=eight", f"--workdir={tmp_path}"])
-    with pytest.raises(ValueError, match=r"unknown preset 'huge'"):
+    with pytest.raises(SystemExit, match=r"unknown preset 'huge'"):
         rt1_tamp.cli(["rt1_tamp", "--config.preset=huge"])
     with pytest.raises(SystemExit, match=r"rt1_tamp: a --config override names no key of the config: 'num_envz'"):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.num_envz=4", f"--workdir={tmp_path}"])
@@ -74,6 +74,9 @@ def test_a_second_run_into_a_run_directory_needs_resume_or_overwrite(tmp_path, m
     assert calls == [] and (tmp_path / "emac" / "checkpoints" / "3").is_dir()
     rt1_tamp.cli(argv + ["--resume"])  # continues: nothing deleted
     assert calls == [(tmp_path, True)] and (tmp_path / "emac" / "metrics.jsonl").exists()
+    with pytest.raises(SystemExit, match=r"config.seeds=0 must be >= 1"):  # a bad value costs no run
+        rt1_tamp.cli(argv + ["--overwrite", "--config.seeds=0"])
+    assert (tmp_path / "emac" / "checkpoints" / "3").is_dir() and len(calls) == 1
     rt1_tamp.cli(argv + ["--overwrite"])  # the EMAC+ run goes, the cached stages stay
     assert calls[-1] == (tmp_path, False) and not (tmp_path / "emac").exists()
     assert (tmp_path / "stages" / "lm-0" / "checkpoints" / "100").is_dir()
@@ -194,9 +197,9 @@ def test_rt1_planning_config_is_the_few_shot_pushing_scene(preset):
 @pytest.mark.parametrize("module,domain", [(rt1_planning, "pushing"), (rt1_manipulation, "manipulation")])
 def test_one_table_experiments_bad_input_fails_before_compiling(tmp_path, module, domain):
     name = module.__name__.rsplit(".", 1)[1]
-    with pytest.raises(ValueError, match=r"emac config: num_envs=0 must be a positive int"):
+    with pytest.raises(SystemExit, match=rf"{name}: emac config: num_envs=0 must be a positive int"):
         module.cli([name, "--config.emac.num_envs=0", f"--workdir={tmp_path}"])
-    with pytest.raises(ValueError, match=rf"{name}: unknown preset 'huge'"):
+    with pytest.raises(SystemExit, match=rf"{name}: unknown preset 'huge'"):
         module.cli([name, "--config.preset=huge"])
     with pytest.raises(ValueError, match=rf"config.env.domain='tamp'; this experiment is the {domain}"):
         module.main(configs.get_config("cpu"), tmp_path, False)
@@ -284,9 +287,9 @@ def test_sweep_grid_errors_name_the_part():
 
 
 def test_sweep_bad_grid_fails_before_anything_runs(tmp_path):
-    with pytest.raises(ValueError, match="is not a key"):
+    with pytest.raises(SystemExit, match="sweep: sweep grid: .* is not a key"):
         sweep.cli(["sweep", "--config.grid=model.size=1,2", f"--workdir={tmp_path}"])
-    with pytest.raises(ValueError, match=r"emac config: num_envs=0 must be a positive int"):
+    with pytest.raises(SystemExit, match=r"sweep: emac config: num_envs=0 must be a positive int"):
         sweep.cli(["sweep", "--config.grid=emac.num_envs=4,0", f"--workdir={tmp_path}"])
     assert not any(tmp_path.iterdir())
 

@@ -87,7 +87,8 @@ def _fresh_start(name: str, workdir, resume: bool, overwrite: bool) -> None:
     print(f"{name}: --overwrite: removed {', '.join(str(d) for d in held)} (cached stages kept)", flush=True)
 
 
-def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict | None = None, runs: bool = True):
+def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict | None = None, runs: bool = True,
+            check=None):
     """Parses `argv` (default `sys.argv`) and calls `main(config, pathlib.Path(workdir), resume, **extra values)`.
 
     `extra`: {flag: (default int, help)}, integer flags of the command beside the config's (e.g. a script's episode
@@ -95,13 +96,17 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
     naming it; `--help` (or `-h`) prints the experiment's docstring, its flags and its config keys, and exits.
     `runs`: the command writes EMAC+ runs into the run directory; a directory that already holds some then needs
     `--resume` or `--overwrite`, checked before anything is built (a script that only reads a run's stages passes
-    False)."""
+    False). `check(config)`: the experiment's validation, run after parsing and before `--overwrite` deletes
+    anything (a bad value then costs no run); its ValueError exits with its message."""
     from absl import flags
     from ml_collections import config_flags
 
     argv = list(sys.argv if argv is None else argv)
     flags_ = flags.FlagValues()
-    config = get_config(preset_from_argv(argv[1:]))
+    try:
+        config = get_config(preset_from_argv(argv[1:]))
+    except ValueError as e:  # an unknown preset (the message names the experiment)
+        raise SystemExit(str(e)) from None
     command_flags = _command_flags(workdir, extra, runs)
     if any(a in HELP_FLAGS for a in argv[1:]):
         print(help_text(config, main, command_flags))
@@ -119,6 +124,11 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
         flags_(argv)
     except flags.Error as e:
         raise SystemExit(f"{name}: {e}") from None
+    if check is not None:
+        try:
+            check(flags_.config)
+        except ValueError as e:
+            raise SystemExit(f"{name}: {e}") from None
     if runs:
         _fresh_start(name, pathlib.Path(flags_.workdir), flags_.resume, flags_.overwrite)
     return main(flags_.config, pathlib.Path(flags_.workdir), flags_.resume,

@@ -129,17 +129,33 @@ def compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
+def check_config(config, check=None) -> None:
+    """Raises a ValueError naming the bad key for `config` (and every config in `check`, e.g. a sweep's groups).
+    Cheap: builds nothing. The command line calls it before `--overwrite` deletes anything."""
+    if config.seeds < 1:
+        raise ValueError(f"config.seeds={config.seeds} must be >= 1.")
+    for c in (config,) if check is None else tuple(check):
+        validate_config(emac_cfg(c))
+        expert_kwargs(c)
+
+
+def check_domain(name: str, config, domain: str) -> None:
+    """A tabletop experiment run with another domain's config: a ValueError naming the experiment to use."""
+    if domain_of(config) != domain:
+        words = {"tamp": "TAMP", "push": "pushing", "manipulation": "manipulation"}
+        runs = {"tamp": "rt1_tamp", "push": "rt1_planning", "manipulation": "rt1_manipulation"}
+        hint = " or ".join(f"{runs[d]} for {words[d]}" for d in runs if d != domain)
+        raise ValueError(f"{name}: config.env.domain={domain_of(config)!r}; this experiment is the {words[domain]} "
+                         f"domain's (use {hint}).")
+
+
 def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
     """Validates `config` (and every config in `check`, e.g. a sweep's groups: all before anything compiles), turns
     on the compilation cache and writes `workdir/config.json` (refusing `--resume` into a run made with another
     config). Returns the config as a dict."""
     import json
 
-    if config.seeds < 1:
-        raise ValueError(f"config.seeds={config.seeds} must be >= 1.")
-    for c in (config,) if check is None else tuple(check):
-        validate_config(emac_cfg(c))
-        expert_kwargs(c)
+    check_config(config, check)
     compilation_cache()
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -200,12 +216,7 @@ def run_one_table(name: str, config, workdir, resume: bool, *, domain: str, row_
     `note(wall_s) -> str` is the text under the table; `gifs(frames) -> {name: (frames, live)}`."""
     from emac_jax.experiments import report
 
-    if domain_of(config) != domain:
-        words = {"tamp": "TAMP", "push": "pushing", "manipulation": "manipulation"}
-        runs = {"tamp": "rt1_tamp", "push": "rt1_planning", "manipulation": "rt1_manipulation"}
-        hint = " or ".join(f"{runs[d]} for {words[d]}" for d in runs if d != domain)
-        raise ValueError(f"{name}: config.env.domain={domain_of(config)!r}; this experiment is the {words[domain]} "
-                         f"domain's (use {hint}).")
+    check_domain(name, config, domain)
     cfg_dict = start_run(name, config, workdir, resume)
     t_start = time.perf_counter()
     envs, models, lm_params, pi_ref = build_pipeline(config, workdir)

@@ -392,9 +392,10 @@ def _tables(results: dict, sets, split: str) -> str:
     return "\n\n".join(parts)
 
 
-def main(config, workdir: pathlib.Path, resume: bool) -> dict:
+def check(config) -> None:
+    """The config's values and the data folder, checked before anything is built or deleted (a ValueError names the
+    bad key)."""
     from emac_jax.experiments import _tabletop as tt
-    from emac_jax.experiments.configs.alfworld import eval_split
 
     if tt.domain_of(config) != "alfworld":
         raise ValueError(f"alfworld: config.env.domain={tt.domain_of(config)!r}; this experiment is ALFWorld's "
@@ -412,7 +413,15 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
         raise ValueError(f"alfworld: config.eval.fallback={e.fallback!r}; valid: {', '.join(FALLBACKS)}.")
     from emac_jax.envs.alfworld import data_root
 
-    data_root()  # a clear error when ALFWORLD_DATA is unset or wrong, before anything compiles
+    data_root()  # a clear error when ALFWORLD_DATA is unset or wrong
+    tt.check_config(config)
+
+
+def main(config, workdir: pathlib.Path, resume: bool) -> dict:
+    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments.configs.alfworld import eval_split
+
+    check(config)  # before anything compiles
     cfg_dict = tt.start_run("alfworld", config, workdir, resume)
     t_start = time.perf_counter()
     games = load_splits(config, workdir)
@@ -459,7 +468,7 @@ def cli(argv=None) -> None:
     from emac_jax.experiments._cli import run_cli
     from emac_jax.experiments.configs import alfworld as configs
 
-    run_cli("alfworld", configs.get_config, main, argv, workdir="runs/alfworld")
+    run_cli("alfworld", configs.get_config, main, argv, workdir="runs/alfworld", check=check)
 
 
 if __name__ == "__main__":

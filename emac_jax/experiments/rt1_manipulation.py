@@ -30,6 +30,14 @@ COLUMNS = ("failure_detection", "affordance", "skill")
 HEADERS = ("failure detection (%)", "affordance (%)", "skill success (%)")
 
 
+def check(config) -> None:
+    """The config's values, checked before anything is built or deleted (a ValueError names the bad key)."""
+    from emac_jax.experiments import _tabletop as tt
+
+    tt.check_domain("rt1_manipulation", config, "manipulation")
+    tt.check_config(config)
+
+
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     from emac_jax.experiments import _tabletop as tt
 
@@ -50,7 +58,7 @@ def cli(argv=None) -> None:
     from emac_jax.experiments._cli import run_cli
     from emac_jax.experiments.configs import rt1_manipulation as configs
 
-    run_cli("rt1_manipulation", configs.get_config, main, argv, workdir="runs/rt1_manipulation")
+    run_cli("rt1_manipulation", configs.get_config, main, argv, workdir="runs/rt1_manipulation", check=check)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,14 @@ COLUMNS = ("task1", "task2", "task3")
 HEADERS = ("task 1 (%)", "task 2 (%)", "task 3 (%)")
 
 
+def check(config) -> None:
+    """The config's values, checked before anything is built or deleted (a ValueError names the bad key)."""
+    from emac_jax.experiments import _tabletop as tt
+
+    tt.check_domain("rt1_planning", config, "push")
+    tt.check_config(config)
+
+
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     from emac_jax.experiments import _tabletop as tt
 
@@ -52,7 +60,7 @@ def cli(argv=None) -> None:
     from emac_jax.experiments._cli import run_cli
     from emac_jax.experiments.configs import rt1_planning as configs
 
-    run_cli("rt1_planning", configs.get_config, main, argv, workdir="runs/rt1_planning")
+    run_cli("rt1_planning", configs.get_config, main, argv, workdir="runs/rt1_planning", check=check)
 
 
 if __name__ == "__main__":

@@ -27,10 +27,19 @@ ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla)", "frozen_llm": "EMAC+ (froz
 COLUMNS = ("q1", "q2", "q3", "q4", "p1", "p2")
 
 
+def check(config) -> None:
+    """The config's values, checked before anything is built or deleted (a ValueError names the bad key)."""
+    from emac_jax.experiments import _tabletop as tt
+
+    tt.check_domain("rt1_tamp", config, "tamp")
+    tt.check_config(config)
+
+
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     from emac_jax.experiments import _tabletop as tt
     from emac_jax.experiments import report
 
+    tt.check_domain("rt1_tamp", config, "tamp")
     cfg_dict = tt.start_run("rt1_tamp", config, workdir, resume)
     t_start = time.perf_counter()
     envs, models, lm_params, pi_ref = tt.build_pipeline(config, workdir)
@@ -61,7 +70,7 @@ def cli(argv=None) -> None:
     from emac_jax.experiments._cli import run_cli
     from emac_jax.experiments.configs import rt1_tamp as configs
 
-    run_cli("rt1_tamp", configs.get_config, main, argv, workdir="runs/rt1_tamp")
+    run_cli("rt1_tamp", configs.get_config, main, argv, workdir="runs/rt1_tamp", check=check)
 
 
 if __name__ == "__main__":

@@ -187,6 +187,15 @@ def plot(path, table: dict, metric: str, title: str = "") -> None:
     plt.close(fig)
 
 
+def check(config) -> None:
+    """The grid and every group's config, checked before anything is built or deleted (a ValueError names the bad
+    key or value)."""
+    from emac_jax.experiments import _tabletop as tt
+
+    groups = plan(parse_grid(config.grid, config), config, config.seeds)
+    tt.check_config(config, [group_config(config, g["static"]) for g in groups])
+
+
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     from emac_jax.experiments import _tabletop as tt
     from emac_jax.experiments import report
@@ -227,7 +236,7 @@ def cli(argv=None) -> None:
     from emac_jax.experiments._cli import run_cli
     from emac_jax.experiments.configs import sweep as configs
 
-    run_cli("sweep", configs.get_config, main, argv, workdir="runs/sweep")
+    run_cli("sweep", configs.get_config, main, argv, workdir="runs/sweep", check=check)
 
 
 if __name__ == "__main__":
