@@ -95,7 +95,7 @@ def tamp(args, workdir: pathlib.Path) -> list[dict]:
         c = get_config(args.preset)
         envs = tt.make_envs(c)
         models = tt.build_models(c, envs)
-        params, _ = tt.build_stage_a(c, envs, models, pathlib.Path(args.tamp_workdir))
+        params, _, _ = tt.build_lms(c, envs, models, pathlib.Path(args.tamp_workdir))
         senv, world, spec, model, T = envs.train, envs.world, envs.espec, models.lm, c.env.max_skill_steps
         lm_name, steps = f"{c.model.lm}, rt1_tamp's stage A", c.stage_a.steps
         eenv = tt._env(c, (c.env.id_objects[0], c.env.ood_objects[1]), render=False)

@@ -33,7 +33,7 @@ def main(config, workdir, resume: bool = False, *, episodes: int = 64, seed: int
     tt.compilation_cache()
     envs = tt.make_envs(config)
     models = tt.build_models(config, envs)
-    lm, _ = tt.build_stage_a(config, envs, models, workdir)
+    lm, _, _ = tt.build_lms(config, envs, models, workdir)  # the expert
     steps = config.env.max_skill_steps
     out = {}
     for split, objects in (("id", config.env.id_objects), ("ood", config.env.ood_objects)):

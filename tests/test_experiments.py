@@ -92,6 +92,43 @@ def test_a_second_run_into_a_run_directory_needs_resume_or_overwrite(tmp_path, m
         _cli.run_cli("reader", configs.get_config, lambda *a: None, argv + ["--overwrite"], workdir="x", runs=False)
 
 
+def test_expert_rows_plan_trains_a_second_lm_on_the_corpus_without_its_agent_rows(tmp_path, monkeypatch):
+    import types
+
+    from emac_jax.agents.corpus import AGENT_KIND, Corpus
+    from emac_jax.experiments import _tabletop as tt
+
+    kind = np.array([0, AGENT_KIND, 1, AGENT_KIND, 2, 0])
+    toks = np.arange(6 * 4, dtype=np.int32).reshape(6, 4) + 1
+    made, trained = [], []
+
+    def corpus_fn(key):
+        made.append(key)
+        return Corpus(tokens=toks, attention=toks > 0, loss_mask=toks > 0, kind=kind)
+
+    def pretrain_lm(pcfg, corpus, *, workdir, desc):
+        trained.append((np.asarray(corpus.kind).tolist(), np.asarray(corpus.tokens)[:, 0].tolist(), desc))
+        return f"lm{len(trained)}"
+
+    monkeypatch.setattr(tt, "pretrain_lm", pretrain_lm)
+    envs = types.SimpleNamespace(espec=types.SimpleNamespace(prompt_shapes=lambda: {"prompt": 8}), spec=None)
+    models = types.SimpleNamespace(lm=types.SimpleNamespace(config=None))
+    c = configs.get_config("cpu")
+    c.stage_a.agent_rows = False  # (the corpus here is corpus_fn's; its agent rows stand in for the real ones)
+    assert tt.build_lms(c, envs, models, tmp_path, corpus_fn=corpus_fn)[:2] == ("lm1", "lm1")  # "all": one LM
+    c.stage_a.expert_rows = "plan"
+    expert, vlm_lm, m = tt.build_lms(c, envs, models, tmp_path, corpus_fn=corpus_fn)
+    assert (expert, vlm_lm) == ("lm3", "lm2") and m["expert_corpus_rows"] == 4 and m["corpus_rows"] == 6
+    # one corpus (built once: expert_rows is not part of its cache key), every row for the VLM's LM, the plan rows
+    # in order for the expert's
+    assert len(made) == 1
+    assert trained[1][:2] == ([0, 3, 1, 3, 2, 0], [1, 5, 9, 13, 17, 21])
+    assert trained[2][:2] == ([0, 1, 2, 0], [1, 9, 17, 21]) and "plan rows" in trained[2][2]
+    c.stage_a.expert_rows = "agent"
+    with pytest.raises(ValueError, match=r"config.stage_a.expert_rows='agent'; valid: 'all', 'plan'"):
+        tt.check_config(c)
+
+
 def test_config_expert_sets_the_experts_retrospection(tmp_path):
     from emac_jax.agents import expert as ex
     from emac_jax.agents.tokens import TokenSpace

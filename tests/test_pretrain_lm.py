@@ -80,6 +80,34 @@ def test_pretrain_trains_resumes_and_caches(tmp_path, monkeypatch):
         np.testing.assert_allclose(x, y, atol=1e-6)
 
 
+def test_a_continued_stage_starts_from_the_given_weights_and_is_cached_by_them(tmp_path):
+    corpus, cfg = _corpus(), _config(steps=8, checkpoint_every=8)
+    base = pl.pretrain_lm(cfg, corpus, workdir=tmp_path, progress=False)
+    model = pl.DecoderLM(cfg.lm)
+    b = corpus.batch(np.arange(24))
+    from emac_jax.losses import token_cross_entropy
+
+    def loss(p):
+        logits, _ = model.apply({"params": p}, b.tokens, b.attention)
+        return float(token_cross_entropy(logits, b.tokens, b.plan_mask, shift=True))
+
+    # continued from `base` (a fresh optimizer) the loss starts where base left it and goes on down; from the seed's
+    # initialisation the same 8 steps end higher
+    cont_cfg = _config(steps=8, checkpoint_every=8, learning_rate=1e-3)
+    cont = pl.pretrain_lm(cont_cfg, corpus, workdir=tmp_path, progress=False, init_params=base)
+    fresh = pl.pretrain_lm(cont_cfg, corpus, workdir=tmp_path, progress=False)
+    assert loss(cont) < loss(base) < loss(fresh)
+    # its own cache entry, keyed by the starting weights: other weights are another run
+    assert pl.run_dir(cont_cfg, corpus, tmp_path, base) != pl.run_dir(cont_cfg, corpus, tmp_path)
+    other = jax.tree.map(lambda x: x * 0.5, base)
+    assert pl.run_dir(cont_cfg, corpus, tmp_path, other) != pl.run_dir(cont_cfg, corpus, tmp_path, base)
+    again = pl.pretrain_lm(cont_cfg, corpus, workdir=tmp_path, progress=False, init_params=base)
+    for x, y in zip(jax.tree.leaves(cont), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError, match="init_params is not a parameter tree of config.lm's DecoderLM"):
+        pl.pretrain_lm(cont_cfg, corpus, workdir=tmp_path, progress=False, init_params={"w": jnp.zeros(3)})
+
+
 def test_bad_input_and_mismatched_checkpoint(tmp_path):
     corpus, cfg = _corpus(), _config(steps=4, checkpoint_every=4)
     with pytest.raises(ValueError, match="max_len"):

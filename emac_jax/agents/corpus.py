@@ -54,14 +54,18 @@ from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import MemoryEntries
 from emac_jax.agents.tokens import push_history
 
-__all__ = ["Corpus", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus", "tamp_corpus", "alfworld_corpus",
+__all__ = ["Corpus", "KINDS", "AGENT_KIND", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus", "tamp_corpus", "alfworld_corpus",
            "alfworld_plan", "CORPUS_DOMAINS"]
+
+
+KINDS = ("plan", "plan with memory", "replan", "agent action")  # Corpus.kind's values, by index
+AGENT_KIND = KINDS.index("agent action")  # the VLM agent's rows (`agent_spec`), not the expert's prompt format
 
 
 @struct.dataclass
 class Corpus:
     """N rows: tokens int32[N, T] (unshifted, right-padded), attention bool[N, T], loss_mask bool[N, T] (the plan
-    tokens), kind int32[N] (0 plan, 1 plan with memory, 2 replan, 3 agent action)."""
+    tokens), kind int32[N] (`KINDS`: 0 plan, 1 plan with memory, 2 replan, 3 agent action)."""
 
     tokens: jax.Array
     attention: jax.Array
@@ -76,6 +80,13 @@ class Corpus:
         idx = jnp.asarray(idx)
         return PlanBatch(tokens=self.tokens[idx], attention=self.attention[idx], plan_mask=self.loss_mask[idx],
                          weight=jnp.ones(idx.shape, jnp.float32))
+
+    def select(self, keep) -> "Corpus":
+        """Host: the rows where `keep` (bool[N]) is True, in order (e.g. `corpus.kind != AGENT_KIND`)."""
+        keep = np.asarray(keep, bool)
+        if keep.shape != (len(self),):
+            raise ValueError(f"Corpus.select: keep has shape {keep.shape}; expected ({len(self)},), one per row.")
+        return Corpus(**{k: np.asarray(getattr(self, k))[keep] for k in ("tokens", "attention", "loss_mask", "kind")})
 
     def save(self, path) -> None:
         np.savez_compressed(path, **{k: np.asarray(getattr(self, k)) for k in ("tokens", "attention", "loss_mask",
@@ -309,7 +320,7 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
         e_act = experts.expert_action(senv, state)
         if agent_spec is not None:  # the VLM's format: task + own history -> the expert's action (stage C's label)
             out.append(_agent_row(agent_spec, obs, hist, hlen, ct[e_act], cl[e_act], L))
-            ok.append(live & (cl[e_act] > 0)), kinds.append(jnp.int32(3))
+            ok.append(live & (cl[e_act] > 0)), kinds.append(jnp.int32(AGENT_KIND))
         own = plan_of(senv, lut, data, rows_tab[task], 1, start_of(state))[0]
         agree = ~live | (own == e_act) | (own < 0)
         act = jnp.where(jax.random.uniform(ks[3]) < epsilon, rand, e_act)
@@ -456,7 +467,7 @@ def _alf_episode(env, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: 
         if agent_spec is not None:  # the VLM's format: task + own history -> the expert's next command
             a_star = privileged_policy(ps.scene, ps.game, layout) if agent_label == "privileged" else e_act
             rows.append(_agent_row(agent_spec, state.obs, *ahist, ct[a_star], cl[a_star], L))
-            valid.append(live & (cl[a_star] > 0)), kinds.append(jnp.int32(3))
+            valid.append(live & (cl[a_star] > 0)), kinds.append(jnp.int32(AGENT_KIND))
         state, hist, ahist = jax.tree.map(lambda a, b: jnp.where(live, a, b),
                                           (nxt, push_history(*hist, ct[act]), push_history(*ahist, ct[act])),
                                           (state, hist, ahist))

@@ -2,9 +2,12 @@
 
     envs = make_envs(config)                                   # in-distribution and out-of-distribution SkillEnvs
     models = build_models(config, envs.world)
-    lm_params = build_stage_a(config, envs, models, workdir)   # the expert's prior (cached by config)
-    pi_ref = build_vision(config, envs, models, lm_params, workdir)   # stages B (+ VQA) and C (cached)
+    lm_params, vlm_lm, _ = build_lms(config, envs, models, workdir)  # stage A: the expert's prior, the VLM's LM
+    pi_ref = build_vision(config, envs, models, vlm_lm, workdir)   # stages B (+ VQA) and C (cached)
     states, history = run_rows(config, envs, models, lm_params, pi_ref, workdir)   # rows x seeds, one program
+
+Stage A is one LM for the expert and the VLM unless `config.stage_a.expert_rows="plan"` (`build_lms`). Every stage
+is built once and cached by its config.
 
 Rows (the paper's Table 2): `emac` (EMAC+), `abla` (M_l without stage A: a randomly initialised LM, LoRA still
 on), `frozen_llm` (M_l never fine-tuned: no step 6). They and the seeds are one vmapped EMAC+ program.
@@ -24,7 +27,7 @@ from emac_jax import optim
 from emac_jax.agents import expert as ex
 from emac_jax.agents import policy as pol
 from emac_jax.agents import vqa
-from emac_jax.agents.corpus import Corpus, skill_corpus
+from emac_jax.agents.corpus import AGENT_KIND, Corpus, skill_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
 from emac_jax.experiments._ahead import CompileAhead
@@ -137,6 +140,7 @@ def check_config(config, check=None) -> None:
     for c in (config,) if check is None else tuple(check):
         validate_config(emac_cfg(c))
         expert_kwargs(c)
+        expert_rows(c)
 
 
 def check_domain(name: str, config, domain: str) -> None:
@@ -174,9 +178,9 @@ def build_pipeline(config, workdir):
     envs = make_envs(config)
     models = build_models(config, envs)
     compile_ahead(config, envs, models)
-    lm_params, a_metrics = build_stage_a(config, envs, models, workdir)
+    lm_params, vlm_lm, a_metrics = build_lms(config, envs, models, workdir)
     print(f"stage A done: {a_metrics}", flush=True)
-    pi_ref, v_metrics = build_vision(config, envs, models, lm_params, workdir)
+    pi_ref, v_metrics = build_vision(config, envs, models, vlm_lm, workdir)
     print(f"stages B, C done: {v_metrics}", flush=True)
     return envs, models, lm_params, pi_ref
 
@@ -244,15 +248,42 @@ def agent_rows_spec(config, envs: Envs):
     return envs.spec if config.stage_a.get("agent_rows", True) else None
 
 
-def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None, data_key=None) -> tuple[Any, dict]:
+EXPERT_ROWS = ("all", "plan")
+
+
+def expert_rows(config) -> str:
+    """`config.stage_a.expert_rows` (default "all"): "all", the expert is stage A's LM, the one inside the VLM;
+    "plan", the expert is a second stage-A LM trained on the corpus's plan rows only (no agent rows), the VLM keeping
+    the LM trained on every row (two LMs, as the paper's expert and VLM are two models)."""
+    rows = config.stage_a.get("expert_rows", "all")
+    if rows not in EXPERT_ROWS:
+        raise ValueError(f"config.stage_a.expert_rows={rows!r}; valid: {', '.join(map(repr, EXPERT_ROWS))}.")
+    return rows
+
+
+def build_lms(config, envs: Envs, models: Models, workdir, **kw) -> tuple[Any, Any, dict]:
+    """Stage A's LMs: `(expert params, params of the LM inside the VLM, metrics)`, one LM for both unless
+    `config.stage_a.expert_rows == "plan"` (`expert_rows`); `kw` as `build_stage_a`'s (a domain's corpus)."""
+    lm, metrics = build_stage_a(config, envs, models, workdir, **kw)
+    if expert_rows(config) == "all":
+        return lm, lm, metrics
+    expert, m = build_stage_a(config, envs, models, workdir, rows="plan", **kw)
+    return expert, lm, {**metrics, "expert_corpus_rows": m["corpus_rows"], "expert_stage_a_s": m["stage_a_s"]}
+
+
+def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None, data_key=None,
+                  rows: str = "all") -> tuple[Any, dict]:
     """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training.
 
     corpus_fn(key) -> Corpus builds another domain's corpus (default: the tabletop `skill_corpus` of config.env);
-    data_key: what else the corpus depends on (e.g. the game files), for its cache key."""
+    data_key: what else the corpus depends on (e.g. the game files), for its cache key. rows: "all" the corpus's
+    rows, "plan" all but its agent rows (`Corpus.kind == 3`; the same cached corpus)."""
     a = config.stage_a
     t0 = time.perf_counter()
     agent = agent_rows_spec(config, envs)
-    key = cache_key({"env": config_to_dict(config.env), "stage_a": config_to_dict(a), "seed": config.seed,
+    # the corpus does not depend on which of its rows the expert trains on (expert_rows): one corpus for both LMs
+    a_key = {k: v for k, v in config_to_dict(a).items() if k != "expert_rows"}
+    key = cache_key({"env": config_to_dict(config.env), "stage_a": a_key, "seed": config.seed,
                      "espec": config_to_dict(envs.espec.prompt_shapes()),
                      **({} if agent is None else {"agent": config_to_dict(agent)}),
                      **({} if data_key is None else {"data": data_key})})
@@ -267,10 +298,15 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
         corpus = corpus_fn(jax.random.key(config.seed + 11))
         path.parent.mkdir(parents=True, exist_ok=True)
         corpus.save(path)
+    if rows == "plan":
+        corpus = corpus.select(np.asarray(corpus.kind) != AGENT_KIND)
+    elif rows != "all":
+        raise ValueError(f"build_stage_a: rows={rows!r}; valid: 'all', 'plan'.")
     pcfg = PretrainConfig(lm=models.lm.config, steps=a.steps, batch_size=a.batch_size,
                           learning_rate=a.learning_rate, warmup_steps=a.warmup_steps, seed=config.seed,
                           length_bucket=a.get("length_bucket", 0))
-    params = pretrain_lm(pcfg, corpus, workdir=pathlib.Path(workdir) / "stages")
+    params = pretrain_lm(pcfg, corpus, workdir=pathlib.Path(workdir) / "stages",
+                         desc="stage A (LM)" if rows == "all" else "stage A (expert LM, plan rows)")
     return params, {"corpus_rows": len(corpus), "stage_a_s": round(time.perf_counter() - t0, 1)}
 
 

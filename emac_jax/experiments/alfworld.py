@@ -125,10 +125,11 @@ def _chunks(env, games, size: int) -> list:
     return out
 
 
-def stage_a(config, envs, models, games: Games, workdir):
+def stage_a_lms(config, envs, models, games: Games, workdir):
     """Stage A on ALFWorld: the searching expert's plans on the train games (`agents.corpus.alfworld_corpus`), then
     causal-LM training; cached under `workdir/stages` by the config and the train games (other scripts, e.g.
-    `experiments/expert_table.py`, reuse a run's LM by pointing at its workdir). Returns (lm params, metrics)."""
+    `experiments/expert_table.py`, reuse a run's LM by pointing at its workdir). Returns (the expert's params, the
+    VLM's LM params, metrics): one LM unless `config.stage_a.expert_rows="plan"` (`_tabletop.build_lms`)."""
     from emac_jax.agents.corpus import alfworld_corpus
     from emac_jax.experiments import _tabletop as tt
 
@@ -139,7 +140,13 @@ def stage_a(config, envs, models, games: Games, workdir):
                                epsilon=a.epsilon, plan_steps=a.plan_steps, agent_spec=tt.agent_rows_spec(config, envs))
 
     data_key = [os.path.realpath(p) for p in games.paths["train"]]  # any spelling of $ALFWORLD_DATA: one cache entry
-    return tt.build_stage_a(config, envs, models, workdir, corpus_fn=corpus_fn, data_key=data_key)
+    return tt.build_lms(config, envs, models, workdir, corpus_fn=corpus_fn, data_key=data_key)
+
+
+def stage_a(config, envs, models, games: Games, workdir):
+    """The expert's LM of `stage_a_lms` and the metrics: (params, metrics)."""
+    expert, _, metrics = stage_a_lms(config, envs, models, games, workdir)
+    return expert, metrics
 
 
 def per_type(types, won, steps) -> dict:
@@ -430,9 +437,9 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
           + ", ".join(f"{len(g)} to evaluate on ({k})" for k, g in games.evals.items()), flush=True)
     envs = make_envs(config, games)
     models = tt.build_models(config, envs)
-    lm_params, a_metrics = stage_a(config, envs, models, games, workdir)
+    lm_params, vlm_lm, a_metrics = stage_a_lms(config, envs, models, games, workdir)
     print(f"stage A done: {a_metrics}", flush=True)
-    pi_ref, v_metrics = tt.build_vision(config, envs, models, lm_params, workdir)
+    pi_ref, v_metrics = tt.build_vision(config, envs, models, vlm_lm, workdir)
     print(f"stages B, C done: {v_metrics}", flush=True)
     state, history, labels = tt.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
     params = [tt.params_of(state, i) for i in range(len(labels))] + [pi_ref]

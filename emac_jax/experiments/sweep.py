@@ -213,8 +213,8 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
         print(f"group {i + 1}/{len(groups)}: {setting_label(g['static'])} ({len(g['members'])} runs)", flush=True)
         envs = tt.make_envs(gc)
         models = tt.build_models(gc, envs)
-        lm_params, _ = tt.build_stage_a(gc, envs, models, workdir)
-        pi_ref, _ = tt.build_vision(gc, envs, models, lm_params, workdir)
+        lm_params, vlm_lm, _ = tt.build_lms(gc, envs, models, workdir)
+        pi_ref, _ = tt.build_vision(gc, envs, models, vlm_lm, workdir)
         state, _ = tt.run_members(gc, envs, models, lm_params, pi_ref, workdir, g["members"], resume=resume,
                                   subdir=f"group-{i}")
         evals.append(tt.evaluate(gc, envs, models, [tt.params_of(state, j) for j in range(len(g["members"]))]))

@@ -21,7 +21,9 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-__all__ = ["Checkpointer", "CheckpointMismatchError", "cache_key", "config_to_dict"]
+from emac_jax import optim
+
+__all__ = ["Checkpointer", "CheckpointMismatchError", "cache_key", "config_to_dict", "params_fingerprint"]
 
 
 class CheckpointMismatchError(ValueError):
@@ -124,3 +126,14 @@ def _diff(saved: Any, current: Any, prefix: str = "") -> str:
             if saved.get(k, "<missing>") != current.get(k, "<missing>"):
                 return _diff(saved.get(k, "<missing>"), current.get(k, "<missing>"), f"{prefix}{k}.")
     return f"{prefix.rstrip('.') or 'config'}: saved {saved!r}, now {current!r}"
+
+
+def params_fingerprint(params) -> str:
+    """A short hash of a parameter tree's paths, shapes, dtypes and values (part of the stages' cache keys)."""
+    h = hashlib.sha256()
+    for path, x in zip(optim.param_paths(params), jax.tree.leaves(params)):
+        x = np.asarray(jax.device_get(x))
+        h.update(f"{path}{x.shape}{x.dtype}".encode())
+        h.update(np.ascontiguousarray(x).tobytes())
+    return h.hexdigest()[:16]
+

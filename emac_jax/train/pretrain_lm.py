@@ -30,7 +30,7 @@ from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.config import DecoderConfig
 from emac_jax.nn.decoder import DecoderLM
 from emac_jax.nn.presets import get_preset
-from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict
+from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict, params_fingerprint
 
 __all__ = ["PretrainConfig", "LMState", "expert_lm_config", "make_lm_step", "pretrain_lm", "corpus_digest",
            "run_dir", "bucketed_batches"]
@@ -145,13 +145,14 @@ def corpus_digest(corpus: Corpus) -> str:
     return h.hexdigest()[:16]
 
 
-def _full_config(config: PretrainConfig, corpus: Corpus) -> dict:
-    return {"pretrain": config_to_dict(config), "corpus": corpus_digest(corpus)}
+def _full_config(config: PretrainConfig, corpus: Corpus, init_params=None) -> dict:
+    out = {"pretrain": config_to_dict(config), "corpus": corpus_digest(corpus)}
+    return out if init_params is None else {**out, "init": params_fingerprint(init_params)}
 
 
-def run_dir(config: PretrainConfig, corpus: Corpus, workdir) -> pathlib.Path:
-    """The cache directory of this (config, corpus): `workdir/lm-<cache_key>`."""
-    return pathlib.Path(workdir) / f"lm-{cache_key(_full_config(config, corpus))}"
+def run_dir(config: PretrainConfig, corpus: Corpus, workdir, init_params=None) -> pathlib.Path:
+    """The cache directory of this (config, corpus, starting weights): `workdir/lm-<cache_key>`."""
+    return pathlib.Path(workdir) / f"lm-{cache_key(_full_config(config, corpus, init_params))}"
 
 
 def _init_state(model, config: PretrainConfig, optimizer, width: int) -> LMState:
@@ -160,12 +161,14 @@ def _init_state(model, config: PretrainConfig, optimizer, width: int) -> LMState
 
 
 def pretrain_lm(config: PretrainConfig, corpus: Corpus, *, workdir, progress: bool = True,
-                log_every: int = 25) -> dict:
+                log_every: int = 25, init_params=None, desc: str = "stage A (LM)") -> dict:
     """Trains (or resumes, or loads) stage A and returns the LM's params.
 
-    The run lives in `run_dir(config, corpus, workdir)`: a complete run (`config.steps` saved) is loaded without
-    training; a partial one resumes from its last checkpoint. Raises `CheckpointMismatchError` (from the
-    Checkpointer) when the directory holds a checkpoint of another config or model.
+    The run lives in `run_dir(config, corpus, workdir, init_params)`: a complete run (`config.steps` saved) is
+    loaded without training; a partial one resumes from its last checkpoint. `init_params`: start from these
+    weights (a fresh optimizer; e.g. a stage A continued on part of its corpus) instead of `config.seed`'s
+    initialisation; they are part of the cache key. Raises `CheckpointMismatchError` (from the Checkpointer) when
+    the directory holds a checkpoint of another config or model.
     """
     if corpus.tokens.shape[1] > config.lm.max_len:
         raise ValueError(f"pretrain_lm: corpus rows have {corpus.tokens.shape[1]} tokens but the LM's max_len is "
@@ -176,15 +179,22 @@ def pretrain_lm(config: PretrainConfig, corpus: Corpus, *, workdir, progress: bo
                          f"{config.lm.vocab_size}; build the DecoderConfig with the corpus's TokenSpace.vocab_size.")
     model = DecoderLM(config.lm)
     optimizer = make_optimizer(config)
-    directory = run_dir(config, corpus, workdir)
-    ckpt = Checkpointer(directory / "checkpoints", config=_full_config(config, corpus), max_to_keep=2)
+    directory = run_dir(config, corpus, workdir, init_params)
+    ckpt = Checkpointer(directory / "checkpoints", config=_full_config(config, corpus, init_params), max_to_keep=2)
     abstract = jax.eval_shape(lambda: _init_state(model, config, optimizer, corpus.tokens.shape[1]))
+    if init_params is not None and jax.tree.structure(init_params) != jax.tree.structure(abstract.params):
+        raise ValueError("pretrain_lm: init_params is not a parameter tree of config.lm's DecoderLM; pass the params "
+                         "of an LM built with the same DecoderConfig.")
     state = ckpt.restore(abstract)
     if state is not None and int(state.step) >= config.steps:
         ckpt.close()
         return state.params
-    if state is None:
+    if state is None and init_params is None:
         state = _init_state(model, config, optimizer, corpus.tokens.shape[1])
+    elif state is None:
+        # a copy: the step donates its state, and the caller's weights must outlive it
+        params = jax.tree.map(lambda x, a: jnp.array(x, a.dtype, copy=True), init_params, abstract.params)
+        state = LMState(params=params, opt_state=optimizer.init(params), step=jnp.int32(0))
     step_fn = _STEPS.get((config.lm, config))
     if step_fn is None:
         step_fn = _STEPS[(config.lm, config)] = jax.jit(make_lm_step(model, optimizer), donate_argnums=0)
@@ -198,7 +208,7 @@ def pretrain_lm(config: PretrainConfig, corpus: Corpus, *, workdir, progress: bo
     bar = None
     if progress:
         from tqdm.auto import tqdm
-        bar = tqdm(total=config.steps, initial=start, desc="stage A (LM)", dynamic_ncols=True)
+        bar = tqdm(total=config.steps, initial=start, desc=desc, dynamic_ncols=True)
     metrics = {}
     for i in range(start, config.steps):
         epoch, j = divmod(i, per_epoch)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import inspect
 import os
 import pathlib
@@ -47,7 +46,7 @@ from emac_jax.envs.alfworld.noise import noisy_image
 from emac_jax.envs.core import Observation
 from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.vlm import PROJECTION, VLM, vlm_sequence_logprobs
-from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict
+from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict, params_fingerprint
 
 __all__ = ["TrainState", "Trajectory", "StageResult", "with_lm_params", "expert_fn", "rollout", "compile_rollout",
            "collect_captions", "collect_demos", "evaluate_policy", "stage_b_config", "stage_c_config",
@@ -129,16 +128,6 @@ def with_lm_params(vlm_params, lm_params):
                              f"{np.shape(old[path])}; use a VLMConfig whose lm matches the given LM (vocab_size = "
                              "the TokenSpace's).")
     return {**vlm_params, "lm": lm_params}
-
-
-def params_fingerprint(params) -> str:
-    """A short hash of a parameter tree's paths, shapes, dtypes and values (part of the stages' cache keys)."""
-    h = hashlib.sha256()
-    for path, x in zip(optim.param_paths(params), jax.tree.leaves(params)):
-        x = np.asarray(jax.device_get(x))
-        h.update(f"{path}{x.shape}{x.dtype}".encode())
-        h.update(np.ascontiguousarray(x).tobytes())
-    return h.hexdigest()[:16]
 
 
 def _env_fingerprint(env) -> Any:

@@ -49,11 +49,12 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # out to be), so short plans put the loss on the next command, which the prompt does decide. length_bucket:
     # batches of rows of similar length, cut to a multiple of 32 tokens (rows are 80 to 300 tokens long).
     # agent_rows: also the VLM agent's format (task + own history, `<act>` -> the privileged expert's command), so
-    # the frozen LM inside the VLM answers its prompt with a command.
+    # the frozen LM inside the VLM answers its prompt with a command. expert_rows: "all", the expert is that LM;
+    # "plan", the expert is a second LM trained on the plan rows only (twice stage A's time; _tabletop.build_lms).
     c.stage_a = ml_collections.ConfigDict(dict(num_envs=2048 if big else 1024, num_steps=30, epsilon=0.2,
                                                plan_steps=4, steps=4000 if big else 2000,
                                                batch_size=64 if big else 16, learning_rate=2e-3, warmup_steps=20,
-                                               length_bucket=32, agent_rows=True))
+                                               length_bucket=32, agent_rows=True, expert_rows="all"))
     # Stage B: captions of the egocentric image with the text observation; stage C: cloning the expert. (Stages B,
     # C and the evaluation share one compiled rollout: keep num_envs equal and num_steps = env.max_steps.)
     c.stage_b = ml_collections.ConfigDict(dict(steps=1000 if big else 60, batch_size=64 if big else 16,

@@ -44,9 +44,12 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # Stage A: the expert's prior from scripted-expert corpora (agents.corpus.tamp_corpus). agent_rows: the corpus
     # also holds the VLM agent's format (task + own history, `<act>` -> the expert's skill), so the frozen LM inside
     # the VLM answers its prompt with a skill; without them pi_ref said no skill on 48 of 48 steps (results, Run 8).
+    # expert_rows: "all", the expert is that LM; "plan", the expert is a second LM trained on the plan rows only
+    # (twice stage A's time; _tabletop.build_lms).
     c.stage_a = ml_collections.ConfigDict(dict(num_envs=256 if big else 32, num_steps=6, epsilon=0.3,
                                                steps=2000 if big else 200, batch_size=64 if big else 16,
-                                               learning_rate=2e-3, warmup_steps=20, agent_rows=True))
+                                               learning_rate=2e-3, warmup_steps=20, agent_rows=True,
+                                               expert_rows="all"))
     # Stage B: alignment (captions) + embodied-VQA question-answer pairs, the vision side trains.
     # (stages B, C and the in-distribution evaluation share one compiled rollout: keep num_envs and num_steps equal)
     c.stage_b = ml_collections.ConfigDict(dict(steps=1000 if big else 60, batch_size=64 if big else 16,
