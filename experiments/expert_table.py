@@ -9,6 +9,7 @@ verified replans, and replay the same episodes (trial 2, with memory P in the pr
     python experiments/expert_table.py --quick                       # this CPU (the TAMP text world)
     ALFWORLD_DATA=../shared/alfworld python experiments/expert_table.py --domain alfworld
                                           # the paper's table: valid_seen and generated ALFWorld games
+    ... --domain alfworld --expert-rows plan   # the expert's own LM, without the VLM agent's rows (stage_a)
     python experiments/expert_table.py --tamp-workdir runs/rt1_tamp  # the main job's expert M_l (its stage A)
 
 ALFWorld: the alfworld experiment's stage-A LM (built under --alfworld-workdir, default runs/alfworld, when missing:
@@ -93,6 +94,7 @@ def tamp(args, workdir: pathlib.Path) -> list[dict]:
         from emac_jax.experiments.configs.rt1_tamp import get_config
 
         c = get_config(args.preset)
+        c.stage_a.expert_rows = args.expert_rows
         envs = tt.make_envs(c)
         models = tt.build_models(c, envs)
         params, _, _ = tt.build_lms(c, envs, models, pathlib.Path(args.tamp_workdir))
@@ -167,6 +169,7 @@ def alfworld(args, workdir: pathlib.Path) -> list[dict]:
     data_root()  # a clear error when ALFWORLD_DATA is unset
     t0 = time.time()
     c = get_config(args.preset)
+    c.stage_a.expert_rows = args.expert_rows
     if args.quick:
         c.data.max_eval_games, c.data.generated_per_type = 24, 1
     games = alf.load_splits(c, workdir)
@@ -204,6 +207,9 @@ def main():
                          "directory (e.g. runs/rt1_tamp; built there when missing), its ExpertSpec and episode length")
     ap.add_argument("--preset", default="cpu", choices=["cpu", "gpu", "paper"],
                     help="ALFWorld's (and with --tamp-workdir rt1_tamp's) config preset")
+    ap.add_argument("--expert-rows", default="all", choices=["all", "plan"],
+                    help="ALFWorld's (and with --tamp-workdir rt1_tamp's) config.stage_a.expert_rows: 'plan' reads "
+                         "the expert LM trained without the agent rows (built when missing)")
     ap.add_argument("--lm", default="expert", choices=["tiny", "expert", "small"], help="TAMP's LM")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
