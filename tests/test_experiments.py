@@ -83,6 +83,11 @@ def test_a_second_run_into_a_run_directory_needs_resume_or_overwrite(tmp_path, m
     assert _cli.held_runs(tmp_path) == []
     rt1_tamp.cli(argv)  # and now a plain second run starts
     assert len(calls) == 3
+    # a run killed during its first save left only orbax's temporary folder: no finished run, nothing to refuse
+    (tmp_path / "emac" / "checkpoints" / "2.orbax-checkpoint-tmp-17").mkdir(parents=True)
+    assert _cli.held_runs(tmp_path) == []
+    rt1_tamp.cli(argv)
+    assert len(calls) == 4
     # a command that only reads a run's stages (runs=False) has no --overwrite and is not stopped by the runs
     (tmp_path / "emac" / "checkpoints" / "1").mkdir(parents=True)
     _cli.run_cli("reader", configs.get_config, lambda config, workdir, resume: calls.append("reader"), argv,

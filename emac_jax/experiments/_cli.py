@@ -58,13 +58,15 @@ def help_text(config, main, command_flags) -> str:
 
 
 def held_runs(workdir) -> list[pathlib.Path]:
-    """The EMAC+ runs a run directory holds: every folder with a non-empty `checkpoints/` outside `stages/` (whose
-    cached pretraining stages any later run may reuse)."""
+    """The EMAC+ runs a run directory holds: every folder outside `stages/` (whose cached pretraining stages any
+    later run may reuse) with a finished checkpoint, a `checkpoints/<step>` folder (orbax renames a save's
+    temporary folder to its step number when the save completes; a run killed during its first save holds none)."""
     root = pathlib.Path(workdir)
     if not root.is_dir():
         return []
     return sorted(c.parent for c in root.rglob("checkpoints")
-                  if c.is_dir() and "stages" not in c.relative_to(root).parts and any(c.iterdir()))
+                  if c.is_dir() and "stages" not in c.relative_to(root).parts
+                  and any(x.is_dir() and x.name.isdigit() for x in c.iterdir()))
 
 
 def _fresh_start(name: str, workdir, resume: bool, overwrite: bool) -> None:
