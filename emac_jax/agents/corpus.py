@@ -54,12 +54,13 @@ from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import MemoryEntries
 from emac_jax.agents.tokens import push_history
 
-__all__ = ["Corpus", "KINDS", "AGENT_KIND", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus", "tamp_corpus", "alfworld_corpus",
-           "alfworld_plan", "CORPUS_DOMAINS"]
+__all__ = ["Corpus", "KINDS", "AGENT_KIND", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus",
+           "tamp_corpus", "alfworld_corpus", "alfworld_plan", "CORPUS_DOMAINS"]
 
 
 KINDS = ("plan", "plan with memory", "replan", "agent action")  # Corpus.kind's values, by index
 AGENT_KIND = KINDS.index("agent action")  # the VLM agent's rows (`agent_spec`), not the expert's prompt format
+_FIELDS = ("tokens", "attention", "loss_mask", "kind")  # a Corpus's arrays, one row each
 
 
 @struct.dataclass
@@ -86,16 +87,15 @@ class Corpus:
         keep = np.asarray(keep, bool)
         if keep.shape != (len(self),):
             raise ValueError(f"Corpus.select: keep has shape {keep.shape}; expected ({len(self)},), one per row.")
-        return Corpus(**{k: np.asarray(getattr(self, k))[keep] for k in ("tokens", "attention", "loss_mask", "kind")})
+        return Corpus(**{k: np.asarray(getattr(self, k))[keep] for k in _FIELDS})
 
     def save(self, path) -> None:
-        np.savez_compressed(path, **{k: np.asarray(getattr(self, k)) for k in ("tokens", "attention", "loss_mask",
-                                                                               "kind")})
+        np.savez_compressed(path, **{k: np.asarray(getattr(self, k)) for k in _FIELDS})
 
     @staticmethod
     def load(path) -> "Corpus":
         with np.load(pathlib.Path(path)) as z:
-            return Corpus(**{k: z[k] for k in ("tokens", "attention", "loss_mask", "kind")})
+            return Corpus(**{k: z[k] for k in _FIELDS})
 
     @staticmethod
     def concat(corpora) -> "Corpus":

@@ -277,7 +277,9 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
 
     corpus_fn(key) -> Corpus builds another domain's corpus (default: the tabletop `skill_corpus` of config.env);
     data_key: what else the corpus depends on (e.g. the game files), for its cache key. rows: "all" the corpus's
-    rows, "plan" all but its agent rows (`Corpus.kind == 3`; the same cached corpus)."""
+    rows, "plan" all but its agent rows (`Corpus.kind == AGENT_KIND`; the same cached corpus)."""
+    if rows not in EXPERT_ROWS:
+        raise ValueError(f"build_stage_a: rows={rows!r}; valid: {', '.join(map(repr, EXPERT_ROWS))}.")
     a = config.stage_a
     t0 = time.perf_counter()
     agent = agent_rows_spec(config, envs)
@@ -300,8 +302,6 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
         corpus.save(path)
     if rows == "plan":
         corpus = corpus.select(np.asarray(corpus.kind) != AGENT_KIND)
-    elif rows != "all":
-        raise ValueError(f"build_stage_a: rows={rows!r}; valid: 'all', 'plan'.")
     pcfg = PretrainConfig(lm=models.lm.config, steps=a.steps, batch_size=a.batch_size,
                           learning_rate=a.learning_rate, warmup_steps=a.warmup_steps, seed=config.seed,
                           length_bucket=a.get("length_bucket", 0))
