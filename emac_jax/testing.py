@@ -3,6 +3,7 @@
     from emac_jax.testing import tiny_emac
     config, env, kw = tiny_emac()                  # 2 blocks at 16 px, the tiny VLM, a tiny expert LM
     init, step = make_emac(config, env, **kw)
+    config, env, kw = tiny_emac(domain="alfworld")  # real valid_seen games of the ALFWorld twin (ALFWORLD_DATA)
 
 Models are randomly initialised (nothing is trained or downloaded): these setups measure speed and check
 semantics, not learning.
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import jax
 
-__all__ = ["SETTINGS", "tiny_emac"]
+__all__ = ["ALFWORLD_IMAGE_SIZE", "SETTINGS", "tiny_emac"]
 
 SETTINGS = {
     # the smallest: the tiny VLM, 2 blocks at 16 px, 2 environments x 2 skills (the tests)
@@ -27,29 +28,50 @@ SETTINGS = {
 }
 
 
-def tiny_emac(setting: str = "tiny", *, domain: str = "tamp", seed: int = 0, **config_overrides):
-    """`(config, env, make_emac_kwargs)` of a named setting (see `SETTINGS`) in a tabletop `domain`
-    (tamp, push, manipulation).
+ALFWORLD_IMAGE_SIZE = 64  # the twin's smallest rendered frame
 
-    `config_overrides` go to `emac_config` over the setting's defaults (e.g. `iterations=8`).
+
+def tiny_emac(setting: str = "tiny", *, domain: str = "tamp", seed: int = 0, alfworld_games: int = 6,
+              **config_overrides):
+    """`(config, env, make_emac_kwargs)` of a named setting (see `SETTINGS`) in a tabletop `domain` (tamp, push,
+    manipulation) or in the ALFWorld twin (`domain="alfworld"`).
+
+    The ALFWorld setup plays the first `alfworld_games` games of `valid_seen` (task types taking turns) from
+    `$ALFWORLD_DATA`, rendered at 64 px (the twin's smallest frame); the setting's blocks, image size and skill
+    lengths are the tabletop's and do not apply to it. `config_overrides` go to `emac_config` over the setting's
+    defaults (e.g. `iterations=8`).
     """
     from emac_jax.agents import expert as ex
     from emac_jax.agents.textworld import TextWorld
-    from emac_jax.envs.tabletop import make_skill_env
     from emac_jax.nn import DecoderLM, get_preset, init_vlm
     from emac_jax.train.emac import emac_config
 
     if setting not in SETTINGS:
         raise ValueError(f"tiny_emac: unknown setting {setting!r}; choose one of {sorted(SETTINGS)}")
     s = SETTINGS[setting]
-    env = make_skill_env(domain, num_objects=s["blocks"], min_objects=s["blocks"], max_objects=s["blocks"],
-                         stack_prob=0.0, image_size=s["image_size"], max_skill_steps=s["max_skill_steps"],
-                         skill=s["skill"])
-    world = TextWorld.for_tabletop(env)
-    espec = ex.ExpertSpec(world.space, prompt_len=96, plan_len=16, memory_len=16, feedback_len=8,
-                          memory_plan_len=16, max_candidates=8, replan_steps=2)
+    if domain == "alfworld":
+        from emac_jax.envs.alfworld import AlfworldEnv, Limits, filtered_games, load_games
+        from emac_jax.envs.alfworld.data import balanced_games
+
+        if alfworld_games < 1:
+            raise ValueError(f"tiny_emac: alfworld_games must be at least 1; got {alfworld_games}")
+        image_size = ALFWORLD_IMAGE_SIZE
+        games = load_games(balanced_games(filtered_games(None, "valid_seen"), alfworld_games),
+                           Limits(image_size=image_size))
+        env = AlfworldEnv(games)
+        world = TextWorld.for_alfworld(games)
+    else:
+        from emac_jax.envs.tabletop import make_skill_env
+
+        image_size = s["image_size"]
+        env = make_skill_env(domain, num_objects=s["blocks"], min_objects=s["blocks"], max_objects=s["blocks"],
+                             stack_prob=0.0, image_size=image_size, max_skill_steps=s["max_skill_steps"],
+                             skill=s["skill"])
+        world = TextWorld.for_tabletop(env)
+    espec = ex.ExpertSpec(world.space, prompt_len=96, plan_len=16 if domain != "alfworld" else 32, memory_len=16,
+                          feedback_len=8, memory_plan_len=16, max_candidates=8, replan_steps=2)
     vcfg = get_preset(s["vision"], lm={"vocab_size": world.space.vocab_size, "max_len": 160},
-                      vit={"image_size": s["image_size"]})
+                      vit={"image_size": image_size})
     model, params = init_vlm(vcfg, jax.random.key(seed))
     lm = DecoderLM(vcfg.lm)
     cfg = dict(num_envs=s["num_envs"], horizon=s["horizon"], iterations=4, epochs=1, batch_size=s["batch_size"],

@@ -54,3 +54,19 @@ def test_emac_step_on_two_real_alfworld_games():
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(s1.vlm.frozen), jax.tree.leaves(s0.vlm.frozen)))
     # both episodes failed: the expert retrospected each (verified or not, never more than failed)
     assert m["replans/verified"] <= m["replans/failed"] <= 2
+
+
+def test_tiny_emac_builds_the_twin_setup_of_emac_step_benchmark():
+    """`tiny_emac(domain="alfworld")` (what `emac_step.py --domain alfworld` times; the benchmark itself checks that
+    the fused step and the host loop reach the same run): one game per task type, rendered, over one TokenSpace."""
+    from emac_jax.envs.alfworld import AlfworldEnv, task_type_of
+    from emac_jax.testing import ALFWORLD_IMAGE_SIZE, tiny_emac
+
+    with pytest.raises(ValueError, match="alfworld_games must be at least 1"):
+        tiny_emac(domain="alfworld", alfworld_games=0)
+    cfg, env, kw = tiny_emac("quick", domain="alfworld")
+    assert isinstance(env, AlfworldEnv) and env.render
+    assert len({task_type_of(i.path) for i in env.games.infos}) == len(env.games) == 6
+    assert env.games.limits.image_size == ALFWORLD_IMAGE_SIZE == kw["vlm"][0].config.vit.image_size
+    assert kw["vlm"][0].config.lm.vocab_size == kw["world"].space.vocab_size
+    assert cfg.num_envs == 16 and cfg.horizon == 3

@@ -33,6 +33,7 @@ EMAC+ run per seed in one program (see `experiments/`).
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Any
 
 import jax
@@ -57,7 +58,7 @@ from emac_jax.train import buffer as buf
 from emac_jax.train.dpo import DPOState, PreferenceBatch, make_dpo_step
 
 __all__ = ["EmacState", "Hyper", "HYPER_KEYS", "emac_config", "validate_config", "make_emac", "make_emac_host_loop",
-           "LOSSES"]
+           "HOST_LOOP_PARTS", "LOSSES"]
 
 LOSSES = ("dpo", "ce")
 
@@ -511,6 +512,16 @@ def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any
     return init, step
 
 
+# The host loop's calls by the part of the iteration they belong to (the keys of `host_step(..., timings=d)`).
+HOST_LOOP_PARTS = {
+    "rollout": ("start", "first_carry", "one", "finish_rollout", "rollout_metrics", "trajectory"),
+    "retrospection": ("retrospect_one", "remember", "expert_batch"),
+    "lora": ("lora_update",),
+    "dpo": ("aggregate", "minibatches", "minibatch_update", "policy_metrics"),
+    "finish": ("finish",),
+}
+
+
 def make_emac_host_loop(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any], world: TextWorld,
                         expert_spec: ex.ExpertSpec | None = None):
     """The same iteration as `make_emac`'s step, driven from the host: `(init, host_step)`.
@@ -522,17 +533,29 @@ def make_emac_host_loop(config, env, *, vlm: tuple[VLM, Any], expert: tuple[Deco
     through the host between calls. It uses the same random keys as the fused step, so both give the same run (up
     to floating-point reassociation between batched and per-environment kernels). It exists as the baseline of
     `experiments/benchmarks/emac_step.py`; train with `make_emac`.
+
+    `host_step(state, key, timings=d)` also adds every call's wall seconds (waiting for its result) to the dict `d`
+    under its part of the iteration, `HOST_LOOP_PARTS`' keys (rollout, retrospection, lora, dpo, finish): where the
+    host loop's time goes. Waiting on each call loses a little overlap, so time the whole loop without it.
     """
     init, _, p = _build(config, env, vlm=vlm, expert=expert, world=world, expert_spec=expert_spec)
     b, horizon = p.num_envs, p.horizon
-    j = {name: jax.jit(getattr(p, name)) for name in (
-        "start", "one", "first_carry", "finish_rollout", "rollout_metrics", "trajectory", "retrospect_one",
-        "remember", "expert_batch", "lora_update", "aggregate", "minibatches", "minibatch_update", "policy_metrics",
-        "finish")}
+    jitted = {name: jax.jit(getattr(p, name)) for names in HOST_LOOP_PARTS.values() for name in names}
+    part_of = {name: part for part, names in HOST_LOOP_PARTS.items() for name in names}
+
+    def timed(name, timings):
+        def call(*args):
+            t = time.perf_counter()
+            out = jax.block_until_ready(jitted[name](*args))
+            timings[part_of[name]] = timings.get(part_of[name], 0.0) + time.perf_counter() - t
+            return out
+        return call
+
     row = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
     stack = lambda trees: jax.tree.map(lambda *xs: jnp.stack(xs), *trees)  # noqa: E731
 
-    def host_step(state: EmacState, key):
+    def host_step(state: EmacState, key, timings: dict | None = None):
+        j = jitted if timings is None else {name: timed(name, timings) for name in jitted}
         k_roll, k_fb, k_pol = jax.random.split(key, 3)
         k_reset, k_run = jax.random.split(k_roll)
         s0, tasks, entries = j["start"](state, k_reset)

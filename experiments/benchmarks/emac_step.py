@@ -3,6 +3,7 @@
     python experiments/benchmarks/emac_step.py --quick      # this CPU, under 10 minutes
     python experiments/benchmarks/emac_step.py              # the `small` VLM preset and a larger scene
     python experiments/benchmarks/emac_step.py --json out.json
+    python experiments/benchmarks/emac_step.py --quick --domain alfworld   # the ALFWorld twin (ALFWORLD_DATA)
 
 The host-driven loop (`train.emac.make_emac_host_loop`) calls the very functions the fused step is built from,
 each jitted on its own, one environment and one skill at a time, the way agent loops that talk to their
@@ -11,22 +12,27 @@ from the same state with the same key, and the script checks that they reach the
 replans, the projection) before timing them.
 
 Prints compile times, seconds per iteration (median of `--iters` after one warm-up iteration), iterations/s,
-skills/s (environment steps of the skill-level world) and physics steps/s, for both; the last line is
-`fused_vs_host_loop: <host seconds per iteration / fused seconds per iteration>`. Models are randomly initialised:
-this measures speed, not learning. Prints figures; not a test.
+skills/s (environment steps of the skill-level world) and physics steps/s, for both (`--domain alfworld`: the
+twin's commands/s, and no physics: it plays the first valid_seen game of each task type at 64 px, which needs
+`ALFWORLD_DATA`); the last line is `fused_vs_host_loop: <host seconds per iteration / fused seconds per iteration>`.
+Models are randomly initialised: this measures speed, not learning. Prints figures; not a test.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
 import numpy as np
 
-from emac_jax.testing import SETTINGS, tiny_emac
+from emac_jax.testing import ALFWORLD_IMAGE_SIZE, SETTINGS, tiny_emac
 from emac_jax.train.emac import make_emac, make_emac_host_loop
+
+
+TABLETOP_ONLY = ("blocks", "image_size", "skill", "max_skill_steps")  # setting keys the twin does not use
 
 
 def _block(tree):
@@ -66,22 +72,29 @@ def main(argv=None):
     ap.add_argument("--json", default="", help="also write the figures to this JSON file")
     ap.add_argument("--num-envs", type=int, default=0,
                     help="environments per iteration (default: the setting's, 16); the host loop's time grows with it")
+    ap.add_argument("--domain", default="tamp", choices=("tamp", "push", "manipulation", "alfworld"),
+                    help="the world: a tabletop domain (MJX physics and camera) or the ALFWorld twin (no physics)")
     args = ap.parse_args(argv)
     name = "quick" if args.quick else "small"
     setting = dict(SETTINGS[name])
     if args.num_envs < 0:
         ap.error(f"--num-envs must be positive; got {args.num_envs}")
     setting["num_envs"] = args.num_envs or setting["num_envs"]
-    cfg, senv, kw = tiny_emac(name, iterations=8, buffer_capacity=256, num_envs=setting["num_envs"])
-    physics_per_skill = sum(setting["skill"].values())
+    alf = args.domain == "alfworld"
+    if alf and not os.environ.get("ALFWORLD_DATA"):
+        ap.error("--domain alfworld plays real valid_seen games: set ALFWORLD_DATA to the folder that holds json_2.1.1")
+    cfg, senv, kw = tiny_emac(name, domain=args.domain, iterations=8, buffer_capacity=256,
+                              num_envs=setting["num_envs"])
+    physics_per_skill = 0 if alf else sum(setting["skill"].values())
+    scene = (f"the ALFWorld twin, {len(senv.games)} valid_seen games at {ALFWORLD_IMAGE_SIZE} px" if alf else
+             f"{args.domain}, {setting['blocks']} blocks at {setting['image_size']} px")
     init, fused = make_emac(cfg, senv, **kw)
     _, host = make_emac_host_loop(cfg, senv, **kw)
     fused = jax.jit(fused)
     state0 = jax.jit(init)(jax.random.key(1))
     key = jax.random.key(2)
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), setting: {name} "
-          f"(VLM {setting['vision']}, {setting['num_envs']} envs x {setting['horizon']} skills, "
-          f"{setting['blocks']} blocks at {setting['image_size']} px)", flush=True)
+          f"(VLM {setting['vision']}, {setting['num_envs']} envs x {setting['horizon']} skills, {scene})", flush=True)
 
     t = time.perf_counter()
     _block(fused(state0, key))
@@ -104,7 +117,8 @@ def main(argv=None):
         print(f"{label:9s}: {sec * 1e3:9.1f} ms/iteration, {1.0 / sec:8.2f} iterations/s, "
               f"{skills / sec:9.1f} skills/s, {skills * physics_per_skill / sec:10.1f} physics steps/s", flush=True)
     ratio = rows["host loop"]["seconds_per_iteration"] / rows["fused"]["seconds_per_iteration"]
-    out = dict(device=jax.devices()[0].device_kind, backend=jax.default_backend(), setting=name, **setting,
+    out = dict(device=jax.devices()[0].device_kind, backend=jax.default_backend(), setting=name, domain=args.domain,
+               scene=scene, **{k: v for k, v in setting.items() if not (alf and k in TABLETOP_ONLY)},
                fused_compile_s=fused_compile, host_compile_s=host_compile, projection_max_diff=diff, rows=rows,
                fused_vs_host_loop=ratio)
     if args.json:
