@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from emac_jax.testing import tiny_emac
-from emac_jax.train.emac import emac_config, make_emac, validate_config
+from emac_jax.train.emac import HOST_LOOP_PARTS, emac_config, make_emac, make_emac_host_loop, validate_config
 from emac_jax.train.loop import run
 
 
@@ -28,7 +28,7 @@ def setup():
 
     jstep = jax.jit(counted)
     state0 = jax.jit(init)(jax.random.key(1))
-    return dict(init=init, step=jstep, state0=state0, traces=traces, config=config)
+    return dict(init=init, step=jstep, state0=state0, traces=traces, config=config, env=senv, kw=kw)
 
 
 def _leaves_equal(a, b):
@@ -94,6 +94,24 @@ def test_resume_is_bit_identical_and_no_retrace(setup, tmp_path):
     strip = lambda rows: [{k: v for k, v in r.items() if k != "time_s"} for r in rows]  # noqa: E731
     assert strip(hist[2:]) == strip(rest)
     assert len(setup["traces"]) == 1
+
+
+def test_host_loop_is_the_same_run_and_times_its_parts(setup):
+    """`make_emac_host_loop` (the baseline of experiments/benchmarks/emac_step.py) calls the fused step's pieces one
+    environment at a time: from one state and key it reaches the same run; `timings=` fills one entry per part."""
+    s0, key = setup["state0"], jax.random.key(2)
+    _, host = make_emac_host_loop(setup["config"], setup["env"], **setup["kw"])
+    fused, mf = setup["step"](s0, key)
+    plain, mh = host(s0, key)
+    timings = {}
+    timed, mt = host(s0, key, timings=timings)
+    mf, mh, mt = jax.device_get((mf, mh, mt))
+    for k in ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified"):
+        assert mh[k] == pytest.approx(mf[k], abs=1e-6), k
+    for a, b in zip(jax.tree.leaves(fused.vlm.trainable), jax.tree.leaves(plain.vlm.trainable)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-5)
+    assert _leaves_equal(timed, plain) and mt == mh  # timing changes nothing
+    assert set(timings) == set(HOST_LOOP_PARTS) and all(v > 0 for v in timings.values()), timings
 
 
 def test_bad_config_fails_before_compiling():

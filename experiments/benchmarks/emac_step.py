@@ -4,6 +4,7 @@
     python experiments/benchmarks/emac_step.py              # the `small` VLM preset and a larger scene
     python experiments/benchmarks/emac_step.py --json out.json
     python experiments/benchmarks/emac_step.py --quick --domain alfworld   # the ALFWorld twin (ALFWORLD_DATA)
+    python experiments/benchmarks/emac_step.py --quick --pieces 2          # also: where the host loop's time goes
 
 The host-driven loop (`train.emac.make_emac_host_loop`) calls the very functions the fused step is built from,
 each jitted on its own, one environment and one skill at a time, the way agent loops that talk to their
@@ -15,7 +16,11 @@ Prints compile times, seconds per iteration (median of `--iters` after one warm-
 skills/s (environment steps of the skill-level world) and physics steps/s, for both (`--domain alfworld`: the
 twin's commands/s, and no physics: it plays the first valid_seen game of each task type at 64 px, which needs
 `ALFWORLD_DATA`); the last line is `fused_vs_host_loop: <host seconds per iteration / fused seconds per iteration>`.
-Models are randomly initialised: this measures speed, not learning. Prints figures; not a test.
+`--pieces N` then runs N more host iterations that wait on every call and prints the host loop's milliseconds per
+iteration by part (rollout, retrospection, lora, dpo, finish: `train.emac.HOST_LOOP_PARTS`; and the host's own work
+between the calls) and the bound they set: the LoRA and DPO updates are one call in both drivers, so no fused step
+can beat the host loop by more than host / (lora + dpo). Models are randomly initialised: this measures speed, not
+learning. Prints figures; not a test.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ import jax
 import numpy as np
 
 from emac_jax.testing import ALFWORLD_IMAGE_SIZE, SETTINGS, tiny_emac
-from emac_jax.train.emac import make_emac, make_emac_host_loop
+from emac_jax.train.emac import HOST_LOOP_PARTS, make_emac, make_emac_host_loop
 
 
 TABLETOP_ONLY = ("blocks", "image_size", "skill", "max_skill_steps")  # setting keys the twin does not use
@@ -65,6 +70,34 @@ def check_same_run(fused, host, state, key):
     return diff
 
 
+def time_pieces(host, state, key, iters: int):
+    """Mean seconds per host iteration by part of the iteration (every call waited on), over `iters` iterations, and
+    `between calls`: the rest of the iteration's wall time, the host's own slicing and stacking of the pytrees that
+    pass from one call to the next (eager JAX ops, one per leaf, environment and step)."""
+    timings, wall = {}, 0.0
+    for i in range(iters):
+        t = time.perf_counter()
+        state, _ = _block(host(state, jax.random.fold_in(key, 100 + i), timings=timings))
+        wall += time.perf_counter() - t
+    parts = {part: timings.get(part, 0.0) / iters for part in HOST_LOOP_PARTS}
+    parts["between calls"] = max(wall / iters - sum(parts.values()), 0.0)
+    return parts
+
+
+def print_pieces(parts: dict, host_seconds: float) -> float:
+    """The per-part table; returns the bound host / (lora + dpo) that one-call updates set on the ratio."""
+    total = sum(parts.values())
+    print("| host loop part | ms/iteration | share |")
+    print("|---|---:|---:|")
+    for part, sec in parts.items():
+        print(f"| {part} | {sec * 1e3:.1f} | {sec / total:.0%} |")
+    print(f"| the iteration (waiting on every call) | {total * 1e3:.1f} | 100% |")
+    cap = host_seconds / (parts["lora"] + parts["dpo"])
+    print(f"bound on fused_vs_host_loop from the LoRA and DPO updates: host {host_seconds * 1e3:.1f} ms / "
+          f"(lora + dpo) {(parts['lora'] + parts['dpo']) * 1e3:.1f} ms = {cap:.1f}", flush=True)
+    return cap
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="the tiny setting (this CPU, under 10 minutes)")
@@ -74,11 +107,15 @@ def main(argv=None):
                     help="environments per iteration (default: the setting's, 16); the host loop's time grows with it")
     ap.add_argument("--domain", default="tamp", choices=("tamp", "push", "manipulation", "alfworld"),
                     help="the world: a tabletop domain (MJX physics and camera) or the ALFWorld twin (no physics)")
+    ap.add_argument("--pieces", type=int, default=0, metavar="N",
+                    help="then time N host iterations by part of the iteration (rollout, retrospection, lora, dpo)")
     args = ap.parse_args(argv)
     name = "quick" if args.quick else "small"
     setting = dict(SETTINGS[name])
     if args.num_envs < 0:
         ap.error(f"--num-envs must be positive; got {args.num_envs}")
+    if args.pieces < 0:
+        ap.error(f"--pieces must be a count of iterations, 0 or more; got {args.pieces}")
     setting["num_envs"] = args.num_envs or setting["num_envs"]
     alf = args.domain == "alfworld"
     if alf and not os.environ.get("ALFWORLD_DATA"):
@@ -121,6 +158,10 @@ def main(argv=None):
                scene=scene, **{k: v for k, v in setting.items() if not (alf and k in TABLETOP_ONLY)},
                fused_compile_s=fused_compile, host_compile_s=host_compile, projection_max_diff=diff, rows=rows,
                fused_vs_host_loop=ratio)
+    if args.pieces:
+        parts = time_pieces(host, state0, key, args.pieces)
+        out.update(host_pieces_s=parts, pieces_iterations=args.pieces,
+                   bound_from_updates=print_pieces(parts, rows["host loop"]["seconds_per_iteration"]))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
