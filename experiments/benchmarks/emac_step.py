@@ -58,16 +58,21 @@ def time_iterations(step, state, key, iters: int):
 
 
 def check_same_run(fused, host, state, key):
-    """Both drivers from one state and key: the discrete outcomes match and the projections agree closely."""
+    """Both drivers from one state and key: the discrete outcomes match and the projections agree closely.
+
+    Returns (max |fused - host|, max |fused - start|) over the projection: the second says the update is not empty."""
     sf, mf = fused(state, key)
     sh, mh = host(state, key)
     mf, mh = jax.device_get(mf), jax.device_get(mh)
     for k in ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified"):
         if not np.isclose(mf[k], mh[k], atol=1e-6):
             raise SystemExit(f"the fused step and the host loop disagree on {k}: {mf[k]} vs {mh[k]}")
-    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
-               for a, b in zip(jax.tree.leaves(sf.vlm.trainable), jax.tree.leaves(sh.vlm.trainable)))
-    return diff
+    gap = lambda x, y: max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))  # noqa: E731
+                           for a, b in zip(jax.tree.leaves(x.vlm.trainable), jax.tree.leaves(y.vlm.trainable)))
+    moved = gap(sf, state)
+    if moved == 0.0:
+        raise SystemExit("the fused step did not move the projection: nothing to compare the host loop's update with")
+    return gap(sf, sh), moved
 
 
 def time_pieces(host, state, key, iters: int):
@@ -141,9 +146,9 @@ def main(argv=None):
     host_compile = time.perf_counter() - t
     print(f"first call (compile + one iteration): fused {fused_compile:.1f} s, host loop {host_compile:.1f} s",
           flush=True)
-    diff = check_same_run(fused, host, state0, key)
-    print(f"same run: discrete metrics equal; projection max |fused - host| after one iteration: {diff:.2e}",
-          flush=True)
+    diff, moved = check_same_run(fused, host, state0, key)
+    print(f"same run: discrete metrics equal; projection max |fused - host| after one iteration: {diff:.2e} "
+          f"(it moved by up to {moved:.2e})", flush=True)
 
     rows = {}
     for label, step in (("fused", fused), ("host loop", host)):
@@ -156,7 +161,8 @@ def main(argv=None):
     ratio = rows["host loop"]["seconds_per_iteration"] / rows["fused"]["seconds_per_iteration"]
     out = dict(device=jax.devices()[0].device_kind, backend=jax.default_backend(), setting=name, domain=args.domain,
                scene=scene, **{k: v for k, v in setting.items() if not (alf and k in TABLETOP_ONLY)},
-               fused_compile_s=fused_compile, host_compile_s=host_compile, projection_max_diff=diff, rows=rows,
+               fused_compile_s=fused_compile, host_compile_s=host_compile, projection_max_diff=diff,
+               projection_max_move=moved, rows=rows,
                fused_vs_host_loop=ratio)
     if args.pieces:
         parts = time_pieces(host, state0, key, args.pieces)
