@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import jax
 
-__all__ = ["ALFWORLD_IMAGE_SIZE", "SETTINGS", "tiny_emac"]
+__all__ = ["ALFWORLD_IMAGE_SIZE", "DISCRETE_METRICS", "SETTINGS", "tiny_emac"]
+
+# the metrics two drivers of one EMAC+ iteration (fused, host loop, sharded, vmapped members) must agree on exactly
+DISCRETE_METRICS = ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified")
 
 SETTINGS = {
     # the smallest: the tiny VLM, 2 blocks at 16 px, 2 environments x 2 skills (the tests)
@@ -55,7 +58,7 @@ def tiny_emac(setting: str = "tiny", *, domain: str = "tamp", seed: int = 0, alf
 
         if alfworld_games < 1:
             raise ValueError(f"tiny_emac: alfworld_games must be at least 1; got {alfworld_games}")
-        image_size = ALFWORLD_IMAGE_SIZE
+        image_size, plan_len = ALFWORLD_IMAGE_SIZE, 32
         games = load_games(balanced_games(filtered_games(None, "valid_seen"), alfworld_games),
                            Limits(image_size=image_size))
         env = AlfworldEnv(games)
@@ -63,13 +66,13 @@ def tiny_emac(setting: str = "tiny", *, domain: str = "tamp", seed: int = 0, alf
     else:
         from emac_jax.envs.tabletop import make_skill_env
 
-        image_size = s["image_size"]
+        image_size, plan_len = s["image_size"], 16
         env = make_skill_env(domain, num_objects=s["blocks"], min_objects=s["blocks"], max_objects=s["blocks"],
                              stack_prob=0.0, image_size=image_size, max_skill_steps=s["max_skill_steps"],
                              skill=s["skill"])
         world = TextWorld.for_tabletop(env)
-    espec = ex.ExpertSpec(world.space, prompt_len=96, plan_len=16 if domain != "alfworld" else 32, memory_len=16,
-                          feedback_len=8, memory_plan_len=16, max_candidates=8, replan_steps=2)
+    espec = ex.ExpertSpec(world.space, prompt_len=96, plan_len=plan_len, memory_len=16, feedback_len=8,
+                          memory_plan_len=16, max_candidates=8, replan_steps=2)
     vcfg = get_preset(s["vision"], lm={"vocab_size": world.space.vocab_size, "max_len": 160},
                       vit={"image_size": image_size})
     model, params = init_vlm(vcfg, jax.random.key(seed))

@@ -15,12 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from emac_jax.testing import tiny_emac
+from emac_jax.testing import DISCRETE_METRICS, tiny_emac
 from emac_jax.train import sharding
 from emac_jax.train.emac import make_emac
 
 N_SEEDS = 4
-DISCRETE = ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified")
 
 
 def main():
@@ -63,7 +62,7 @@ def main():
     for i in range(N_SEEDS):
         s_solo, m_solo = solo_out[i]
         s_many, m_many = row(got[0], i), row(got[1], i)
-        for k in DISCRETE:
+        for k in DISCRETE_METRICS:
             assert m_solo[k] == m_many[k], (i, k, m_solo[k], m_many[k])
         for a, b in zip(jax.tree.leaves(s_solo), jax.tree.leaves(s_many)):
             a, b = np.asarray(a), np.asarray(b)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from emac_jax.testing import tiny_emac
+from emac_jax.testing import DISCRETE_METRICS, tiny_emac
 from emac_jax.train.emac import HOST_LOOP_PARTS, emac_config, make_emac, make_emac_host_loop, validate_config
 from emac_jax.train.loop import run
 
@@ -106,7 +106,7 @@ def test_host_loop_is_the_same_run_and_times_its_parts(setup):
     timings = {}
     timed, mt = host(s0, key, timings=timings)
     mf, mh, mt = jax.device_get((mf, mh, mt))
-    for k in ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified"):
+    for k in DISCRETE_METRICS:
         assert mh[k] == pytest.approx(mf[k], abs=1e-6), k
     for a, b in zip(jax.tree.leaves(fused.vlm.trainable), jax.tree.leaves(plain.vlm.trainable)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-5)

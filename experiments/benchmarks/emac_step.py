@@ -27,13 +27,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 
 import jax
 import numpy as np
 
-from emac_jax.testing import ALFWORLD_IMAGE_SIZE, SETTINGS, tiny_emac
+from emac_jax.envs.alfworld.data import data_root
+from emac_jax.testing import ALFWORLD_IMAGE_SIZE, DISCRETE_METRICS, SETTINGS, tiny_emac
 from emac_jax.train.emac import HOST_LOOP_PARTS, make_emac, make_emac_host_loop
 
 
@@ -64,7 +64,7 @@ def check_same_run(fused, host, state, key):
     sf, mf = fused(state, key)
     sh, mh = host(state, key)
     mf, mh = jax.device_get(mf), jax.device_get(mh)
-    for k in ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified"):
+    for k in DISCRETE_METRICS:
         if not np.isclose(mf[k], mh[k], atol=1e-6):
             raise SystemExit(f"the fused step and the host loop disagree on {k}: {mf[k]} vs {mh[k]}")
     gap = lambda x, y: max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))  # noqa: E731
@@ -123,8 +123,11 @@ def main(argv=None):
         ap.error(f"--pieces must be a count of iterations, 0 or more; got {args.pieces}")
     setting["num_envs"] = args.num_envs or setting["num_envs"]
     alf = args.domain == "alfworld"
-    if alf and not os.environ.get("ALFWORLD_DATA"):
-        ap.error("--domain alfworld plays real valid_seen games: set ALFWORLD_DATA to the folder that holds json_2.1.1")
+    if alf:
+        try:
+            data_root()
+        except ValueError as e:
+            ap.error(f"--domain alfworld plays real valid_seen games: {e}")
     cfg, senv, kw = tiny_emac(name, domain=args.domain, iterations=8, buffer_capacity=256,
                               num_envs=setting["num_envs"])
     physics_per_skill = 0 if alf else sum(setting["skill"].values())

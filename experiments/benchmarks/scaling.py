@@ -31,12 +31,11 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from core import print_table  # noqa: E402
 
-from emac_jax.testing import SETTINGS, tiny_emac  # noqa: E402
+from emac_jax.testing import DISCRETE_METRICS, SETTINGS, tiny_emac  # noqa: E402
 from emac_jax.train import sharding  # noqa: E402
 from emac_jax.train.emac import make_emac  # noqa: E402
 
 MAX_MEMBERS = 1024
-DISCRETE = ("success", "steps", "invalid", "buffer/size", "replans/failed", "replans/verified")
 
 
 def device_counts(n_max: int, quick: bool) -> list[int]:
@@ -70,7 +69,7 @@ def run_members(init, step, n_dev: int, members: int, iters: int):
 def max_difference(ref, got, members: int) -> float:
     """Largest |projection difference| of the first `members` members; raises on a discrete metric mismatch."""
     (p_ref, m_ref), (p_got, m_got) = ref, got
-    for k in DISCRETE:
+    for k in DISCRETE_METRICS:
         a, b = np.asarray(m_ref[k])[:members], np.asarray(m_got[k])
         if not np.array_equal(a, b):
             raise SystemExit(f"scaling: metric {k} differs from the one-device run: {a} vs {b}")
