@@ -116,60 +116,72 @@ def _quadratic(a, b, c):
     return jnp.where(disc >= 0, t, _INF)
 
 
-def _hit_plane(o, d, size):
-    t = -o[..., 2] / jnp.where(jnp.abs(d[..., 2]) < 1e-12, 1e-12, d[..., 2])
-    p = o + t[..., None] * d
-    inf_x = size[:, None, 0] <= 0
-    inf_y = size[:, None, 1] <= 0
-    ok = (t > 1e-6) & (o[..., 2] > 0)  # drawn from its front side only
-    ok &= inf_x | (jnp.abs(p[..., 0]) <= size[:, None, 0])
-    ok &= inf_y | (jnp.abs(p[..., 1]) <= size[:, None, 1])
+# The ray tests below take vectors as (x, y, z) triples of arrays (structure of arrays): the ray origin o and the
+# geom size s as float32[G, 1] each, the ray direction d as float32[G, P] each, all in the geom's frame; they
+# return the hit distance t float32[G, P] (inf for a miss). A trailing axis of 3 would leave XLA's CPU backend
+# nothing to vectorise over (it vectorises the minor axis) and cost a GPU strided loads.
+
+
+def _nonzero(x):
+    return jnp.where(jnp.abs(x) < 1e-12, 1e-12, x)
+
+
+def _dot(u, v):
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _hit_plane(o, d, s):
+    t = -o[2] / _nonzero(d[2])
+    ok = (t > 1e-6) & (o[2] > 0)  # drawn from its front side only
+    for i in (0, 1):  # a size of 0 is an infinite extent
+        ok &= (s[i] <= 0) | (jnp.abs(o[i] + t * d[i]) <= s[i])
     return jnp.where(ok, t, _INF)
 
 
-def _hit_sphere(o, d, size):
-    r = size[:, None, 0]
-    return _quadratic(jnp.sum(d * d, -1), jnp.sum(o * d, -1), jnp.sum(o * o, -1) - r * r)
+def _hit_sphere(o, d, s):
+    return _quadratic(_dot(d, d), _dot(o, d), _dot(o, o) - s[0] * s[0])
 
 
-def _hit_box(o, d, size):
-    h = size[:, None, :]
-    inv = 1.0 / jnp.where(jnp.abs(d) < 1e-12, 1e-12, d)
-    t1 = (-h - o) * inv
-    t2 = (h - o) * inv
-    tn = jnp.max(jnp.minimum(t1, t2), -1)
-    tf = jnp.min(jnp.maximum(t1, t2), -1)
+def _hit_box(o, d, s):
+    tn = tf = None
+    for i in range(3):  # slabs
+        inv = 1.0 / _nonzero(d[i])
+        t1, t2 = (-s[i] - o[i]) * inv, (s[i] - o[i]) * inv
+        lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+        tn = lo if tn is None else jnp.maximum(tn, lo)
+        tf = hi if tf is None else jnp.minimum(tf, hi)
     t = jnp.where(tn > 1e-6, tn, tf)
     return jnp.where((tf >= tn) & (tf > 1e-6), t, _INF)
 
 
 def _hit_side(o, d, r, hl):
     """Infinite cylinder of radius r about z, clipped to |z| <= hl."""
-    a = d[..., 0] ** 2 + d[..., 1] ** 2
-    b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
-    c = o[..., 0] ** 2 + o[..., 1] ** 2 - r * r
+    a = d[0] ** 2 + d[1] ** 2
+    b = o[0] * d[0] + o[1] * d[1]
+    c = o[0] ** 2 + o[1] ** 2 - r * r
     t = _quadratic(jnp.maximum(a, 1e-12), b, c)
-    z = o[..., 2] + t * d[..., 2]
+    z = o[2] + t * d[2]
     return jnp.where(jnp.abs(z) <= hl, t, _INF)
 
 
-def _hit_capsule(o, d, size):
-    r, hl = size[:, None, 0], size[:, None, 1]
+def _hit_capsule(o, d, s):
+    r, hl = s[0], s[1]
     t = _hit_side(o, d, r, hl)
-    for s in (-1.0, 1.0):
-        oc = o - jnp.stack([jnp.zeros_like(hl), jnp.zeros_like(hl), s * hl], -1)
-        t = jnp.minimum(t, _quadratic(jnp.sum(d * d, -1), jnp.sum(oc * d, -1), jnp.sum(oc * oc, -1) - r * r))
+    dd = _dot(d, d)
+    for sign in (-1.0, 1.0):  # the end spheres
+        oc = (o[0], o[1], o[2] - sign * hl)
+        t = jnp.minimum(t, _quadratic(dd, _dot(oc, d), _dot(oc, oc) - r * r))
     return t
 
 
-def _hit_cylinder(o, d, size):
-    r, hl = size[:, None, 0], size[:, None, 1]
+def _hit_cylinder(o, d, s):
+    r, hl = s[0], s[1]
     t = _hit_side(o, d, r, hl)
-    dz = jnp.where(jnp.abs(d[..., 2]) < 1e-12, 1e-12, d[..., 2])
-    for s in (-1.0, 1.0):
-        tc = (s * hl - o[..., 2]) / dz
-        p = o + tc[..., None] * d
-        ok = (tc > 1e-6) & (p[..., 0] ** 2 + p[..., 1] ** 2 <= r * r)
+    dz = _nonzero(d[2])
+    for sign in (-1.0, 1.0):  # the end discs
+        tc = (sign * hl - o[2]) / dz
+        px, py = o[0] + tc * d[0], o[1] + tc * d[1]
+        ok = (tc > 1e-6) & (px * px + py * py <= r * r)
         t = jnp.minimum(t, jnp.where(ok, tc, _INF))
     return t
 
@@ -183,28 +195,35 @@ _HIT = {
 }
 
 
-def _normal(ty, q, size):
-    """Local-frame unit normals float32[P, 3] at hit points q float32[P, 3] on geoms of type ty int32[P]."""
-    r, hl = size[:, 0:1], size[:, 1:2]
-    n_plane = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), q.shape)
-    n_sphere = q
-    n_caps = q - jnp.concatenate([jnp.zeros_like(q[:, :2]), jnp.clip(q[:, 2:3], -hl, hl)], -1)
-    radial = jnp.sqrt(q[:, 0:1] ** 2 + q[:, 1:2] ** 2)
-    cap = (jnp.abs(q[:, 2:3]) - hl) > (radial - r)
-    n_cyl = jnp.where(cap, jnp.concatenate([jnp.zeros_like(q[:, :2]), jnp.sign(q[:, 2:3])], -1),
-                      jnp.concatenate([q[:, :2], jnp.zeros_like(q[:, 2:3])], -1))
-    rel = jnp.abs(q) / jnp.maximum(size, 1e-9)
-    ax = jnp.argmax(rel, -1)
-    n_box = jax.nn.one_hot(ax, 3) * jnp.sign(q)
-    n = n_box
+def _normal(ty, q, s):
+    """Local-frame unit normals, a triple of float32[P], at hit points q (a triple of float32[P]) on geoms of
+    type ty int32[P] and size s (a triple of float32[P])."""
+    zero, one = jnp.zeros_like(q[0]), jnp.ones_like(q[0])
+    r, hl = s[0], s[1]
+    radial = jnp.sqrt(q[0] ** 2 + q[1] ** 2)
+    cap = (jnp.abs(q[2]) - hl) > (radial - r)
+    rel = jnp.stack([jnp.abs(q[i]) / jnp.maximum(s[i], 1e-9) for i in range(3)], 0)
+    ax = jnp.argmax(rel, 0)
+    n = tuple(jnp.where(ax == i, jnp.sign(q[i]), 0.0) for i in range(3))  # box: the face of the largest ratio
     for t, v in (
-        (mujoco.mjtGeom.mjGEOM_PLANE, n_plane),
-        (mujoco.mjtGeom.mjGEOM_SPHERE, n_sphere),
-        (mujoco.mjtGeom.mjGEOM_CAPSULE, n_caps),
-        (mujoco.mjtGeom.mjGEOM_CYLINDER, n_cyl),
+        (mujoco.mjtGeom.mjGEOM_PLANE, (zero, zero, one)),
+        (mujoco.mjtGeom.mjGEOM_SPHERE, q),
+        (mujoco.mjtGeom.mjGEOM_CAPSULE, (q[0], q[1], q[2] - jnp.clip(q[2], -hl, hl))),
+        (mujoco.mjtGeom.mjGEOM_CYLINDER, (jnp.where(cap, zero, q[0]), jnp.where(cap, zero, q[1]),
+                                          jnp.where(cap, jnp.sign(q[2]), zero))),
     ):
-        n = jnp.where((ty == int(t))[:, None], v, n)
-    return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
+        n = tuple(jnp.where(ty == int(t), v[i], n[i]) for i in range(3))
+    norm = jnp.maximum(jnp.sqrt(_dot(n, n)), 1e-9)
+    return tuple(x / norm for x in n)
+
+
+def _pick(k, table):
+    """table[:, k]: float32[F, P] from table float32[F, G] and k int32[P], as G selects: a scene has tens of
+    visible geoms at most, and XLA's CPU backend runs a gather one element at a time."""
+    out = jnp.zeros(table.shape[:1] + k.shape, table.dtype)
+    for g in range(table.shape[1]):
+        out = jnp.where(k == g, table[:, g:g + 1], out)
+    return out
 
 
 def render(cam: Camera, geom_xpos: jax.Array, geom_xmat: jax.Array, cam_xpos: jax.Array, cam_xmat: jax.Array):
@@ -219,43 +238,54 @@ def render(cam: Camera, geom_xpos: jax.Array, geom_xmat: jax.Array, cam_xpos: ja
       seg int32[H, W] (geom id, -1 for background).
     """
     ids = jnp.asarray(cam.geom_ids)
+    n_geoms, p = len(cam.geom_ids), cam.rays.shape[0]
     origin = cam_xpos[cam.cam_id]
-    rmat = cam_xmat[cam.cam_id]
-    dirs = jnp.asarray(cam.rays) @ rmat.T  # float32[P, 3] world
+    dirs = jnp.asarray(cam.rays) @ cam_xmat[cam.cam_id].T  # float32[P, 3], world
+    dw = tuple(dirs[:, j] for j in range(3))
     pos = geom_xpos[ids]  # [Gv, 3]
     mat = geom_xmat[ids]  # [Gv, 3, 3]
     o_loc = jnp.einsum("gji,gj->gi", mat, origin[None] - pos)  # [Gv, 3]
-    d_loc = jnp.einsum("gji,pj->gpi", mat, dirs)  # [Gv, P, 3]
     size = jnp.asarray(cam.size)
     ts = []
     for ty, a, b in cam.groups:
         if b > a:
-            ts.append(_HIT[ty](jnp.broadcast_to(o_loc[a:b, None, :], d_loc[a:b].shape), d_loc[a:b], size[a:b]))
-    p = cam.rays.shape[0]
+            m = mat[a:b, :, :, None]  # the ray directions in each geom's frame: d_i = sum_j mat[j, i] dw_j
+            d = tuple(m[:, 0, i] * dw[0] + m[:, 1, i] * dw[1] + m[:, 2, i] * dw[2] for i in range(3))
+            o = tuple(o_loc[a:b, i, None] for i in range(3))
+            s = tuple(size[a:b, i, None] for i in range(3))
+            ts.append(_HIT[ty](o, d, s))
     if not ts:
-        t_all = jnp.full((1, p), _INF)
-    else:
-        t_all = jnp.concatenate(ts, 0)  # [Gv, P]
+        rgb = jnp.zeros((cam.height, cam.width, 3), jnp.uint8)
+        return rgb, jnp.full((cam.height, cam.width), cam.zfar), jnp.full((cam.height, cam.width), -1, jnp.int32)
+    t_all = jnp.concatenate(ts, 0)  # [Gv, P]
     k = jnp.argmin(t_all, 0)
-    t = jnp.take_along_axis(t_all, k[None], 0)[0]
+    t = jnp.min(t_all, 0)
     hit = t < _INF / 2
-    seg = jnp.where(hit, ids[k] if len(cam.geom_ids) else -1, -1)
-    depth = jnp.where(hit, t, cam.zfar)
-    gtype = jnp.asarray(np.concatenate([np.full(b - a, ty) for ty, a, b in cam.groups]).astype(np.int32))
-    q = o_loc[k] + t[:, None] * d_loc[k, jnp.arange(p)]
-    n_loc = _normal(gtype[k], jnp.where(hit[:, None], q, 0.0), size[k])
-    n_world = jnp.einsum("pij,pj->pi", mat[k], n_loc)
-    view = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
-    n_world = jnp.where(jnp.sum(n_world * view, -1, keepdims=True) > 0, -n_world, n_world)
-    shade = 0.1 + 0.4 * jnp.abs(jnp.sum(n_world * view, -1))  # headlight: ambient + diffuse
+    gtype = np.concatenate([np.full(b - a, ty) for ty, a, b in cam.groups]).astype(np.float32)
+    # What the shading needs of the nearest geom, per pixel: its rotation, the ray origin in its frame, its size,
+    # colour, type and id.
+    table = jnp.concatenate(
+        [mat.reshape(n_geoms, 9), o_loc, size, jnp.asarray(np.c_[cam.rgb, gtype, cam.geom_ids])], 1).T
+    row = _pick(k, table)  # [20, P]
+    rot = [[row[3 * j + i] for i in range(3)] for j in range(3)]  # rot[j][i] = mat[k][j, i]
+    d_loc = tuple(rot[0][i] * dw[0] + rot[1][i] * dw[1] + rot[2][i] * dw[2] for i in range(3))
+    q = tuple(jnp.where(hit, row[9 + i] + t * d_loc[i], 0.0) for i in range(3))
+    n_loc = _normal(row[18].astype(jnp.int32), q, tuple(row[12 + i] for i in range(3)))
+    n_world = [_dot(rot[i], n_loc) for i in range(3)]
+    norm = jnp.sqrt(_dot(dw, dw))
+    view = tuple(x / norm for x in dw)
+    n_world = [jnp.where(_dot(n_world, view) > 0, -x, x) for x in n_world]
+    shade = 0.1 + 0.4 * jnp.abs(_dot(n_world, view))  # headlight: ambient + diffuse
     for li in range(cam.lights.shape[0]):
-        ldir = jnp.asarray(cam.lights[li]) / np.linalg.norm(cam.lights[li])
-        shade = shade + cam.diffuse[li] * jnp.maximum(0.0, -jnp.sum(n_world * ldir, -1))
-    rgb = jnp.asarray(cam.rgb)[k] * jnp.clip(shade, 0.0, 1.0)[:, None]
-    rgb = jnp.where(hit[:, None], rgb, 0.0)
+        ldir = cam.lights[li] / np.linalg.norm(cam.lights[li])
+        shade = shade + cam.diffuse[li] * jnp.maximum(0.0, -_dot(n_world, ldir))
+    shade = jnp.clip(shade, 0.0, 1.0)
+    rgb = jnp.stack([jnp.where(hit, row[15 + i] * shade, 0.0) for i in range(3)], -1)
     rgb = jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)
+    seg = jnp.where(hit, row[19].astype(jnp.int32), -1)
+    depth = jnp.where(hit, t, cam.zfar)
     hw = (cam.height, cam.width)
-    return rgb.reshape(hw + (3,)), depth.reshape(hw), seg.reshape(hw).astype(jnp.int32)
+    return rgb.reshape(hw + (3,)), depth.reshape(hw), seg.reshape(hw)
 
 
 def render_data(cam: Camera, data) -> tuple[jax.Array, jax.Array, jax.Array]:
