@@ -240,11 +240,14 @@ def render(cam: Camera, geom_xpos: jax.Array, geom_xmat: jax.Array, cam_xpos: ja
     ids = jnp.asarray(cam.geom_ids)
     n_geoms, p = len(cam.geom_ids), cam.rays.shape[0]
     origin = cam_xpos[cam.cam_id]
-    dirs = jnp.asarray(cam.rays) @ cam_xmat[cam.cam_id].T  # float32[P, 3], world
+    # Full float32 in the two small products: a GPU's default takes TF32 (a 10-bit mantissa) for them, which moved
+    # silhouettes by a pixel and depth by millimetres on an H200.
+    hi = jax.lax.Precision.HIGHEST
+    dirs = jnp.matmul(jnp.asarray(cam.rays), cam_xmat[cam.cam_id].T, precision=hi)  # float32[P, 3], world
     dw = tuple(dirs[:, j] for j in range(3))
     pos = geom_xpos[ids]  # [Gv, 3]
     mat = geom_xmat[ids]  # [Gv, 3, 3]
-    o_loc = jnp.einsum("gji,gj->gi", mat, origin[None] - pos)  # [Gv, 3]
+    o_loc = jnp.einsum("gji,gj->gi", mat, origin[None] - pos, precision=hi)  # [Gv, 3]
     size = jnp.asarray(cam.size)
     ts = []
     for ty, a, b in cam.groups:
