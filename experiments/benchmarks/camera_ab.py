@@ -91,7 +91,8 @@ def main(argv=None):
         out, r_new = timed(camera, env, size, a, "default")
         diff = [int((x != y).sum()) for x, y in zip(out, ref)]
         rows.append((size, batch, r_old, r_new, diff, ref[1].size))
-        print(f"{size}x{size} batch {batch}: {args.rev} {r_old:,.0f} frames/s, this {r_new:,.0f} ({r_new / r_old:.1f}x); "
+        print(f"{size}x{size} batch {batch}: {args.rev} {r_old:,.0f} frames/s, this {r_new:,.0f} "
+              f"({r_new / r_old:.1f}x); "
               f"differing rgb/depth/seg elements {diff[0]}/{diff[1]}/{diff[2]}", flush=True)
     print(f"| camera | batch | {args.rev}, frames/s | this commit, frames/s | speed-up | differing rgb / depth / seg |")
     print("|---|---:|---:|---:|---:|---|")

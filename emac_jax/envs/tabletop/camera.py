@@ -238,10 +238,10 @@ def render(cam: Camera, geom_xpos: jax.Array, geom_xmat: jax.Array, cam_xpos: ja
       seg int32[H, W] (geom id, -1 for background).
     """
     ids = jnp.asarray(cam.geom_ids)
-    n_geoms, p = len(cam.geom_ids), cam.rays.shape[0]
+    n_geoms = len(cam.geom_ids)
     origin = cam_xpos[cam.cam_id]
-    # Full float32 in the two small products: a GPU's default takes TF32 (a 10-bit mantissa) for them, which moved
-    # silhouettes by a pixel and depth by millimetres on an H200.
+    # Full float32 in the two small products: a GPU's default takes TF32 (a 10-bit mantissa) for them, which
+    # flipped silhouette pixels and changed depth in half the pixels on an H200 (experiments/results/tabletop.md).
     hi = jax.lax.Precision.HIGHEST
     dirs = jnp.matmul(jnp.asarray(cam.rays), cam_xmat[cam.cam_id].T, precision=hi)  # float32[P, 3], world
     dw = tuple(dirs[:, j] for j in range(3))

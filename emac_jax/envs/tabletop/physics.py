@@ -49,8 +49,10 @@ def object_mat(data: mjx.Data, info: SceneInfo) -> jax.Array:
 
 
 def object_extent(data: mjx.Data, info: SceneInfo) -> jax.Array:
-    """float32[N, 3]: world-axis half extents of each object's (rotated) collision box."""
-    return jnp.einsum("nij,nj->ni", jnp.abs(object_mat(data, info)), jnp.asarray(info.obj_half))
+    """float32[N, 3]: world-axis half extents of each object's (rotated) collision box (full float32 on a GPU too,
+    whose default matmul precision is TF32)."""
+    return jnp.einsum("nij,nj->ni", jnp.abs(object_mat(data, info)), jnp.asarray(info.obj_half),
+                      precision=jax.lax.Precision.HIGHEST)
 
 
 def tip_pos(data: mjx.Data, info: SceneInfo) -> jax.Array:

@@ -328,7 +328,8 @@ def succeeded(p0: jax.Array, cont0: jax.Array, after: mjx.Data, info: SceneInfo,
     reg = jnp.clip(jnp.floor((p1[a, 0] + TABLE_X) / (2 * TABLE_X / 3)), 0, 2)
     dxy = jnp.linalg.norm(p1[a, :2] - p1[b, :2])
     corner = jnp.asarray(_CORNER_XY)[jnp.clip(b, 0, 3)]
-    disp = jnp.dot(p1[a, :2] - p0[a, :2], jnp.asarray(_DIR_XY)[jnp.clip(b, 0, 3)])
+    disp = jnp.dot(p1[a, :2] - p0[a, :2], jnp.asarray(_DIR_XY)[jnp.clip(b, 0, 3)],
+                   precision=jax.lax.Precision.HIGHEST)
     opening = physics.drawer_opening(after, info)
     up = physics.upright(after, info)
     near_lim = jnp.max(ext1[a, :2]) + jnp.max(ext1[b, :2]) + 0.06
