@@ -130,6 +130,11 @@ def _dot(u, v):
     return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
 
 
+def _rotate_back(rot, v):
+    """R^T v for a rotation held as rows of entries, rot[j][i] = R[j, i]: a world vector in the frame of R."""
+    return tuple(rot[0][i] * v[0] + rot[1][i] * v[1] + rot[2][i] * v[2] for i in range(3))
+
+
 def _hit_plane(o, d, s):
     t = -o[2] / _nonzero(d[2])
     ok = (t > 1e-6) & (o[2] > 0)  # drawn from its front side only
@@ -252,8 +257,7 @@ def render(cam: Camera, geom_xpos: jax.Array, geom_xmat: jax.Array, cam_xpos: ja
     ts = []
     for ty, a, b in cam.groups:
         if b > a:
-            m = mat[a:b, :, :, None]  # the ray directions in each geom's frame: d_i = sum_j mat[j, i] dw_j
-            d = tuple(m[:, 0, i] * dw[0] + m[:, 1, i] * dw[1] + m[:, 2, i] * dw[2] for i in range(3))
+            d = _rotate_back([[mat[a:b, j, i, None] for i in range(3)] for j in range(3)], dw)  # in each geom's frame
             o = tuple(o_loc[a:b, i, None] for i in range(3))
             s = tuple(size[a:b, i, None] for i in range(3))
             ts.append(_HIT[ty](o, d, s))
@@ -271,7 +275,7 @@ def render(cam: Camera, geom_xpos: jax.Array, geom_xmat: jax.Array, cam_xpos: ja
         [mat.reshape(n_geoms, 9), o_loc, size, jnp.asarray(np.c_[cam.rgb, gtype, cam.geom_ids])], 1).T
     row = _pick(k, table)  # [20, P]
     rot = [[row[3 * j + i] for i in range(3)] for j in range(3)]  # rot[j][i] = mat[k][j, i]
-    d_loc = tuple(rot[0][i] * dw[0] + rot[1][i] * dw[1] + rot[2][i] * dw[2] for i in range(3))
+    d_loc = _rotate_back(rot, dw)
     q = tuple(jnp.where(hit, row[9 + i] + t * d_loc[i], 0.0) for i in range(3))
     n_loc = _normal(row[18].astype(jnp.int32), q, tuple(row[12 + i] for i in range(3)))
     n_world = [_dot(rot[i], n_loc) for i in range(3)]
