@@ -184,6 +184,11 @@ def alfworld(args, workdir: pathlib.Path) -> list[dict]:
     first, second = trials
     print(f"[alfworld] retrospection: failed {first['failed']}, verified replans {first['verified']}; LoRA "
           f"{first['lora']} ({time.time() - t1:.0f}s for both trials)", flush=True)
+    for name in games.evals:  # does a game's verified replan carry over to its second trial?
+        v, w1, w2 = first["verified_games"][name], first["won"][name], second["won"][name]
+        print(f"[alfworld] {name}: {int(v.sum())} games with a verified replan, {int(w2[v].sum())} of them won in "
+              f"trial 2; of the {int((~w1 & ~v).sum())} other failed games {int(w2[~w1 & ~v].sum())} won; of the "
+              f"{int(w1.sum())} won in trial 1 {int(w2[w1].sum())} won again", flush=True)
     rows = []
     for name, gs in games.evals.items():
         types = np.asarray(alf.task_types(gs))

@@ -367,6 +367,7 @@ def test_text_expert_trials_feed_each_games_verified_replan_back_to_that_game(ga
         np.testing.assert_array_equal(second["won"][k], want[k])
         np.testing.assert_array_equal(second["steps"][k], np.where(want[k], 3, 5))  # lost episodes count T
         assert first["failed"][k] == len(want[k]) and first["verified"][k] == int(want[k].sum())
+        np.testing.assert_array_equal(first["verified_games"][k], want[k])  # per game, in the set's order
     assert first["lora"] == {"lora/loss": 1.0} and "failed" not in second
     (toks, weight, steps), = rounds
     np.testing.assert_array_equal(toks, np.concatenate([codes["valid_seen"], codes["generated"]]))

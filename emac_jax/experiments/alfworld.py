@@ -235,8 +235,8 @@ def text_expert_trials(config, envs, models, lm_params, games: Games, *, trials:
     `text_noise`: the rate of random token replacement in what the expert reads (the robustness figure).
 
     Returns one dict per trial: `results` ({set}/{column} as `evaluate_text_expert`), `won` and `steps`
-    ({set: per-game arrays}), and for every trial but the last `failed` / `verified` (replans per set) and
-    `lora` (the round's last metrics)."""
+    ({set: per-game arrays}), and for every trial but the last `failed` / `verified` (replans per set),
+    `verified_games` ({set: bool per game, its replan won}) and `lora` (the round's last metrics)."""
     from tqdm.auto import tqdm
 
     from emac_jax import lora
@@ -287,6 +287,8 @@ def text_expert_trials(config, envs, models, lm_params, games: Games, *, trials:
         if not last:
             rec["failed"] = {n: sum(int(r.failed.sum()) for r in rs) for n, rs in retros.items()}
             rec["verified"] = {n: sum(int(r.verified.sum()) for r in rs) for n, rs in retros.items()}
+            rec["verified_games"] = {n: np.concatenate([np.asarray(r.verified, bool) for r in rs]) if rs
+                                     else np.zeros(0, bool) for n, rs in retros.items()}
             rec["lora"] = {}
             if lora_steps:
                 every = [r for rs in retros.values() for r in rs]
