@@ -286,9 +286,9 @@ def text_expert_trials(config, envs, models, lm_params, games: Games, *, trials:
             rec["results"].update({f"{name}/{k}": v for k, v in per_type(task_types(gs), won, steps).items()})
         if not last:
             rec["failed"] = {n: sum(int(r.failed.sum()) for r in rs) for n, rs in retros.items()}
-            rec["verified"] = {n: sum(int(r.verified.sum()) for r in rs) for n, rs in retros.items()}
             rec["verified_games"] = {n: np.concatenate([np.asarray(r.verified, bool) for r in rs]) if rs
                                      else np.zeros(0, bool) for n, rs in retros.items()}
+            rec["verified"] = {n: int(v.sum()) for n, v in rec["verified_games"].items()}
             rec["lora"] = {}
             if lora_steps:
                 every = [r for rs in retros.values() for r in rs]
