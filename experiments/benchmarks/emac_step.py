@@ -44,11 +44,16 @@ def _block(tree):
     return jax.block_until_ready(tree)
 
 
-def time_iterations(step, state, key, iters: int):
-    """(first call seconds (compile + run), median seconds per later iteration, final state, metrics)."""
-    t = time.perf_counter()
-    state, m = _block(step(state, jax.random.fold_in(key, 0)))
-    first = time.perf_counter() - t
+def time_iterations(step, state, key, iters: int, warmup: bool = True):
+    """(first call seconds (compile + run), median seconds per later iteration, final state, metrics).
+
+    With `warmup=False` (the step has been called before, so it is compiled) the first call is skipped and timed as
+    0: on a GPU one host-loop iteration at 64 environments takes most of a minute."""
+    first = 0.0
+    if warmup:
+        t = time.perf_counter()
+        state, m = _block(step(state, jax.random.fold_in(key, 0)))
+        first = time.perf_counter() - t
     times = []
     for i in range(1, iters + 1):
         t = time.perf_counter()
@@ -119,6 +124,8 @@ def main(argv=None):
     setting = dict(SETTINGS[name])
     if args.num_envs < 0:
         ap.error(f"--num-envs must be positive; got {args.num_envs}")
+    if args.iters < 1:
+        ap.error(f"--iters must be 1 or more timed iterations; got {args.iters}")
     if args.pieces < 0:
         ap.error(f"--pieces must be a count of iterations, 0 or more; got {args.pieces}")
     setting["num_envs"] = args.num_envs or setting["num_envs"]
@@ -155,7 +162,7 @@ def main(argv=None):
 
     rows = {}
     for label, step in (("fused", fused), ("host loop", host)):
-        _, sec, _, m = time_iterations(step, state0, key, args.iters)
+        _, sec, _, m = time_iterations(step, state0, key, args.iters, warmup=False)  # called twice already
         skills = setting["num_envs"] * setting["horizon"]
         rows[label] = dict(seconds_per_iteration=sec, iterations_per_s=1.0 / sec, skills_per_s=skills / sec,
                            physics_steps_per_s=skills * physics_per_skill / sec)
