@@ -98,6 +98,8 @@ def main(argv=None):
             ap.error(f"--variants: unknown variant {v!r}; choose from {', '.join(VARIANTS)}")
     if min(args.iters, args.rounds, args.sim_steps) < 1:
         ap.error("--iters, --rounds and --sim-steps must be 1 or more")
+    if not args.kick > 0:
+        ap.error(f"--kick is the largest random object speed in m/s and must be positive; got {args.kick}")
 
     env = tabletop.make(args.domain)
     n = env.config.n_substeps
