@@ -44,22 +44,16 @@ def _block(tree):
     return jax.block_until_ready(tree)
 
 
-def time_iterations(step, state, key, iters: int, warmup: bool = True):
-    """(first call seconds (compile + run), median seconds per later iteration, final state, metrics).
-
-    With `warmup=False` (the step has been called before, so it is compiled) the first call is skipped and timed as
-    0: on a GPU one host-loop iteration at 64 environments takes most of a minute."""
-    first = 0.0
-    if warmup:
-        t = time.perf_counter()
-        state, m = _block(step(state, jax.random.fold_in(key, 0)))
-        first = time.perf_counter() - t
+def median_seconds(step, state, key, iters: int) -> float:
+    """Median seconds per iteration over `iters` chained iterations of `step`, which must have been called before
+    (compiled): main has run each driver twice by then, and on a GPU a warm-up call of the host loop at 64
+    environments would cost most of a minute more."""
     times = []
     for i in range(1, iters + 1):
         t = time.perf_counter()
-        state, m = _block(step(state, jax.random.fold_in(key, i)))
+        state, _ = _block(step(state, jax.random.fold_in(key, i)))
         times.append(time.perf_counter() - t)
-    return first, float(np.median(times)), state, jax.device_get(m)
+    return float(np.median(times))
 
 
 def check_same_run(fused, host, state, key):
@@ -162,7 +156,7 @@ def main(argv=None):
 
     rows = {}
     for label, step in (("fused", fused), ("host loop", host)):
-        _, sec, _, m = time_iterations(step, state0, key, args.iters, warmup=False)  # called twice already
+        sec = median_seconds(step, state0, key, args.iters)  # each driver has run twice already
         skills = setting["num_envs"] * setting["horizon"]
         rows[label] = dict(seconds_per_iteration=sec, iterations_per_s=1.0 / sec, skills_per_s=skills / sec,
                            physics_steps_per_s=skills * physics_per_skill / sec)

@@ -104,18 +104,20 @@ def main(argv=None):
     env = tabletop.make(args.domain)
     n = env.config.n_substeps
     obj = np.asarray(env.info.obj_body)
-    d0 = jax.jit(env.reset)(jax.random.PRNGKey(0)).pipeline_state
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); scene {args.domain}: nv "
-          f"{env.mj_model.nv}, {len(obj)} objects, {d0._impl.contact.dist.shape[0]} contacts, "
-          f"{d0._impl.efc_J.shape[0]} constraint rows; solver {env.mj_model.opt.solver} with "
-          f"{env.mj_model.opt.iterations} iterations; {n} physics steps per env step", flush=True)
+    reset = jax.jit(jax.vmap(env.reset))
 
     # Dynamics figures, at a fixed batch of 64 start states (the same for every variant).
     dyn_batch = 64
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), dyn_batch)).pipeline_state
+    states = reset(jax.random.split(jax.random.PRNGKey(1), dyn_batch)).pipeline_state
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); scene {args.domain}: nv "
+          f"{env.mj_model.nv}, {len(obj)} objects, {states._impl.contact.dist.shape[1]} contacts, "
+          f"{states._impl.efc_J.shape[1]} constraint rows; solver {env.mj_model.opt.solver} with "
+          f"{env.mj_model.opt.iterations} iterations; {n} physics steps per env step", flush=True)
     kick = jax.random.uniform(jax.random.PRNGKey(2), (dyn_batch, len(obj), 3), minval=-args.kick, maxval=args.kick)
-    qvel_adr = np.asarray(env.info.obj_dadr)
-    kicked = states.replace(qvel=states.qvel.at[:, qvel_adr[:, None] + np.arange(3)].set(kick))
+    lin_vel = np.asarray(env.info.obj_dadr)[:, None] + np.arange(3)  # each object's linear velocity in qvel
+    kicked_by = lambda v: states.replace(qvel=states.qvel.at[:, lin_vel].set(v))  # noqa: E731
+    kicked = kicked_by(kick)
+    timing_starts = [reset(jax.random.split(jax.random.PRNGKey(0), b)).pipeline_state for b in batches]
     calls = max(args.sim_steps // n, 1)  # the dynamics run calls * n physics steps
     results, steps, starts, base_end, floor = [], [], [], None, None
     for name in names:
@@ -135,8 +137,7 @@ def main(argv=None):
         end = pos(kicked)
         if base_end is None:  # base: also the chaos floor, the same kick made larger by one part in a million
             base_end = end
-            nudged = states.replace(qvel=states.qvel.at[:, qvel_adr[:, None] + np.arange(3)].set(kick * (1 + 1e-6)))
-            gap = jnp.linalg.norm(pos(nudged) - base_end, axis=-1)
+            gap = jnp.linalg.norm(pos(kicked_by(kick * (1 + 1e-6))) - base_end, axis=-1)
             floor = dict(max_mm=float(jnp.max(gap)) * 1e3, mean_mm=float(jnp.mean(gap)) * 1e3)
         gap = jnp.linalg.norm(end - base_end, axis=-1)
         row = dict(variant=name, rest_drift_mm=drift * 1e3, kicked_max_mm=float(jnp.max(gap)) * 1e3,
@@ -145,8 +146,7 @@ def main(argv=None):
               f"mean {row['kicked_mean_mm']:.3f} mm", flush=True)
         results.append(row)
         steps.append(step)
-        starts.append([to_variant(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
-                                  .pipeline_state) for b in batches])
+        starts.append([to_variant(d) for d in timing_starts])
         jax.block_until_ready(step(starts[-1][0]))  # compiled before any timing starts
 
     # Speed: the rounds go over every variant in turn, so a machine that slows down or speeds up part of the way
