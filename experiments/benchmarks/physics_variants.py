@@ -16,7 +16,9 @@ moves the dynamics away from `base`, from the same start states (`reset`'s scene
 
 Variants: base, cg (conjugate gradient instead of Newton), it2 / it1 (2 or 1 solver iterations instead of 4),
 elliptic (elliptic friction cones: 3 rows per contact instead of the pyramid's 4), sparse (sparse Jacobian)
-and noeq (equality constraints off: the grasp welds; a bound on what their rows cost, not a usable scene). The
+noeq (equality constraints off: the grasp welds; a bound on what their rows cost, not a usable scene) and warp
+(the same model under MJX's MuJoCo Warp implementation, `mjx.put_model(m, impl="warp")`: needs the `warp-lang`
+package, which `pip install warp-lang` adds; its own collision pipeline, without `max_geom_pairs`). The
 scene's constraint rows (efc) and contacts are printed first. (Contacts off is not offered: that variant's step
 did not return on this CPU within 10 minutes.)
 """
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import json
 import time
 
@@ -44,7 +47,9 @@ VARIANTS = {
     "elliptic": lambda m: setattr(m.opt, "cone", mujoco.mjtCone.mjCONE_ELLIPTIC),
     "sparse": lambda m: setattr(m.opt, "jacobian", mujoco.mjtJacobian.mjJAC_SPARSE),
     "noeq": lambda m: setattr(m.opt, "disableflags", m.opt.disableflags | mujoco.mjtDisableBit.mjDSBL_EQUALITY),
+    "warp": lambda m: None,  # the model as built, under MJX's Warp implementation (see `put_variant`)
 }
+WARP_CONTACTS_PER_WORLD = 96  # contact capacity per scene for `warp` (the TAMP scene touches about 40 at once)
 
 
 def variant_model(mj_model: mujoco.MjModel, name: str) -> mujoco.MjModel:
@@ -55,11 +60,30 @@ def variant_model(mj_model: mujoco.MjModel, name: str) -> mujoco.MjModel:
     return m
 
 
-def restate(mm, d):
-    """`d`'s state (positions, velocities, mocap, active welds) in data made for model `mm`, whose constraint arrays
-    may have another size (elliptic cones have 3 rows per contact, not 4), with `forward` run on it."""
-    fresh = mjx.make_data(mm).replace(qpos=d.qpos, qvel=d.qvel, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat,
-                                      eq_active=d.eq_active, ctrl=d.ctrl)
+def put_variant(mj_model: mujoco.MjModel, name: str):
+    """(the variant's MjModel, its MJX model): `warp` puts the model under MJX's Warp implementation."""
+    m = variant_model(mj_model, name)
+    if name != "warp":
+        return m, mjx.put_model(m)
+    from mujoco.mjx import warp as mjx_warp
+
+    if not mjx_warp.WARP_INSTALLED:
+        raise SystemExit("variant warp needs NVIDIA's warp-lang package (MJX's Warp implementation runs on it): "
+                         "pip install warp-lang, or leave warp out of --variants")
+    return m, mjx.put_model(m, impl="warp")
+
+
+def restate(m: mujoco.MjModel, mm, d, batch: int):
+    """`d`'s state (positions, velocities, mocap, active welds) in data made for model `mm` (a vmapped call over
+    `batch` scenes), whose constraint arrays may have another size (elliptic cones have 3 rows per contact, not 4)
+    or layout (Warp's), with `forward` run on it."""
+    if mm.impl == mjx.Impl.WARP:  # Warp's contact buffer is shared by all the scenes of the batch
+        n_con = WARP_CONTACTS_PER_WORLD
+        fresh = mjx.make_data(m, impl="warp", naconmax=batch * n_con, njmax=4 * n_con + 6 * m.neq)
+    else:
+        fresh = mjx.make_data(mm)
+    fresh = fresh.replace(qpos=d.qpos, qvel=d.qvel, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat,
+                          eq_active=d.eq_active, ctrl=d.ctrl)
     return mjx.forward(mm, fresh)
 
 
@@ -121,14 +145,14 @@ def main(argv=None):
     calls = max(args.sim_steps // n, 1)  # the dynamics run calls * n physics steps
     results, steps, starts, base_end, floor = [], [], [], None, None
     for name in names:
-        mm = mjx.put_model(variant_model(env.mj_model, name))
+        m, mm = put_variant(env.mj_model, name)
         # One program per variant for both figures: n_substeps physics steps (what `tabletop.py` times as raw
         # `mjx.step`), called again and again from the host for the dynamics (cheaper than compiling a long scan).
         step = jax.jit(jax.vmap(lambda d: jax.lax.scan(lambda d, _: (mjx.step(mm, d), None), d, None, length=n)[0]))
-        to_variant = jax.jit(jax.vmap(lambda d: restate(mm, d)))
+        to_variant = {b: jax.jit(jax.vmap(functools.partial(restate, m, mm, batch=b))) for b in {dyn_batch, *batches}}
 
         def pos(d):
-            d = to_variant(d)
+            d = to_variant[dyn_batch](d)
             for _ in range(calls):
                 d = step(d)
             return d.xpos[:, obj]
@@ -146,7 +170,7 @@ def main(argv=None):
               f"mean {row['kicked_mean_mm']:.3f} mm", flush=True)
         results.append(row)
         steps.append(step)
-        starts.append([to_variant(d) for d in timing_starts])
+        starts.append([to_variant[b](d) for b, d in zip(batches, timing_starts)])
         jax.block_until_ready(step(starts[-1][0]))  # compiled before any timing starts
 
     # Speed: the rounds go over every variant in turn, so a machine that slows down or speeds up part of the way
