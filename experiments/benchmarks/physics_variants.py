@@ -63,14 +63,13 @@ def variant_model(mj_model: mujoco.MjModel, name: str) -> mujoco.MjModel:
 def put_variant(mj_model: mujoco.MjModel, name: str):
     """(the variant's MjModel, its MJX model): `warp` puts the model under MJX's Warp implementation."""
     m = variant_model(mj_model, name)
-    if name != "warp":
-        return m, mjx.put_model(m)
+    return m, mjx.put_model(m, impl="warp" if name == "warp" else None)
+
+
+def warp_installed() -> bool:
     from mujoco.mjx import warp as mjx_warp
 
-    if not mjx_warp.WARP_INSTALLED:
-        raise SystemExit("variant warp needs NVIDIA's warp-lang package (MJX's Warp implementation runs on it): "
-                         "pip install warp-lang, or leave warp out of --variants")
-    return m, mjx.put_model(m, impl="warp")
+    return mjx_warp.WARP_INSTALLED
 
 
 def restate(m: mujoco.MjModel, mm, d, batch: int):
@@ -120,6 +119,9 @@ def main(argv=None):
     for v in names:
         if v not in VARIANTS:
             ap.error(f"--variants: unknown variant {v!r}; choose from {', '.join(VARIANTS)}")
+    if "warp" in names and not warp_installed():
+        ap.error("--variants: warp needs NVIDIA's warp-lang package (MJX's Warp implementation runs on it): "
+                 "pip install warp-lang, or leave warp out")
     if min(args.iters, args.rounds, args.sim_steps) < 1:
         ap.error("--iters, --rounds and --sim-steps must be 1 or more")
     if not args.kick > 0:
