@@ -49,7 +49,7 @@ VARIANTS = {
     "noeq": lambda m: setattr(m.opt, "disableflags", m.opt.disableflags | mujoco.mjtDisableBit.mjDSBL_EQUALITY),
     "warp": lambda m: None,  # the model as built, under MJX's Warp implementation (see `put_variant`)
 }
-WARP_CONTACTS_PER_WORLD = 96  # contact capacity per scene for `warp` (the TAMP scene touches about 40 at once)
+WARP_CONTACTS_PER_WORLD = 96  # contact capacity per scene for `warp` (64 reset TAMP scenes had 28 each on average)
 
 
 def variant_model(mj_model: mujoco.MjModel, name: str) -> mujoco.MjModel:
