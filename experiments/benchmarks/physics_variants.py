@@ -15,7 +15,7 @@ moves the dynamics away from `base`, from the same start states (`reset`'s scene
     largest and the mean distance of an object from where `base` put it.
 
 Variants: base, cg (conjugate gradient instead of Newton), it2 / it1 (2 or 1 solver iterations instead of 4),
-elliptic (elliptic friction cones: 3 rows per contact instead of the pyramid's 4), sparse (sparse Jacobian)
+elliptic (elliptic friction cones: 3 rows per contact instead of the pyramid's 4), sparse (sparse Jacobian),
 noeq (equality constraints off: the grasp welds; a bound on what their rows cost, not a usable scene) and warp
 (the same model under MJX's MuJoCo Warp implementation, `mjx.put_model(m, impl="warp")`: needs the `warp-lang`
 package, which `pip install warp-lang` adds; its own collision pipeline, without `max_geom_pairs`). The
@@ -29,7 +29,8 @@ import argparse
 import copy
 import functools
 import json
-import time
+import os
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +38,10 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from emac_jax.envs import tabletop
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from tabletop import seconds_per_call  # noqa: E402  (the sibling benchmark's timer)
+
+from emac_jax.envs import tabletop  # noqa: E402
 
 VARIANTS = {
     "base": lambda m: None,
@@ -84,16 +88,6 @@ def restate(m: mujoco.MjModel, mm, d, batch: int):
     fresh = fresh.replace(qpos=d.qpos, qvel=d.qvel, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat,
                           eq_active=d.eq_active, ctrl=d.ctrl)
     return mjx.forward(mm, fresh)
-
-
-def _seconds(fn, x, iters: int) -> float:
-    """Seconds per call of `fn`, chained `iters` times from `x` (compiled before)."""
-    y = x
-    t = time.perf_counter()
-    for _ in range(iters):
-        y = fn(y)
-    jax.block_until_ready(y)
-    return (time.perf_counter() - t) / iters
 
 
 def main(argv=None):
@@ -181,7 +175,7 @@ def main(argv=None):
     for r in range(args.rounds):
         for i, name in enumerate(names):
             for j, b in enumerate(batches):
-                best[i][j] = min(best[i][j], _seconds(steps[i], starts[i][j], args.iters))
+                best[i][j] = min(best[i][j], seconds_per_call(steps[i], starts[i][j], args.iters))
         print(f"round {r + 1} of {args.rounds}: " + ", ".join(
             f"{name} {batches[0] * n / best[i][0]:,.0f}" for i, name in enumerate(names)) +
             f" physics steps/s at batch {batches[0]} (best so far)", flush=True)

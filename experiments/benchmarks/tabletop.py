@@ -27,7 +27,8 @@ from emac_jax.envs import tabletop  # noqa: E402
 from emac_jax.envs.tabletop import camera, experts, layout  # noqa: E402
 
 
-def _time(fn, x, iters):
+def seconds_per_call(fn, x, iters):
+    """Seconds per call of `fn`, chained `iters` times after one untimed call from `x` (which compiles it)."""
     y = fn(x)
     jax.block_until_ready(y)
     t = time.perf_counter()
@@ -53,8 +54,8 @@ def physics_rate(domain: str, batch: int, iters: int):
     # Alternate the two and keep the best of 3 rounds each (the machine may be shared).
     dt_env = dt_raw = float("inf")
     for _ in range(3):
-        dt_env = min(dt_env, _time(lambda s: env_step(s, act), state, iters))
-        dt_raw = min(dt_raw, _time(raw_step, state.pipeline_state, iters))
+        dt_env = min(dt_env, seconds_per_call(lambda s: env_step(s, act), state, iters))
+        dt_raw = min(dt_raw, seconds_per_call(raw_step, state.pipeline_state, iters))
     env_rate, raw_rate = batch * n / dt_env, batch * n / dt_raw
     print(f"[{domain}] batch {batch}: env {env_rate:,.0f} physics steps/s, raw mjx.step {raw_rate:,.0f}/s, "
           f"overhead ratio {env_rate / raw_rate:.2f}", flush=True)
