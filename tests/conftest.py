@@ -31,6 +31,7 @@ LONGEST_FIRST = (
     "test_tabletop_ppo.py",  # Brax's PPO trainer
     "test_vlm.py",
     "test_tabletop_env.py",
+    "test_tabletop_warp.py",  # Warp's kernels compile on first use (~1 min with a cold cache)
     "test_readme.py",
     "test_decoder.py",
     "test_alfworld_replay.py",

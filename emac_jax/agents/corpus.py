@@ -53,6 +53,7 @@ from emac_jax.agents import textworld as tw
 from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import MemoryEntries
 from emac_jax.agents.tokens import push_history
+from emac_jax.envs.core import select
 
 __all__ = ["Corpus", "KINDS", "AGENT_KIND", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus",
            "tamp_corpus", "alfworld_corpus", "alfworld_plan", "CORPUS_DOMAINS"]
@@ -329,7 +330,7 @@ def _episode(senv, world: tw.TextWorld, spec: ex.ExpertSpec, key, num_steps: int
         r, v = replan_row(nxt.obs, nxt.pipeline_state, task, act, t, start_of(state))
         out.append(r), ok.append(failed & v & (nxt.done == 0)), kinds.append(jnp.int32(2))
         new_hist = push_history(hist, hlen, ct[act])
-        state, hist, hlen = jax.tree.map(lambda a, b: jnp.where(live, a, b), (nxt, *new_hist), (state, hist, hlen))
+        state, hist, hlen = select(live, (nxt, *new_hist), (state, hist, hlen))
         stack = lambda *xs: jnp.stack(xs)  # noqa: E731
         return (state, hist, hlen), (jax.tree.map(stack, *out), jnp.stack(ok), jnp.stack(kinds), agree)
 

@@ -53,7 +53,7 @@ from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import Memory, MemoryEntries, push
 from emac_jax.agents.tokens import TokenSpace, fallback_candidates, history_pieces, pack, push_history
 from emac_jax.envs.alfworld.noise import replace_tokens
-from emac_jax.envs.core import Observation
+from emac_jax.envs.core import Observation, select
 from emac_jax.lora import with_lora
 from emac_jax.nn.decoder import DecoderLM
 from emac_jax.nn.generate import beam_search, lm_prefill, sample
@@ -317,10 +317,6 @@ class Trajectory:
     matched: jax.Array
 
 
-def _select(pred, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
-
-
 def run_expert(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env_step: Callable,
                state0, memory_entries, key, num_steps: int, *, commands_fn: Callable | None = None,
                temperature: float = 0.0, text_noise=None) -> Trajectory:
@@ -343,8 +339,8 @@ def run_expert(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
         live = (state.done == 0) & ~won
         won = won | (live & nxt.metrics[world.success_key].astype(bool))
         ok = nxt.info[world.ok_key].astype(bool)
-        state = _select(live, nxt, state)
-        hist = _select(live, push_history(*hist, toks), hist)
+        state = select(live, nxt, state)
+        hist = select(live, push_history(*hist, toks), hist)
         return (state, won, hist), (state, a, ok, live, matched)
 
     hist0 = (jnp.zeros((spec.history_len, world.max_command_len), jnp.int32), jnp.int32(0))
@@ -470,11 +466,11 @@ def _execute(model, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env
             on_plan = on_plan & present[i] & ok
             go = going & ~won & on_plan
         nxt = env_step(state, act)
-        state = _select(go, nxt, state)
+        state = select(go, nxt, state)
         won = won | (go & nxt.metrics[world.success_key].astype(bool))
         row, n = jnp.where(go, ct_i[act], 0), jnp.where(go, cl_i[act], 0)
         if spec.replan_closed:  # only the closed-loop prompts read the history
-            hist = _select(go, push_history(*hist, ct_i[act]), hist)
+            hist = select(go, push_history(*hist, ct_i[act]), hist)
         return (state, won, on_plan, go, hist), (row, n, go)
 
     init = (state0, jnp.bool_(False), jnp.bool_(True), jnp.bool_(True), hist0)

@@ -18,10 +18,27 @@ Batching is by `jax.vmap` (or Brax's `VmapWrapper`): every function here is writ
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 from brax.envs.base import State
 from flax import struct
+from mujoco import mjx
 
-__all__ = ["Observation", "State"]
+__all__ = ["Observation", "State", "select"]
+
+
+def select(pred: jax.Array, new, old):
+    """`new` where `pred`, else `old`, leaf by leaf over two pytrees of one structure (env states, `mjx.Data`).
+
+    `pred` is a bool[] (one environment, as under `vmap`) or broadcasts against every leaf. An `mjx.Data` inside
+    the trees merges by MJX's own `Data.where`: under MuJoCo Warp (`impl="warp"`) the contact and constraint
+    buffers are one array for the whole batch, not one per scene, so they are taken from `new` whole instead of
+    being selected per scene (a plain `jnp.where` would give them a batch axis that Warp rejects). Those buffers
+    are rebuilt by every physics step, so nothing that persists is lost.
+    """
+    def leaf(n, o):
+        return n.where(~pred, o) if isinstance(n, mjx.Data) else jnp.where(pred, n, o)
+
+    return jax.tree.map(leaf, new, old, is_leaf=lambda x: isinstance(x, mjx.Data))
 
 
 @struct.dataclass

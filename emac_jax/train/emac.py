@@ -50,6 +50,7 @@ from emac_jax.agents.memory import Memory, gather
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.agents.tokens import push_history
 from emac_jax.envs.alfworld import noise as noise_fns
+from emac_jax.envs.core import select
 from emac_jax.lora import LoraAdapters, lora_init
 from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.decoder import DecoderLM
@@ -61,11 +62,6 @@ __all__ = ["EmacState", "Hyper", "HYPER_KEYS", "emac_config", "validate_config",
            "HOST_LOOP_PARTS", "LOSSES"]
 
 LOSSES = ("dpo", "ce")
-
-
-def _where(pred, new, old):
-    """`new` where `pred` (a bool[] or a per-env bool), else `old`, leaf by leaf over two pytrees of one structure."""
-    return jax.tree.map(lambda x, y: jnp.where(pred, x, y), new, old)
 
 
 def emac_config(**overrides) -> ml_collections.ConfigDict:
@@ -315,7 +311,7 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
                                       pol.tokens_length(said))
         new_hist, new_hlen = push_history(hist, hlen, said)
         new_ehist = push_history(*ehist, ct[env_a])  # the expert reads the commands executed (ExpertSpec.history_len)
-        keep = lambda n, o: _where(live, n, o)  # noqa: E731
+        keep = lambda n, o: select(live, n, o)  # noqa: E731
         won = won | (live & e.won(nxt).astype(bool))
         rec = dict(pair=pair, live=live, action=env_a, ok=ok,
                    invalid=live & (a < 0), agree=live & (a == a_star), state=keep(nxt, s))
@@ -385,8 +381,8 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         updates = jax.tree.map(lambda u: u * update_scale, updates)
         train = optax.apply_updates(vstate.trainable, updates)
         anyv = jnp.any(valid)
-        new = vstate.replace(step=vstate.step + anyv.astype(jnp.int32), trainable=_where(anyv, train, vstate.trainable),
-                             opt_state=_where(anyv, opt, vstate.opt_state))
+        new = vstate.replace(step=vstate.step + anyv.astype(jnp.int32), trainable=select(anyv, train, vstate.trainable),
+                             opt_state=select(anyv, opt, vstate.opt_state))
         zero = jnp.zeros((), jnp.float32)
         return new, {"loss": loss, "rewards/accuracies": zero, "rewards/margins": zero,
                      "pairs/valid": jnp.sum(valid).astype(jnp.float32)}
@@ -424,7 +420,7 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         adapters2, opt2, m = ft_step(adapters, opt, batch, state.lm_params,
                                      update_scale=state.hyper.lora_lr_scale)
         anyv = jnp.sum(batch.weight) > 0
-        return _where(anyv, adapters2, adapters), _where(anyv, opt2, opt), m["lora/loss"]
+        return select(anyv, adapters2, adapters), select(anyv, opt2, opt), m["lora/loss"]
 
     def update_expert(state: EmacState, retro):
         batch = expert_batch(state, retro)

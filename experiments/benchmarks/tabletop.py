@@ -2,6 +2,7 @@
 
     python experiments/benchmarks/tabletop.py --quick          # this CPU, < 5 min
     python experiments/benchmarks/tabletop.py --batch 8192     # a GPU
+    python experiments/benchmarks/tabletop.py --batch 8192 --impl warp   # MJX on MuJoCo Warp (needs warp-lang)
 
 Figures: physics steps/s of the env's `step` against raw `mjx.step` on the same scene and batch (overhead
 ratio = env / raw), skill steps/s of the skill env, camera frames/s, the scripted experts' task success
@@ -38,8 +39,14 @@ def seconds_per_call(fn, x, iters):
     return (time.perf_counter() - t) / iters
 
 
-def physics_rate(domain: str, batch: int, iters: int):
-    env = tabletop.make(domain)
+def impl_config(impl: str, batch: int) -> dict:
+    """Env config keys for MJX implementation `impl` at `batch` vmapped scenes (Warp's contact buffer is shared by
+    the batch: 96 contacts per scene)."""
+    return dict(impl="warp", naconmax=96 * batch) if impl == "warp" else {}
+
+
+def physics_rate(domain: str, batch: int, iters: int, impl: str = "jax"):
+    env = tabletop.make(domain, **impl_config(impl, batch))
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     state = jax.jit(jax.vmap(env.reset))(keys)
     act = jnp.zeros((batch, 4))
@@ -57,7 +64,7 @@ def physics_rate(domain: str, batch: int, iters: int):
         dt_env = min(dt_env, seconds_per_call(lambda s: env_step(s, act), state, iters))
         dt_raw = min(dt_raw, seconds_per_call(raw_step, state.pipeline_state, iters))
     env_rate, raw_rate = batch * n / dt_env, batch * n / dt_raw
-    print(f"[{domain}] batch {batch}: env {env_rate:,.0f} physics steps/s, raw mjx.step {raw_rate:,.0f}/s, "
+    print(f"[{domain}] {impl}, batch {batch}: env {env_rate:,.0f} physics steps/s, raw mjx.step {raw_rate:,.0f}/s, "
           f"overhead ratio {env_rate / raw_rate:.2f}", flush=True)
     return env, state
 
@@ -76,8 +83,8 @@ def camera_rate(env, state, batch: int, size: int, iters: int):
     print(f"[camera] {size}x{size}, batch {batch}: {rate:,.0f} frames/s (RGB + depth + segmentation)")
 
 
-def skill_and_expert(domain: str, batch: int, episodes_rounds: int):
-    senv = tabletop.make_skill_env(domain)
+def skill_and_expert(domain: str, batch: int, episodes_rounds: int, impl: str = "jax"):
+    senv = tabletop.make_skill_env(domain, **impl_config(impl, batch))
     reset, step = jax.jit(jax.vmap(senv.reset)), jax.jit(jax.vmap(senv.step))
     policy = jax.jit(jax.vmap(lambda s: experts.expert_action(senv, s)))
     s = reset(jax.random.split(jax.random.PRNGKey(1), batch))
@@ -86,7 +93,7 @@ def skill_and_expert(domain: str, batch: int, episodes_rounds: int):
     t = time.perf_counter()
     jax.block_until_ready(step(s, a))
     dt = time.perf_counter() - t
-    print(f"[{domain}] skill env, batch {batch}: {batch / dt:,.1f} skill steps/s "
+    print(f"[{domain}] skill env ({impl}), batch {batch}: {batch / dt:,.1f} skill steps/s "
           f"({senv.config.skill.settle + 96} control steps x {senv.config.n_substeps} physics steps each)")
     fam_all, won_all = [], []
     for r in range(episodes_rounds):
@@ -147,22 +154,30 @@ def main():
     p.add_argument("--rounds", type=int, default=None, help="expert rounds of skill-batch episodes")
     p.add_argument("--domains", default=None, help="comma list for the skill/expert figures")
     p.add_argument("--no-iou", action="store_true")
+    p.add_argument("--impl", default="jax", choices=("jax", "warp"),
+                   help="MJX's implementation for the physics, skill and expert figures (warp needs warp-lang)")
     args = p.parse_args()
+    if args.impl == "warp":
+        try:
+            import warp
+        except ImportError:
+            p.error("--impl warp runs MJX on MuJoCo Warp, which needs NVIDIA's warp-lang: pip install -e '.[warp]'")
+        warp.config.quiet = True  # no line per loaded kernel
     batch = args.batch or (64 if args.quick else 1024)
     sbatch = args.skill_batch or (16 if args.quick else 256)
     rounds = args.rounds or (1 if args.quick else 4)
     domains = (args.domains or ("tamp" if args.quick else "tamp,push,manipulation")).split(",")
     print(f"devices: {jax.devices()}", flush=True)
-    env, state = physics_rate("tamp", batch, 5 if args.quick else 20)
+    env, state = physics_rate("tamp", batch, 5 if args.quick else 20, args.impl)
     camera_rate(env, state, batch, 64, 3 if args.quick else 20)
     if not args.quick:
         camera_rate(env, state, max(batch // 8, 1), 224, 5)
         for dom in ("push", "manipulation"):
-            physics_rate(dom, batch, 10)
+            physics_rate(dom, batch, 10, args.impl)
     if not args.no_iou:
         segmentation_iou(5 if args.quick else 20, 96)
     for dom in domains:
-        skill_and_expert(dom, sbatch, rounds)
+        skill_and_expert(dom, sbatch, rounds, args.impl)
 
 
 if __name__ == "__main__":

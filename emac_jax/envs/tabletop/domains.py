@@ -74,6 +74,12 @@ def default_config(domain: str) -> ml_collections.ConfigDict:
       upright_prob: probability that a can starts standing (else lying).
       in_bowl_prob, drawer_open_prob: manipulation only.
       n_substeps: physics steps per control step; action_scale: metres of tip motion per unit action.
+      impl: MJX's implementation: "jax" (the default) or "warp" (MuJoCo Warp through MJX, NVIDIA GPUs; needs the
+        `warp-lang` package: pip install "emac_jax[warp]"). Warp has its own collision pipeline: it collides every
+        object pair whose bounding volumes meet, so `max_geom_pairs` does not apply.
+      naconmax: warp only, required: the contact capacity of the whole vmapped batch (Warp's contact buffer is
+        shared by all scenes; MJX's `make_data(naconmax=...)`); 96 x the number of scenes is ample for these scenes.
+      njmax: warp only: constraint rows per scene (None: 4 per contact slot of a scene plus 6 per weld).
       reward: weights of the low-level reward terms (reach: -|tip - target top|; push: -|target - goal| in
         the plane; lift: target height above its start, clipped at 0.1 m; success: bonus when the target is
         within `goal_tol` of the goal).
@@ -91,6 +97,9 @@ def default_config(domain: str) -> ml_collections.ConfigDict:
     cfg.in_bowl_prob = 0.0 if (tamp or push) else 0.3
     cfg.drawer_open_prob = 0.0 if (tamp or push) else 0.5
     cfg.n_substeps = 2
+    cfg.impl = "jax"
+    cfg.naconmax = ml_collections.FieldReference(None, field_type=int)
+    cfg.njmax = ml_collections.FieldReference(None, field_type=int)
     cfg.action_scale = 0.02
     cfg.goal_tol = 0.03
     cfg.reward = ml_collections.ConfigDict(

@@ -24,6 +24,40 @@ from emac_jax.envs.tabletop.scene import TABLE_X, TABLE_Y, build_scene
 __all__ = ["TabletopEnv", "GRIPPER_START"]
 
 GRIPPER_START = (0.0, -0.1, 0.15)
+IMPLS = ("jax", "warp")
+WARP_CONTACTS_PER_SCENE = 96  # contact slots per scene for the njmax default (64 reset TAMP scenes: 28 on average)
+
+
+def _check_impl(config: ml_collections.ConfigDict) -> None:
+    if config.impl not in IMPLS:
+        raise ValueError(f"config.impl={config.impl!r}; use one of {IMPLS}")
+    if config.impl != "warp":
+        for key in ("naconmax", "njmax"):
+            if config[key] is not None:
+                raise ValueError(f'config.{key}={config[key]!r} sizes MuJoCo Warp\'s buffers and applies only with '
+                                 f'config.impl="warp" (impl={config.impl!r}); leave it unset')
+        return
+    from mujoco.mjx import warp as mjx_warp
+
+    if not mjx_warp.WARP_INSTALLED:
+        raise ImportError('config.impl="warp" runs MJX on MuJoCo Warp, which needs NVIDIA\'s warp-lang package: '
+                          'pip install "emac_jax[warp]" (or use impl="jax")')
+    if config.naconmax is None or config.naconmax < 1:
+        raise ValueError(f'config.impl="warp" needs config.naconmax, the contact capacity of the whole vmapped '
+                         f"batch (Warp shares one contact buffer among the scenes); got {config.naconmax!r}. Set "
+                         f"it to {WARP_CONTACTS_PER_SCENE} x the number of scenes you vmap over.")
+
+
+def _quiet_iteration_limits(mjx_model: mjx.Model) -> mjx.Model:
+    """Warp prints a warning whenever the solver stops at its iteration limit. These scenes run a fixed, small
+    number of iterations on purpose (as MJX's JAX step does, silently), so those two warnings are turned off;
+    Warp still warns of every buffer overflow (contacts beyond `naconmax`, rows beyond `njmax`)."""
+    import mujoco.mjx.third_party.mujoco_warp as mjw
+
+    limits = mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS
+    opt = mjx_model.opt
+    warn = int(opt._impl.warn_overflow) & ~int(limits)
+    return mjx_model.replace(opt=opt.replace(_impl=opt._impl.replace(warn_overflow=warn)))
 
 
 class TabletopEnv(Env):
@@ -37,14 +71,26 @@ class TabletopEnv(Env):
     def __init__(self, config: ml_collections.ConfigDict):
         self.config = config
         self.mj_model, self.info = build_scene(scene_spec(config.domain, config.num_objects))
-        self.mjx_model = mjx.put_model(self.mj_model)
+        _check_impl(config)
+        self.mjx_model = mjx.put_model(self.mj_model, impl=config.impl)
+        if config.impl == "warp":
+            self.mjx_model = _quiet_iteration_limits(self.mjx_model)
         self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
 
     # ----------------------------------------------------------------------------------------- physics state
+    def make_data(self) -> mjx.Data:
+        """A blank `mjx.Data` of this scene (the model's `qpos0`, no forward pass) for the configured `impl`: under
+        Warp, with the contact buffer of `config.naconmax` contacts that the whole vmapped batch shares and
+        `config.njmax` constraint rows per scene (default: 4 per contact slot of a scene plus 6 per weld)."""
+        if self.config.impl != "warp":
+            return mjx.make_data(self.mjx_model)
+        njmax = self.config.njmax or 4 * WARP_CONTACTS_PER_SCENE + 6 * self.mj_model.neq
+        return mjx.make_data(self.mj_model, impl="warp", naconmax=self.config.naconmax, njmax=njmax)
+
     def init_data(self, rng: jax.Array) -> tuple[mjx.Data, jax.Array]:
         """A fresh `mjx.Data` with a random layout; returns (data, active bool[N])."""
         qpos, bowl_pos, active = sample_layout(rng, self._qpos0, self.info, self.config)
-        data = mjx.make_data(self.mjx_model)
+        data = self.make_data()
         mocap = data.mocap_pos.at[self.info.gripper_mocap].set(jnp.asarray(GRIPPER_START))
         if len(self.info.bowl_mocap):
             mocap = mocap.at[self.info.bowl_mocap].set(bowl_pos)

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State
 
+from emac_jax.envs.core import select
 from emac_jax.envs.tabletop import physics, skills, tasks
 from emac_jax.envs.tabletop.skill_env import SkillEnv
 
@@ -118,7 +119,7 @@ def rollout(senv: SkillEnv, rng: jax.Array, num_steps: int | None = None, policy
         state, won, used, good = carry
         nxt = senv.step(state, policy(state))
         live = state.done == 0
-        state = jax.tree.map(lambda a, b: jnp.where(live, a, b), nxt, state)
+        state = select(live, nxt, state)
         won = won | (live & nxt.info["task_success"])
         return (state, won, used + live, good + (live & nxt.info["skill_success"])), None
 

@@ -21,7 +21,7 @@ import ml_collections
 import numpy as np
 from brax.envs.base import State
 
-from emac_jax.envs.core import Observation
+from emac_jax.envs.core import Observation, select
 from emac_jax.envs.tabletop import camera, physics, skills, tasks, text
 from emac_jax.envs.tabletop.env import TabletopEnv
 
@@ -170,7 +170,7 @@ class SkillEnv:
         ok = skills.possible(data0, self.info, entry, cont)
         data = self.run_skill(data0, entry, k_skill, ok)
         bad = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
-        data = jax.tree.map(lambda new, old: jnp.where(bad, old, new), data, data0)
+        data = select(bad, data0, data)
         success = ok & ~bad & skills.succeeded(pos_before, cont, data, self.info, entry)
         row = jnp.asarray(self.tasks.rows)[state.info["task"]]
         done_task = tasks.task_success(data, state.info["pos0"], state.info["cont0"], self.info, self.domain, row,
