@@ -73,3 +73,19 @@ def test_warp_physics_and_expert_match_the_jax_step(warp):
     for a, b in zip(ep_w, ep_j):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.all(np.asarray(ep_w[0])), ep_w  # the expert wins every episode under Warp too
+
+
+def test_brax_training_wrappers_reset_warp_episodes(warp):
+    """Brax's `training.wrap` (vmap, episode limit, auto-reset) over the Warp env: episodes end at the limit and
+    restart from their first state, which Brax's auto-reset selects leaf by leaf (it leaves Warp's shared buffer)."""
+    from brax.envs.wrappers import training as brax_training
+
+    env = tabletop.make("tamp", impl="warp", naconmax=96 * B, **SMALL)
+    wrapped = brax_training.wrap(env, episode_length=2, action_repeat=1)
+    s0 = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), B))
+    step = jax.jit(wrapped.step)
+    s1 = step(s0, jnp.full((B, 4), 0.5))
+    s2 = step(s1, jnp.full((B, 4), 0.5))
+    assert not np.any(np.asarray(s1.done)) and np.all(np.asarray(s2.done))
+    assert not np.allclose(np.asarray(s1.pipeline_state.qpos), np.asarray(s0.pipeline_state.qpos))
+    np.testing.assert_array_equal(np.asarray(s2.pipeline_state.qpos), np.asarray(s0.pipeline_state.qpos))
