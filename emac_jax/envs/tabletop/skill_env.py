@@ -170,7 +170,7 @@ class SkillEnv:
         ok = skills.possible(data0, self.info, entry, cont)
         data = self.run_skill(data0, entry, k_skill, ok)
         bad = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
-        data = select(bad, data0, data)
+        data = select(~bad, data, data0)  # (Warp's shared contact buffers: the stepped ones)
         success = ok & ~bad & skills.succeeded(pos_before, cont, data, self.info, entry)
         row = jnp.asarray(self.tasks.rows)[state.info["task"]]
         done_task = tasks.task_success(data, state.info["pos0"], state.info["cont0"], self.info, self.domain, row,
