@@ -6,14 +6,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from mujoco import mjx
 
 from emac_jax.envs import tabletop
 from emac_jax.envs.core import select
 from emac_jax.envs.tabletop import experts, physics
+from emac_jax.envs.tabletop.env import WARP_CONTACTS_PER_SCENE
 
 B = 4
 SMALL = dict(num_objects=3, min_objects=3, max_objects=3, stack_prob=0.0)
+NACONMAX = WARP_CONTACTS_PER_SCENE * B
+
+
+def _impl(impl: str) -> dict:
+    return dict(impl="warp", naconmax=NACONMAX) if impl == "warp" else {}
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +41,7 @@ def test_select_merges_per_scene_and_keeps_warp_buffers_whole(warp):
     keys = jax.random.split(jax.random.PRNGKey(3), B)
     pred = jnp.array([True, False, True, False])
     for impl in ("jax", "warp"):
-        env = tabletop.make("tamp", impl=impl, **(dict(naconmax=96 * B) if impl == "warp" else {}), **SMALL)
+        env = tabletop.make("tamp", **_impl(impl), **SMALL)
         blank = lambda k, env=env: env.make_data().replace(qpos=jax.random.normal(k, (env.mj_model.nq,)))  # noqa
         d0, d1 = jax.vmap(blank)(keys), jax.vmap(blank)(keys[::-1])
         out = jax.jit(jax.vmap(select))(pred, (d1, d1.qpos), (d0, d0.qpos))
@@ -46,7 +51,7 @@ def test_select_merges_per_scene_and_keeps_warp_buffers_whole(warp):
         if impl == "warp":  # one contact buffer for the whole batch: not given a batch axis by the select
             shared = [(jax.tree_util.keystr(p), x.shape) for p, x in jax.tree_util.tree_leaves_with_path(out[0])
                       if "contact__pos" in jax.tree_util.keystr(p)]
-            assert shared and all(s[0] == 96 * B and len(s) == 2 for _, s in shared), shared
+            assert shared and all(s[0] == NACONMAX and len(s) == 2 for _, s in shared), shared
 
 
 def test_warp_physics_and_expert_match_the_jax_step(warp):
@@ -56,15 +61,14 @@ def test_warp_physics_and_expert_match_the_jax_step(warp):
     action = jnp.array([0.6, 0.3, -0.8, 0.0])
     got = {}
     for impl in ("jax", "warp"):
-        kw = dict(impl="warp", naconmax=96 * B) if impl == "warp" else {}
-        env = tabletop.make("tamp", **kw, **SMALL)
+        env = tabletop.make("tamp", **_impl(impl), **SMALL)
 
         def push(k, env=env):
             s = env.reset(k)
             s = jax.lax.fori_loop(0, 8, lambda _, s: env.step(s, action), s)
             return physics.object_pos(s.pipeline_state, env.info)
 
-        senv = tabletop.make_skill_env("tamp", render=False, **kw)
+        senv = tabletop.make_skill_env("tamp", render=False, **_impl(impl))
         got[impl] = (jax.jit(jax.vmap(push))(keys),
                      jax.jit(jax.vmap(lambda k, senv=senv: experts.rollout(senv, k)))(keys))
     (pos_j, ep_j), (pos_w, ep_w) = got["jax"], got["warp"]
@@ -80,7 +84,7 @@ def test_brax_training_wrappers_reset_warp_episodes(warp):
     restart from their first state, which Brax's auto-reset selects leaf by leaf (it leaves Warp's shared buffer)."""
     from brax.envs.wrappers import training as brax_training
 
-    env = tabletop.make("tamp", impl="warp", naconmax=96 * B, **SMALL)
+    env = tabletop.make("tamp", **_impl("warp"), **SMALL)
     wrapped = brax_training.wrap(env, episode_length=2, action_repeat=1)
     s0 = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), B))
     step = jax.jit(wrapped.step)

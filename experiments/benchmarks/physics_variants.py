@@ -42,6 +42,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from tabletop import seconds_per_call  # noqa: E402  (the sibling benchmark's timer)
 
 from emac_jax.envs import tabletop  # noqa: E402
+from emac_jax.envs.tabletop.env import WARP_CONTACTS_PER_SCENE, warp_data  # noqa: E402
 
 VARIANTS = {
     "base": lambda m: None,
@@ -53,7 +54,6 @@ VARIANTS = {
     "noeq": lambda m: setattr(m.opt, "disableflags", m.opt.disableflags | mujoco.mjtDisableBit.mjDSBL_EQUALITY),
     "warp": lambda m: None,  # the model as built, under MJX's Warp implementation (see `put_variant`)
 }
-WARP_CONTACTS_PER_WORLD = 96  # contact capacity per scene for `warp` (64 reset TAMP scenes had 28 each on average)
 
 
 def variant_model(mj_model: mujoco.MjModel, name: str) -> mujoco.MjModel:
@@ -81,8 +81,7 @@ def restate(m: mujoco.MjModel, mm, d, batch: int):
     `batch` scenes), whose constraint arrays may have another size (elliptic cones have 3 rows per contact, not 4)
     or layout (Warp's), with `forward` run on it."""
     if mm.impl == mjx.Impl.WARP:  # Warp's contact buffer is shared by all the scenes of the batch
-        n_con = WARP_CONTACTS_PER_WORLD
-        fresh = mjx.make_data(m, impl="warp", naconmax=batch * n_con, njmax=4 * n_con + 6 * m.neq)
+        fresh = warp_data(m, naconmax=batch * WARP_CONTACTS_PER_SCENE)
     else:
         fresh = mjx.make_data(mm)
     fresh = fresh.replace(qpos=d.qpos, qvel=d.qvel, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat,

@@ -26,6 +26,7 @@ from mujoco import mjx  # noqa: E402
 
 from emac_jax.envs import tabletop  # noqa: E402
 from emac_jax.envs.tabletop import camera, experts, layout  # noqa: E402
+from emac_jax.envs.tabletop.env import WARP_CONTACTS_PER_SCENE  # noqa: E402
 
 
 def seconds_per_call(fn, x, iters):
@@ -41,8 +42,8 @@ def seconds_per_call(fn, x, iters):
 
 def impl_config(impl: str, batch: int) -> dict:
     """Env config keys for MJX implementation `impl` at `batch` vmapped scenes (Warp's contact buffer is shared by
-    the batch: 96 contacts per scene)."""
-    return dict(impl="warp", naconmax=96 * batch) if impl == "warp" else {}
+    the batch: `WARP_CONTACTS_PER_SCENE` contacts per scene)."""
+    return dict(impl="warp", naconmax=WARP_CONTACTS_PER_SCENE * batch) if impl == "warp" else {}
 
 
 def physics_rate(domain: str, batch: int, iters: int, impl: str = "jax"):

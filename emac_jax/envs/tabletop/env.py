@@ -21,7 +21,7 @@ from emac_jax.envs.tabletop.domains import default_config, scene_spec
 from emac_jax.envs.tabletop.layout import sample_layout
 from emac_jax.envs.tabletop.scene import TABLE_X, TABLE_Y, build_scene
 
-__all__ = ["TabletopEnv", "GRIPPER_START"]
+__all__ = ["TabletopEnv", "GRIPPER_START", "WARP_CONTACTS_PER_SCENE", "warp_data"]
 
 GRIPPER_START = (0.0, -0.1, 0.15)
 IMPLS = ("jax", "warp")
@@ -60,6 +60,14 @@ def _quiet_iteration_limits(mjx_model: mjx.Model) -> mjx.Model:
     return mjx_model.replace(opt=opt.replace(_impl=opt._impl.replace(warn_overflow=warn)))
 
 
+def warp_data(mj_model, naconmax: int, njmax: int | None = None) -> mjx.Data:
+    """A blank `mjx.Data` of `mj_model` for MJX's Warp implementation: a contact buffer of `naconmax` contacts that
+    the whole vmapped batch shares, and `njmax` constraint rows per scene (None: 4 per contact slot of a scene, for
+    `WARP_CONTACTS_PER_SCENE` slots, plus 6 per weld)."""
+    njmax = njmax or 4 * WARP_CONTACTS_PER_SCENE + 6 * mj_model.neq
+    return mjx.make_data(mj_model, impl="warp", naconmax=naconmax, njmax=njmax)
+
+
 class TabletopEnv(Env):
     """MJX tabletop environment of one domain (`tamp`, `push` or `manipulation`).
 
@@ -80,12 +88,10 @@ class TabletopEnv(Env):
     # ----------------------------------------------------------------------------------------- physics state
     def make_data(self) -> mjx.Data:
         """A blank `mjx.Data` of this scene (the model's `qpos0`, no forward pass) for the configured `impl`: under
-        Warp, with the contact buffer of `config.naconmax` contacts that the whole vmapped batch shares and
-        `config.njmax` constraint rows per scene (default: 4 per contact slot of a scene plus 6 per weld)."""
+        Warp, sized by `config.naconmax` and `config.njmax` (see `warp_data`)."""
         if self.config.impl != "warp":
             return mjx.make_data(self.mjx_model)
-        njmax = self.config.njmax or 4 * WARP_CONTACTS_PER_SCENE + 6 * self.mj_model.neq
-        return mjx.make_data(self.mj_model, impl="warp", naconmax=self.config.naconmax, njmax=njmax)
+        return warp_data(self.mj_model, self.config.naconmax, self.config.njmax)
 
     def init_data(self, rng: jax.Array) -> tuple[mjx.Data, jax.Array]:
         """A fresh `mjx.Data` with a random layout; returns (data, active bool[N])."""
