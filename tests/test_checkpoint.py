@@ -1,6 +1,7 @@
 """Checkpointer: round trip, keep-last-k, atomic saves, config and tree mismatches named."""
 
 import dataclasses
+import gc
 
 import jax
 import jax.numpy as jnp
@@ -38,28 +39,42 @@ def test_round_trip_keep_last_and_config(tmp_path):
     assert (tmp_path / "ckpt" / "3" / "config").exists()
     _same(ck.restore(state), state)
     # a second process (a resumed run) sees the same
-    _same(Checkpointer(tmp_path / "ckpt", config=config).restore(jax.eval_shape(lambda: state)), state)
+    ck.close()
+    with Checkpointer(tmp_path / "ckpt", config=config) as again:
+        _same(again.restore(jax.eval_shape(lambda: state)), state)
 
 
 def test_incomplete_save_is_ignored(tmp_path):
     state = _state()
-    ck = Checkpointer(tmp_path / "ckpt", config={"a": 1})
-    ck.save(1, state)
+    with Checkpointer(tmp_path / "ckpt", config={"a": 1}) as ck:
+        ck.save(1, state)
     # what a kill during a save leaves: orbax's temporary directory for step 2, never renamed
     (tmp_path / "ckpt" / "2.orbax-checkpoint-tmp-1234").mkdir()
-    again = Checkpointer(tmp_path / "ckpt", config={"a": 1})
-    assert again.latest_step() == 1
-    _same(again.restore(state), state)
+    with Checkpointer(tmp_path / "ckpt", config={"a": 1}) as again:
+        assert again.latest_step() == 1
+        _same(again.restore(state), state)
 
 
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 def test_mismatches_are_named(tmp_path):
     state = _state()
-    Checkpointer(tmp_path / "c", config={"preset": "tiny", "lr": 1e-3}).save(1, state)
+    cfg = {"preset": "tiny", "lr": 1e-3}
+    with Checkpointer(tmp_path / "c", config=cfg) as ck:
+        ck.save(1, state)
     with pytest.raises(CheckpointMismatchError, match="lr: saved 0.001, now 0.01"):
-        Checkpointer(tmp_path / "c", config={"preset": "tiny", "lr": 1e-2}).restore(state)
-    other = dict(state, params=jax.tree.map(lambda x: jnp.zeros((*x.shape[:-1], x.shape[-1] + 1)), state["params"]))
-    with pytest.raises(CheckpointMismatchError, match="does not fit"):
-        Checkpointer(tmp_path / "c", config={"preset": "tiny", "lr": 1e-3}).restore(other)
+        with Checkpointer(tmp_path / "c", config=dict(cfg, lr=1e-2)) as ck:
+            ck.restore(state)
+    wider = dict(state, params=jax.tree.map(lambda x: jnp.zeros((*x.shape[:-1], x.shape[-1] + 1)), state["params"]))
+    fewer = dict(state, params={k: v for k, v in state["params"].items() if k != "lm_head"})
+    more = dict(state, extra=jnp.zeros(2))
+    for other, match in ((wider, r"does not fit the expected state: leaf 'params/.*' has shape \(\d+, \d+\) in the "
+                                 r"checkpoint, \(\d+, \d+\) expected"),
+                         (fewer, r"leaf 'params/lm_head/kernel' is in the checkpoint but not in the expected state"),
+                         (more, r"leaf 'extra' is missing from the checkpoint")):
+        with pytest.raises(CheckpointMismatchError, match=match):
+            with Checkpointer(tmp_path / "c", config=cfg) as ck:
+                ck.restore(other)
+    gc.collect()  # an orbax restore abandoned part-way would warn here, from its dangling reads
 
 
 def test_cache_key_is_stable_and_sensitive():
@@ -73,10 +88,10 @@ def test_restore_keeps_placement_and_typed_keys_so_the_step_does_not_recompile(t
     step = jax.jit(lambda s: {"w": s["w"] * 2.0, "key": jax.random.split(s["key"])[0]})
     state = step({"w": jnp.ones(3), "key": jax.random.key(0)})  # outputs of a one-device jit: uncommitted
     assert not state["w"].committed
-    ck = Checkpointer(tmp_path / "c")
-    ck.save(1, state)
-    ck.close()
-    restored = Checkpointer(tmp_path / "c").restore(state)
+    with Checkpointer(tmp_path / "c") as ck:
+        ck.save(1, state)
+    with Checkpointer(tmp_path / "c") as ck:
+        restored = ck.restore(state)
     assert jax.dtypes.issubdtype(restored["key"].dtype, jax.dtypes.prng_key)
     np.testing.assert_array_equal(jax.random.key_data(restored["key"]), jax.random.key_data(state["key"]))
     assert [x.committed for x in jax.tree.leaves(restored)] == [x.committed for x in jax.tree.leaves(state)]
@@ -85,4 +100,5 @@ def test_restore_keeps_placement_and_typed_keys_so_the_step_does_not_recompile(t
     step(restored)  # orbax returns committed arrays; jit would key a second compilation on that
     assert step._cache_size() == n
     committed = jax.device_put(state, jax.devices()[0])  # committed templates are left as orbax places them
-    assert all(x.committed for x in jax.tree.leaves(Checkpointer(tmp_path / "c").restore(committed)))
+    with Checkpointer(tmp_path / "c") as ck:
+        assert all(x.committed for x in jax.tree.leaves(ck.restore(committed)))

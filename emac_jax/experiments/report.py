@@ -91,7 +91,8 @@ def plot_curves(path, history: list[dict], labels: Sequence[tuple[str, int]], ke
         ax.set_xlabel("EMAC+ iteration")
         ax.set_title(key)
         ax.grid(alpha=0.3)
-    axes[0][0].legend()
+    if axes[0][0].get_legend_handles_labels()[0]:  # no history (a run with no iterations): no empty legend
+        axes[0][0].legend()
     if title:
         fig.suptitle(title)
     fig.tight_layout()

@@ -3,11 +3,13 @@
     ckpt = Checkpointer(run_dir / "checkpoints", config=config, max_to_keep=3)
     ckpt.save(step, state)                  # state: any pytree of arrays (params, opt_state, buffers, PRNG keys)
     state = ckpt.restore(abstract_state)    # the latest complete step; None when there is none
+    ckpt.close()                            # or: with Checkpointer(...) as ckpt: ...
     key = cache_key(config)                 # a stable hash: "built on first use, reused when the config matches"
 
 Saves are atomic (orbax writes a temporary directory and renames it when complete), so a run killed during a
 save resumes from the last complete step. `restore` checks that the saved config matches the running one and
-that the saved tree matches `abstract_state`, and says what differs otherwise.
+that the saved tree matches `abstract_state` (its leaves and their shapes, from orbax's metadata, before any array
+is read), and says what differs otherwise: the config key, or the first missing, extra or reshaped leaf.
 """
 
 from __future__ import annotations
@@ -63,7 +65,8 @@ class Checkpointer:
         self.config = None if config is None else config_to_dict(config)
         options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
                                                enable_async_checkpointing=False, cleanup_tmp_directories=True)
-        self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "config"))
+        handlers = {"state": ocp.StandardCheckpointHandler(), "config": ocp.JsonCheckpointHandler()}
+        self._manager = ocp.CheckpointManager(self.directory, options=options, item_handlers=handlers)
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
@@ -98,14 +101,56 @@ class Checkpointer:
                     "pass the config it was written with.")
         abstract = jax.tree.map(lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else jax.ShapeDtypeStruct(
             np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype), abstract_state)
+        problem = _tree_mismatch(abstract, self._saved_tree(step))
+        if problem:  # checked first: an orbax restore that fails part-way leaves its other reads dangling
+            raise CheckpointMismatchError(f"checkpoint {path} does not fit the expected state: {problem}")
         try:
             restored = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
         except (ValueError, KeyError, TypeError) as e:
             raise CheckpointMismatchError(f"checkpoint {path} does not fit the expected state: {e}") from e
         return jax.tree.map(_placed_like, abstract_state, restored["state"])
 
+    def _saved_tree(self, step: int) -> Any:
+        """The saved state's tree of orbax array metadata (shape, dtype) at `step`, or None if orbax has none."""
+        try:
+            return self._manager.item_metadata(step)["state"].tree
+        except (KeyError, AttributeError, TypeError, ValueError, FileNotFoundError):
+            return None
+
     def close(self) -> None:
         self._manager.close()
+
+    def __enter__(self) -> "Checkpointer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _key_path(path) -> str:
+    return "/".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path)
+
+
+def _tree_mismatch(abstract: Any, saved: Any) -> str | None:
+    """What keeps the saved tree (orbax metadata leaves) from restoring as `abstract`: the first missing or extra
+    leaf, or a leaf whose shape differs (typed PRNG keys are saved as their key data, so their shapes are not
+    compared), or None when it fits or there is no metadata to compare."""
+    if saved is None:
+        return None
+    want = {_key_path(p): x for p, x in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    have = {_key_path(p): x for p, x in jax.tree_util.tree_flatten_with_path(saved)[0]}
+    for label, names in (("missing from the checkpoint", sorted(set(want) - set(have))),
+                         ("in the checkpoint but not in the expected state", sorted(set(have) - set(want)))):
+        if names:
+            more = f" (and {len(names) - 1} more)" if len(names) > 1 else ""
+            return f"leaf {names[0]!r} is {label}{more}"
+    for name, x in want.items():
+        shape = getattr(have[name], "shape", None)
+        if shape is None or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            continue
+        if tuple(shape) != tuple(x.shape):
+            return f"leaf {name!r} has shape {tuple(shape)} in the checkpoint, {tuple(x.shape)} expected"
+    return None
 
 
 def _placed_like(template: Any, x: Any) -> Any:
