@@ -31,6 +31,8 @@ import jax.numpy as jnp
 from flax import struct
 from flax.core import unfreeze
 
+from emac_jax.optim import path_name
+
 __all__ = ["LoraAdapters", "lora_init", "with_lora", "merge", "unmerge", "adapter_paths", "COLLECTION"]
 
 COLLECTION = "lora"
@@ -55,10 +57,6 @@ class LoraAdapters:
     dropout: float = struct.field(pytree_node=False, default=0.0)
 
 
-def _path_str(path) -> str:
-    return "/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)
-
-
 def _dense_kernels(params) -> list[tuple[tuple[str, ...], jax.Array]]:
     """(module path, kernel) for every `kernel` leaf with >= 2 axes."""
     out = []
@@ -71,11 +69,8 @@ def _dense_kernels(params) -> list[tuple[tuple[str, ...], jax.Array]]:
 
 def adapter_paths(adapters: LoraAdapters) -> list[str]:
     """The module paths that carry adapters, e.g. `['lm/layers/attn/q_proj', 'lm/layers/attn/v_proj']`."""
-    paths = []
-    for path, _ in jax.tree_util.tree_flatten_with_path(adapters.weights)[0]:
-        if _path_str(path).endswith("/lora_a"):
-            paths.append(_path_str(path)[: -len("/lora_a")])
-    return paths
+    names = [path_name(path) for path, _ in jax.tree_util.tree_flatten_with_path(adapters.weights)[0]]
+    return [n[: -len("/lora_a")] for n in names if n.endswith("/lora_a")]
 
 
 def lora_init(

@@ -31,6 +31,7 @@ __all__ = [
     "partition",
     "combine",
     "param_paths",
+    "path_name",
 ]
 
 
@@ -70,13 +71,14 @@ def adamw(
     return tx
 
 
-def _key_name(k) -> str:
-    return str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))))
+def path_name(path) -> str:
+    """A `jax.tree_util` key path as a `/`-joined string of its dict keys, attribute names and sequence indices."""
+    return "/".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path)
 
 
 def param_paths(params: Any) -> list[str]:
     """Every leaf's `/`-joined path, e.g. `vit/blocks/attn/query/kernel`."""
-    return ["/".join(_key_name(k) for k in path) for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
+    return [path_name(path) for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
 
 
 def trainable_mask(params: Any, trainable: str | Sequence[str]) -> Any:
@@ -88,8 +90,7 @@ def trainable_mask(params: Any, trainable: str | Sequence[str]) -> Any:
     compiled = [re.compile(p) for p in patterns]
 
     def is_trainable(path, _):
-        name = "/".join(_key_name(k) for k in path)
-        return any(c.search(name) for c in compiled)
+        return any(c.search(path_name(path)) for c in compiled)
 
     mask = jax.tree_util.tree_map_with_path(is_trainable, params)
     if not any(jax.tree_util.tree_leaves(mask)):

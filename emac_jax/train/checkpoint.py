@@ -101,13 +101,14 @@ class Checkpointer:
                     "pass the config it was written with.")
         abstract = jax.tree.map(lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else jax.ShapeDtypeStruct(
             np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype), abstract_state)
+        misfit = f"checkpoint {path} does not fit the expected state"
         problem = _tree_mismatch(abstract, self._saved_tree(step))
         if problem:  # checked first: an orbax restore that fails part-way leaves its other reads dangling
-            raise CheckpointMismatchError(f"checkpoint {path} does not fit the expected state: {problem}")
+            raise CheckpointMismatchError(f"{misfit}: {problem}")
         try:
             restored = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
         except (ValueError, KeyError, TypeError) as e:
-            raise CheckpointMismatchError(f"checkpoint {path} does not fit the expected state: {e}") from e
+            raise CheckpointMismatchError(f"{misfit}: {e}") from e
         return jax.tree.map(_placed_like, abstract_state, restored["state"])
 
     def _saved_tree(self, step: int) -> Any:
@@ -127,18 +128,14 @@ class Checkpointer:
         self.close()
 
 
-def _key_path(path) -> str:
-    return "/".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path)
-
-
 def _tree_mismatch(abstract: Any, saved: Any) -> str | None:
     """What keeps the saved tree (orbax metadata leaves) from restoring as `abstract`: the first missing or extra
     leaf, or a leaf whose shape differs (typed PRNG keys are saved as their key data, so their shapes are not
     compared), or None when it fits or there is no metadata to compare."""
     if saved is None:
         return None
-    want = {_key_path(p): x for p, x in jax.tree_util.tree_flatten_with_path(abstract)[0]}
-    have = {_key_path(p): x for p, x in jax.tree_util.tree_flatten_with_path(saved)[0]}
+    want = {optim.path_name(p): x for p, x in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    have = {optim.path_name(p): x for p, x in jax.tree_util.tree_flatten_with_path(saved)[0]}
     for label, names in (("missing from the checkpoint", sorted(set(want) - set(have))),
                          ("in the checkpoint but not in the expected state", sorted(set(have) - set(want)))):
         if names:
