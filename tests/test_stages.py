@@ -92,6 +92,7 @@ def test_stage_b_lowers_caption_loss_with_the_lm_frozen_and_caches(setup, tmp_pa
     assert not np.allclose(res.params["vit"]["patch_embed"]["kernel"], params["vit"]["patch_embed"]["kernel"])
     again = S.build_stage_b(env, model, params, spec, cfg, tmp_path, progress=False)
     assert again.loaded and again.directory == res.directory
+    assert "loss" in m and again.metrics == m  # a cached stage reports its training's last metrics
     for a, b in zip(jax.tree.leaves(again.params), jax.tree.leaves(res.params)):
         np.testing.assert_array_equal(a, b)
 

@@ -450,8 +450,16 @@ def _regex(trainable: str) -> str:
     return TRAINABLE.get(trainable, trainable)
 
 
+_METRICS_FILE = "train_metrics.json"
+
+
 def _run(name, cfg, key_parts, init_fn, step_fn, params, data, workdir, progress: bool):
-    """Trains (or restores) one stage under `workdir/<name>-<cache_key>`; returns (params, metrics, loaded, dir)."""
+    """Trains (or restores) one stage under `workdir/<name>-<cache_key>`; returns (params, metrics, loaded, dir).
+
+    `metrics`: the last logged step's training metrics, written to `<dir>/train_metrics.json` when training ends
+    and read back from it when the stage is loaded (a cached stage reports what its training reported)."""
+    import json
+
     from tqdm.auto import tqdm
 
     full = {"stage": name, "config": config_to_dict(cfg), **key_parts}
@@ -475,6 +483,9 @@ def _run(name, cfg, key_parts, init_fn, step_fn, params, data, workdir, progress
                     bar.set_postfix(loss=f"{metrics['loss']:.4f}")
                 if (i + 1) % cfg.ckpt_every == 0 or i + 1 == cfg.steps:
                     ckpt.save(i + 1, state)
+            (directory / _METRICS_FILE).write_text(json.dumps(metrics, sort_keys=True))
+        elif (directory / _METRICS_FILE).exists():
+            metrics = json.loads((directory / _METRICS_FILE).read_text())
     finally:
         ckpt.close()
     return optim.combine(state.trainable, frozen), metrics, loaded, directory
