@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import json
 import os
 import pathlib
 from typing import Any
@@ -458,8 +459,6 @@ def _run(name, cfg, key_parts, init_fn, step_fn, params, data, workdir, progress
 
     `metrics`: the last logged step's training metrics, written to `<dir>/train_metrics.json` when training ends
     and read back from it when the stage is loaded (a cached stage reports what its training reported)."""
-    import json
-
     from tqdm.auto import tqdm
 
     full = {"stage": name, "config": config_to_dict(cfg), **key_parts}
