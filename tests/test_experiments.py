@@ -418,3 +418,33 @@ def test_tamp_teacher_rejects_a_bad_override_before_compiling(tmp_path):
     with pytest.raises(SystemExit, match=r"--episodes"):
         mod.cli(["tamp_teacher", f"--workdir={tmp_path}", "--episodes=many"])
     assert not (tmp_path / "stages").exists()
+
+
+def test_a_resumed_run_reports_every_iteration(tmp_path, monkeypatch):
+    """run_members with --resume returns the whole run's metrics, not only the iterations after the restart: the
+    curves of a resumed run that had finished EMAC+ came out empty (the gpu preset's run on an H100, session 32)."""
+    from emac_jax.experiments import _tabletop as tt
+
+    kill_at = [2]  # the first call is killed in its third iteration, after the checkpoint of the second
+
+    def members_program(c, envs, models, lm, pi_ref, members, *, loss=None):
+        def step(state, key):  # stand-in for the EMAC+ iteration: the metrics the one-line summary reads
+            if state[0] == kill_at[0]:
+                raise KeyboardInterrupt
+            state = state + 1
+            return state, {"success": state / 10, "dpo/accuracies": state / 20, "replans/verified": state}
+        return step, lambda: np.zeros(len(members))
+
+    monkeypatch.setattr(tt, "members_program", members_program)
+    members = [dict(label="emac", row="emac", seed=s, hyper={}) for s in range(2)]
+    cfg = configs.get_config("cpu")
+    with pytest.raises(KeyboardInterrupt):
+        tt.run_members(cfg, None, None, None, None, tmp_path, members)
+    kill_at[0] = -1
+    state, cont = tt.run_members(cfg, None, None, None, None, tmp_path, members, resume=True)  # runs iteration 2
+    _, again = tt.run_members(cfg, None, None, None, None, tmp_path, members, resume=True)  # nothing left to run
+    np.testing.assert_array_equal(state, [3, 3])
+    assert cfg.emac.iterations == 3
+    assert [h["iteration"] for h in cont] == [h["iteration"] for h in again] == [0, 1, 2]
+    assert [h["success"] for h in cont] == [h["success"] for h in again] == [[0.1, 0.1], [0.2, 0.2], [0.3, 0.3]]
+    assert again == cont

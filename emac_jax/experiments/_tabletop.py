@@ -37,7 +37,7 @@ from emac_jax.nn.vlm import VLM
 from emac_jax.train import stages
 from emac_jax.train.checkpoint import cache_key, config_to_dict
 from emac_jax.train.emac import emac_config, make_emac, validate_config
-from emac_jax.train.loop import run
+from emac_jax.train.loop import read_metrics, run
 from emac_jax.train.pretrain_lm import PretrainConfig, expert_lm_config, pretrain_lm
 
 ROWS = {
@@ -414,7 +414,8 @@ def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, 
 
 def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, members, *, resume: bool = False,
                 subdir: str = "emac", loss: str | None = None):
-    """EMAC+ for every member as one vmapped program: (stacked EmacState [M], history).
+    """EMAC+ for every member as one vmapped program: (stacked EmacState [M], history), the history every iteration's
+    metrics of the run (a resumed run's too, the earlier ones read back from its metrics.jsonl).
 
     A member is `dict(label=str, row=one of ROWS, seed=int, hyper={EmacState.with_hyper keys})`: rows, seeds and
     value hyperparameters are values of the state, so any mix of them is the same compiled step."""
@@ -446,9 +447,14 @@ def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, 
                  f"{np.sum(mets['replans/verified']):.0f}")
         return f"iteration {it + 1}: train success " + ", ".join(parts) + f" | {extra} | {mets['time_s']:.1f}s"
 
-    return run(step_fn, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
-               workdir=pathlib.Path(workdir) / subdir, config=config_to_dict(config), resume=resume, desc="EMAC+",
-               summary=summary, jit=False)
+    rundir = pathlib.Path(workdir) / subdir
+    state, ran = run(step_fn, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
+                     workdir=rundir, config=config_to_dict(config), resume=resume, desc="EMAC+", summary=summary,
+                     jit=False)
+    # the whole run's metrics: `run` returns only the iterations of this call, so a resumed run would plot and report
+    # the iterations after its restart (none, when EMAC+ had finished); the earlier ones are in its metrics.jsonl
+    first = ran[0]["iteration"] if ran else config.emac.iterations
+    return state, [r for r in read_metrics(rundir) if r["iteration"] < first] + ran
 
 
 def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, members, *, loss: str | None = None):
