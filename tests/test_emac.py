@@ -51,6 +51,12 @@ def test_step_updates_what_trains_and_nothing_else(setup):
     assert _leaves_equal(s1.lm_params, s0.lm_params)
     # verified replans are a subset of the failed episodes
     assert m["replans/verified"] <= m["replans/failed"] <= setup["config"].num_envs
+    # DPO's implicit rewards (TRL's rewards/chosen, rewards/rejected): their difference is the margin; by the second
+    # iteration the projection has moved away from pi_ref on both
+    m2 = jax.device_get(setup["step"](s1, jax.random.key(3))[1])
+    for mm in (m, m2):
+        np.testing.assert_allclose(mm["dpo/chosen"] - mm["dpo/rejected"], mm["dpo/margins"], rtol=1e-4, atol=1e-6)
+    assert abs(m2["dpo/chosen"]) > 1e-4 and abs(m2["dpo/rejected"]) > 1e-4, m2
 
 
 def test_switches_are_values_frozen_llm_keeps_adapters(setup):
@@ -121,6 +127,12 @@ def test_bad_config_fails_before_compiling():
         validate_config(emac_config(loss="kl"))
     with pytest.raises(ValueError, match=r"visual_noise=1.5 must be a rate"):
         validate_config(emac_config(visual_noise=1.5))
+    with pytest.raises(ValueError, match=r"dpo_loss_type='kto' must be one of \('sigmoid', 'hinge'"):
+        validate_config(emac_config(dpo_loss_type="kto"))
+    with pytest.raises(ValueError, match=r"label_smoothing=0.5 must be in \[0, 0.5\)"):
+        validate_config(emac_config(label_smoothing=0.5))
+    with pytest.raises(ValueError, match=r"nll_weight=-1.0 must be a number >= 0"):
+        validate_config(emac_config(nll_weight=-1.0))
     with pytest.raises(ValueError, match=r"warmup_steps=99 must be an int in \[0, iterations"):
         validate_config(emac_config(warmup_steps=99))
     with pytest.raises(TypeError):  # ml_collections' own type lock names the key

@@ -420,6 +420,24 @@ def test_tamp_teacher_rejects_a_bad_override_before_compiling(tmp_path):
     assert not (tmp_path / "stages").exists()
 
 
+def test_dpo_options_reach_the_emac_step_and_bad_ones_fail_first(tmp_path):
+    """`--config.emac.nll_weight` / `dpo_loss_type` / `label_smoothing` are keys of every experiment's config, passed
+    to the EMAC+ step's config; a bad value is refused before anything is built, naming the key."""
+    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments.configs import alfworld as alfworld_configs
+
+    for get in (configs.get_config, alfworld_configs.get_config, planning_configs.get_config):
+        c = get("cpu")
+        assert tt.emac_cfg(c).nll_weight == 0.0 and tt.emac_cfg(c).dpo_loss_type == "sigmoid"
+        c.emac.nll_weight, c.emac.dpo_loss_type, c.emac.label_smoothing = 0.5, "ipo", 0.1
+        e = tt.emac_cfg(c)
+        assert (e.nll_weight, e.dpo_loss_type, e.label_smoothing) == (0.5, "ipo", 0.1)
+    with pytest.raises(SystemExit, match=r"rt1_tamp: emac config: dpo_loss_type='kto' must be one of"):
+        rt1_tamp.cli(["rt1_tamp", "--config.emac.dpo_loss_type=kto", f"--workdir={tmp_path}"])
+    with pytest.raises(SystemExit, match=r"rt1_tamp: emac config: nll_weight=-1.0 must be a number >= 0"):
+        rt1_tamp.cli(["rt1_tamp", "--config.emac.nll_weight=-1.0", f"--workdir={tmp_path}"])
+
+
 def test_a_resumed_run_reports_every_iteration(tmp_path, monkeypatch):
     """run_members with --resume returns the whole run's metrics, not only the iterations after the restart: the
     curves of a resumed run that had finished EMAC+ came out empty (the gpu preset's run on an H100, session 32)."""

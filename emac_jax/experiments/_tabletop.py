@@ -31,6 +31,7 @@ from emac_jax.agents.corpus import AGENT_KIND, Corpus, skill_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
 from emac_jax.experiments._ahead import CompileAhead
+from emac_jax.experiments.configs import DPO_OPTIONS
 from emac_jax.nn import DecoderLM, get_preset, init_vlm
 from emac_jax.nn.config import VLMConfig
 from emac_jax.nn.vlm import VLM
@@ -367,10 +368,12 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tupl
 # ------------------------------------------------------------------------------------------------ EMAC+
 def emac_cfg(config, loss: str | None = None):
     """The EMAC+ step's config (`train.emac.emac_config`) of an experiment config; `config.emac.horizon` (skills or
-    commands per episode) when set, else the env's own limit; `loss` (else `config.emac.loss`, else "dpo")."""
+    commands per episode) when set, else the env's own limit; `loss` (else `config.emac.loss`, else "dpo"); the DPO
+    options of `configs.DPO_OPTIONS` where the config has them."""
     e = config.emac
     loss = _loss(config, loss)
     extra = {"horizon": e.horizon} if e.get("horizon") is not None else {}
+    extra.update({k: e[k] for k in DPO_OPTIONS if e.get(k) is not None})  # configs made before they were keys: defaults
     return emac_config(num_envs=e.num_envs, iterations=e.iterations, epochs=e.epochs, batch_size=e.batch_size,
                        num_batches=e.num_batches, buffer_capacity=e.buffer_capacity, beta=e.beta,
                        learning_rate=e.learning_rate, warmup_steps=e.warmup_steps, history_len=e.history_len,

@@ -52,7 +52,7 @@ from emac_jax.agents.tokens import push_history
 from emac_jax.envs.alfworld import noise as noise_fns
 from emac_jax.envs.core import select
 from emac_jax.lora import LoraAdapters, lora_init
-from emac_jax.losses import token_cross_entropy
+from emac_jax.losses import LOSS_TYPES, token_cross_entropy
 from emac_jax.nn.decoder import DecoderLM
 from emac_jax.nn.vlm import PROJECTION, VLM
 from emac_jax.train import buffer as buf
@@ -62,6 +62,8 @@ __all__ = ["EmacState", "Hyper", "HYPER_KEYS", "emac_config", "validate_config",
            "HOST_LOOP_PARTS", "LOSSES"]
 
 LOSSES = ("dpo", "ce")
+# the DPO step's metrics that the iteration reports (as dpo/accuracies, dpo/margins, ...; zeros under loss="ce")
+_DPO_REWARDS = ("rewards/accuracies", "rewards/margins", "rewards/chosen", "rewards/rejected")
 
 
 def emac_config(**overrides) -> ml_collections.ConfigDict:
@@ -117,8 +119,13 @@ def validate_config(cfg) -> None:
     for k in ("beta", "learning_rate", "lora_lr", "lora_alpha", "temperature"):
         need(k, isinstance(cfg[k], (int, float)) and not isinstance(cfg[k], bool) and cfg[k] > 0,
              "must be a positive number")
-    for k in ("visual_noise", "text_noise", "label_smoothing"):
+    for k in ("visual_noise", "text_noise"):
         need(k, isinstance(cfg[k], (int, float)) and 0.0 <= cfg[k] <= 1.0, "must be a rate in [0, 1]")
+    need("dpo_loss_type", cfg.dpo_loss_type in LOSS_TYPES, f"must be one of {LOSS_TYPES}")
+    need("label_smoothing", isinstance(cfg.label_smoothing, (int, float)) and 0.0 <= cfg.label_smoothing < 0.5,
+         "must be in [0, 0.5)")
+    need("nll_weight", isinstance(cfg.nll_weight, (int, float)) and not isinstance(cfg.nll_weight, bool)
+         and cfg.nll_weight >= 0, "must be a number >= 0")
     for k in ("replan", "expert_finetune", "greedy", "average"):
         need(k, isinstance(cfg[k], bool), "must be True or False")
     total = cfg.iterations * cfg.epochs * cfg.num_batches
@@ -384,8 +391,7 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         new = vstate.replace(step=vstate.step + anyv.astype(jnp.int32), trainable=select(anyv, train, vstate.trainable),
                              opt_state=select(anyv, opt, vstate.opt_state))
         zero = jnp.zeros((), jnp.float32)
-        return new, {"loss": loss, "rewards/accuracies": zero, "rewards/margins": zero,
-                     "pairs/valid": jnp.sum(valid).astype(jnp.float32)}
+        return new, {"loss": loss, **{k: zero for k in _DPO_REWARDS}, "pairs/valid": jnp.sum(valid).astype(jnp.float32)}
 
     def minibatches(buffer, key):
         return buf.minibatches(buffer, key, batch_size=cfg.batch_size, num_batches=cfg.num_batches)
@@ -395,13 +401,16 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
             vs, m = dpo_step(vs, batch, valid, beta=hp.beta, update_scale=hp.lr_scale)
         else:
             vs, m = ce_update(vs, batch, valid, hp.lr_scale)
-        return vs, {kk: m[kk] for kk in ("loss", "rewards/accuracies", "rewards/margins", "pairs/valid")}
+        return vs, {kk: m[kk] for kk in ("loss", *_DPO_REWARDS, "pairs/valid")}
 
     def policy_metrics(ms):
         w = ms["pairs/valid"]
         mean = lambda x: jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)  # noqa: E731
-        return {"policy/loss": mean(ms["loss"]), "dpo/accuracies": mean(ms["rewards/accuracies"]),
-                "dpo/margins": mean(ms["rewards/margins"])}
+        # dpo/chosen, dpo/rejected: beta x log(pi_theta / pi_ref) of the expert's and the agent's commands (TRL's
+        # rewards/chosen and rewards/rejected); both falling while dpo/margins stays near 0 means the projection
+        # lowers the likelihood of every command, the expert's too
+        return {"policy/loss": mean(ms["loss"]),
+                **{"dpo/" + k.split("/")[1]: mean(ms[k]) for k in _DPO_REWARDS}}
 
     def update_policy(vstate: DPOState, buffer, key, hp: Hyper):
         def epoch(vs, k):

@@ -1,6 +1,10 @@
 """Experiment configs: `get_config(preset)` per experiment, presets "cpu" (the default), "gpu" and "paper"."""
 
 PRESETS = ("cpu", "gpu", "paper")
+# The DPO options of every experiment's `emac` config (`train.emac.emac_config`'s; EMAC+'s paper uses plain DPO):
+# dpo_loss_type in sigmoid, hinge, ipo, robust; label_smoothing (conservative DPO); nll_weight adds the NLL of the
+# expert's command to the loss (RPO; EMMA's mix_ratio), against DPO lowering every command's likelihood.
+DPO_OPTIONS = dict(dpo_loss_type="sigmoid", label_smoothing=0.0, nll_weight=0.0)
 
 
 def _check_preset(name: str, preset: str) -> bool:

@@ -13,7 +13,7 @@ import os
 
 import ml_collections
 
-from emac_jax.experiments.configs import PRESETS, base_config  # noqa: F401 (PRESETS: the presets, re-exported)
+from emac_jax.experiments.configs import DPO_OPTIONS, PRESETS, base_config  # noqa: F401 (PRESETS: re-exported)
 
 
 def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
@@ -64,7 +64,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.emac = ml_collections.ConfigDict(dict(
         iterations=10 if big else 3, num_envs=64 if big else 4, epochs=2, batch_size=64 if big else 16,
         num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, learning_rate=1e-3, warmup_steps=2,
-        history_len=2, lora_steps=4, lora_lr=1e-3,
+        history_len=2, lora_steps=4, lora_lr=1e-3, **DPO_OPTIONS,
     ))
     # Evaluation: rounds x num_envs fresh scenes per distribution, the planning families (p1, p2) in turn (as many
     # episodes of each: _tabletop.eval_families); VQA questions per family.
