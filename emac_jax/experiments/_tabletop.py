@@ -451,13 +451,12 @@ def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, 
         return f"iteration {it + 1}: train success " + ", ".join(parts) + f" | {extra} | {mets['time_s']:.1f}s"
 
     rundir = pathlib.Path(workdir) / subdir
-    state, ran = run(step_fn, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
-                     workdir=rundir, config=config_to_dict(config), resume=resume, desc="EMAC+", summary=summary,
-                     jit=False)
-    # the whole run's metrics: `run` returns only the iterations of this call, so a resumed run would plot and report
-    # the iterations after its restart (none, when EMAC+ had finished); the earlier ones are in its metrics.jsonl
-    first = ran[0]["iteration"] if ran else config.emac.iterations
-    return state, [r for r in read_metrics(rundir) if r["iteration"] < first] + ran
+    state, _ = run(step_fn, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
+                   workdir=rundir, config=config_to_dict(config), resume=resume, desc="EMAC+", summary=summary,
+                   jit=False)
+    # the whole run's metrics: `run` returns only the iterations of this call (none, for a resumed run whose EMAC+ had
+    # finished); its metrics.jsonl holds every iteration, those before the restart and those of this call
+    return state, read_metrics(rundir)
 
 
 def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, members, *, loss: str | None = None):
