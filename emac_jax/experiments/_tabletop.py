@@ -31,13 +31,13 @@ from emac_jax.agents.corpus import AGENT_KIND, Corpus, skill_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
 from emac_jax.experiments._ahead import CompileAhead
-from emac_jax.experiments.configs import DPO_OPTIONS
+from emac_jax.experiments.configs import DPO_OPTIONS, UPDATE_OPTIONS
 from emac_jax.nn import DecoderLM, get_preset, init_vlm
 from emac_jax.nn.config import VLMConfig
 from emac_jax.nn.vlm import VLM
 from emac_jax.train import stages
 from emac_jax.train.checkpoint import cache_key, config_to_dict
-from emac_jax.train.emac import emac_config, make_emac, validate_config
+from emac_jax.train.emac import demo_pairs, emac_config, make_emac, validate_config
 from emac_jax.train.loop import read_metrics, run
 from emac_jax.train.pretrain_lm import PretrainConfig, expert_lm_config, pretrain_lm
 
@@ -201,6 +201,13 @@ def write_outputs(workdir, text: str, data: dict, history, labels, *, title: str
     print("\n" + text, flush=True)
     written = ["table.md", "table.json", "curves.png"] + [f"{n}.gif" for n in gifs]
     print(f"\nwrote {workdir}/" + ", ".join(written), flush=True)
+
+
+def outcomes_by_row(results: dict, columns) -> dict:
+    """`{row: [{column: 0/1 per episode} per seed]}` of `results_by_row`'s result (`evaluate`'s `<column>/won`
+    lists), for `report.difference_rows`."""
+    return {row: [{c: r[f"{c}/won"] for c in columns if f"{c}/won" in r} for r in runs]
+            for row, runs in results.items()}
 
 
 def results_by_row(labels, evals, row_names: dict) -> dict:
@@ -369,11 +376,12 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tupl
 def emac_cfg(config, loss: str | None = None):
     """The EMAC+ step's config (`train.emac.emac_config`) of an experiment config; `config.emac.horizon` (skills or
     commands per episode) when set, else the env's own limit; `loss` (else `config.emac.loss`, else "dpo"); the DPO
-    options of `configs.DPO_OPTIONS` where the config has them."""
+    options of `configs.DPO_OPTIONS` and the update's of `configs.UPDATE_OPTIONS` where the config has them."""
     e = config.emac
     loss = _loss(config, loss)
     extra = {"horizon": e.horizon} if e.get("horizon") is not None else {}
-    extra.update({k: e[k] for k in DPO_OPTIONS if e.get(k) is not None})  # configs made before they were keys: defaults
+    # configs made before they were keys: defaults
+    extra.update({k: e[k] for k in (*DPO_OPTIONS, *UPDATE_OPTIONS) if e.get(k) is not None})
     return emac_config(num_envs=e.num_envs, iterations=e.iterations, epochs=e.epochs, batch_size=e.batch_size,
                        num_batches=e.num_batches, buffer_capacity=e.buffer_capacity, beta=e.beta,
                        learning_rate=e.learning_rate, warmup_steps=e.warmup_steps, history_len=e.history_len,
@@ -470,17 +478,20 @@ def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, membe
     if not jax.config.jax_threefry_partitionable:
         raise ValueError("members_program: each member's key is a split of the iteration key by its row and seed "
                          "(member_key_index), which needs jax_threefry_partitionable (JAX's default); turn it on.")
-    init, step = make_emac(emac_cfg(config, loss), envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
+    ecfg = emac_cfg(config, loss)
+    init, step = make_emac(ecfg, envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
                            world=envs.world, expert_spec=envs.espec)
     vstep = jax.vmap(step)
 
-    def make_state(lm=lm_params, vlm=pi_ref):
+    def make_state(lm=lm_params, vlm=pi_ref, demos=None):
         random_lm = models.lm.init(jax.random.key(config.seed + 99), jnp.ones((1, 8), jnp.int32))["params"]
+        if demos is None and ecfg.demo_batch:
+            demos = stage_c_demos(config, envs, models, vlm)
         states = []
         for m in members:
             spec = ROWS[m["row"]]
             st = init(jax.random.key(1000 * m["seed"] + config.seed), lm if spec["pretrained"] else random_lm,
-                      vlm_params=vlm)
+                      vlm_params=vlm, demo_data=demos)
             st = st.with_switches(replan=spec["replan"], expert_finetune=spec["expert_finetune"])
             states.append(st.with_hyper(**m.get("hyper", {})))
         return jax.tree.map(lambda *x: jnp.stack(x), *states)
@@ -492,6 +503,16 @@ def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, membe
         return vstep(state, jax.random.split(key, top)[ids])
 
     return jax.jit(batched, donate_argnums=0), make_state
+
+
+def stage_c_demos(config, envs: Envs, models: Models, params):
+    """The demonstrations stage C cloned pi_ref from (the privileged expert acting, `stages.collect_demos` with
+    stage C's key and sizes; `params` only fill the policy's unused branch), as EMAC+'s replayed identical pairs
+    (`train.emac.demo_pairs`)."""
+    c = config.stage_c
+    traj = stages.collect_demos(envs.train, models.vlm, envs.spec, params, jax.random.key(config.seed),
+                                num_envs=c.num_envs, num_steps=c.num_steps)
+    return demo_pairs(envs.spec, traj)
 
 
 def member_key_index(member: dict) -> int:
@@ -650,6 +671,8 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
             for f, name in enumerate(FAMILY_NAMES[domain]):
                 m = fam == f
                 out[i][f"{split}/{name}"] = float(100 * won[m].mean()) if m.any() else float("nan")
+                # the episodes' outcomes in scene order (the same scenes for every agent: paired comparisons)
+                out[i][f"{split}/{name}/won"] = won[m].astype(int).tolist()
             acc = acc_fn(p, vbatch) if fams else {}
             for k, v in acc.items():
                 out[i][f"{split}/{k}"] = float(100 * v)

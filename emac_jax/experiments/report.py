@@ -1,6 +1,8 @@
 """What experiments write and print: tables (markdown, JSON, the terminal), learning curves, episode GIFs.
 
-Numbers are means over seeds with a 95% confidence interval (Student's t over the seeds; none for one seed).
+Numbers are means over seeds with a 95% confidence interval (Student's t over the seeds; none for one seed). The
+difference of an agent to its BC start is paired (both played the same scenes) and its interval comes from a
+bootstrap over seeds and, within each seed, over the paired episodes (`paired_difference`).
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ import numpy as np
 ONE_TABLE_ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla: no LM pretraining)", "frozen_llm": "EMAC+ (frozen LLM)",
                        "pi_ref": "BC start (pi_ref; the abla-1 setting)"}
 
-__all__ = ["mean_ci", "table_rows", "markdown_table", "write_table", "plot_curves", "write_gif"]
+__all__ = ["mean_ci", "paired_difference", "difference_rows", "difference_table", "table_rows", "markdown_table",
+           "write_table", "plot_curves", "write_gif"]
 
 # two-sided 97.5% quantiles of Student's t for 1..30 degrees of freedom
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
@@ -32,6 +35,67 @@ def mean_ci(values: Sequence[float]) -> tuple[float, float]:
         return float(v[0]), 0.0
     t = _T975[min(v.size - 1, len(_T975)) - 1]
     return float(v.mean()), float(t * v.std(ddof=1) / math.sqrt(v.size))
+
+
+def paired_difference(agent: Sequence[Sequence[float]], base: Sequence[float], *, resamples: int = 4000,
+                      seed: int = 0) -> tuple[float, float, float, int]:
+    """(mean, lower, upper, episodes) of the paired difference in success, in points (%), of an agent to a base.
+
+    `agent`: one outcome vector per seed (0/1 per episode, the episodes in the same scene order as `base`'s: each
+    seed of the agent played the scenes the base played). The mean is over seeds of each seed's mean difference;
+    the 95% interval is a percentile bootstrap that resamples seeds, then episodes within each resampled seed (the
+    same episodes for agent and base: the pairing is kept), so it holds both sources of variance."""
+    b = np.asarray(base, np.float64)
+    d = np.asarray([np.asarray(a, np.float64) - b for a in agent])
+    if d.ndim != 2 or d.shape[1] != b.size:
+        raise ValueError(f"paired_difference: every seed's outcomes must have the base's {b.size} episodes; got "
+                         f"shape {d.shape}.")
+    if b.size == 0:
+        return float("nan"), float("nan"), float("nan"), 0
+    rng = np.random.default_rng(seed)
+    s, n = d.shape
+    seeds = rng.integers(0, s, (resamples, s))
+    eps = rng.integers(0, n, (resamples, s, n))
+    boot = d[seeds[:, :, None], eps].mean(axis=(1, 2))
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return float(100 * d.mean()), float(100 * lo), float(100 * hi), int(s * n)
+
+
+def difference_rows(outcomes: dict[str, list[dict]], base: str, columns: Sequence[str]) -> dict[str, dict]:
+    """{row: {column: paired_difference(...)}} of every row but `base` against `base`, from
+    {row: [one {column: 0/1 outcomes per episode} per seed]}; columns missing from a row are left out."""
+    ref = outcomes[base][0]
+    out = {}
+    for row, runs in outcomes.items():
+        if row == base:
+            continue
+        out[row] = {c: paired_difference([r[c] for r in runs], ref[c]) for c in columns
+                    if c in ref and all(c in r for r in runs)}
+    return out
+
+
+def difference_table(diffs: dict[str, dict], columns: Sequence[str], headers: Sequence[str], *, base: str,
+                     title: str = "") -> str:
+    """A markdown table of `difference_rows`: each cell `+d [lo, hi]` in points, with the episodes per seed x seeds
+    under it; a cell whose whole interval is above zero is bold."""
+    lines = [f"**{title}**", ""] if title else []
+    lines.append("| agent - " + base + " | " + " | ".join(headers) + " |")
+    lines.append("|---|" + "---|" * len(headers))
+    for row, cells in diffs.items():
+        parts = []
+        for c in columns:
+            if c not in cells or not math.isfinite(cells[c][0]):
+                parts.append("-")
+                continue
+            m, lo, hi, _ = cells[c]
+            cell = f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+            parts.append(f"**{cell}**" if lo > 0 else cell)
+        lines.append(f"| {row} | " + " | ".join(parts) + " |")
+    n = {c: cells[c][3] for cells in diffs.values() for c in columns if c in cells}
+    if n:
+        counts = ", ".join(f"{h} {n[c]}" for c, h in zip(columns, headers) if c in n)
+        lines += ["", f"Paired difference in points (mean [95% interval]) over {counts} episodes (seeds x scenes)."]
+    return "\n".join(lines)
 
 
 def table_rows(results: dict[str, list[dict]], columns: Sequence[str]) -> dict[str, dict[str, tuple[float, float]]]:

@@ -56,6 +56,12 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
         data[split] = {r: {c.split("/")[1]: v for c, v in vals.items()} for r, vals in ours.items()}
         md.append(report.markdown_table(ours, cols, [f"{c} (%)" for c in COLUMNS],
                                         paper=PAPER if split == "id" else None, title=f"RT-1 TAMP, {title}"))
+    # the paired difference of every row to its BC start, on the planning columns (the same scenes for every agent)
+    plan = [f"{split}/{c}" for split in ("id", "ood") for c in ("p1", "p2")]
+    diffs = report.difference_rows(tt.outcomes_by_row(results, plan), ROW_NAMES["pi_ref"], plan)
+    data["difference_to_pi_ref"] = diffs
+    md.append(report.difference_table(diffs, plan, ["p1 id", "p2 id", "p1 ood", "p2 ood"], base=ROW_NAMES["pi_ref"],
+                                      title="RT-1 TAMP: success minus the BC start's, paired"))
     wall = time.perf_counter() - t_start
     note = (f"\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}); the paper's rows are the "
             f"numbers printed in its Table 2 (one setting, not split by distribution). Wall time {wall / 60:.1f} min.")

@@ -19,7 +19,10 @@ import itertools
 import pathlib
 import time
 
-VALUE_KEYS = ("emac.beta", "emac.learning_rate", "emac.lora_lr", "emac.visual_noise", "emac.text_noise", "row")
+VALUE_KEYS = ("emac.beta", "emac.learning_rate", "emac.lora_lr", "emac.visual_noise", "emac.text_noise",
+              "emac.nll_weight", "emac.demo_weight", "emac.trust_region", "row")
+# value keys taken as they are (`EmacState.with_hyper`'s names), >= 0
+_DIRECT = ("nll_weight", "demo_weight", "trust_region")
 COLUMNS = ("q1", "q2", "q3", "q4", "p1", "p2")
 
 
@@ -89,6 +92,8 @@ def parse_grid(text: str, config) -> dict[str, list]:
             raise ValueError(f"sweep grid: {key} values must be rates in [0, 1]; got {values}.")
         if key in ("emac.beta", "emac.learning_rate", "emac.lora_lr") and not all(v > 0 for v in values):
             raise ValueError(f"sweep grid: {key} values must be > 0; got {values}.")
+        if key in tuple(f"emac.{k}" for k in _DIRECT) and not all(v >= 0 for v in values):
+            raise ValueError(f"sweep grid: {key} values must be >= 0; got {values}.")
         grid[key] = values
     return grid
 
@@ -116,7 +121,7 @@ def plan(grid: dict[str, list], config, seeds: int) -> list[dict]:
                 hyper["lr_scale"] = values["emac.learning_rate"] / config.emac.learning_rate
             if "emac.lora_lr" in values:
                 hyper["lora_lr_scale"] = values["emac.lora_lr"] / config.emac.lora_lr
-            for k in ("visual_noise", "text_noise"):
+            for k in ("visual_noise", "text_noise", *_DIRECT):
                 if f"emac.{k}" in values:
                     hyper[k] = values[f"emac.{k}"]
             row = values.get("row", tuple(config.rows)[0])

@@ -98,14 +98,28 @@ def make_dpo_step(
              label_smoothing=label_smoothing)  # validates the options now, not at trace time
     if not isinstance(microbatches, int) or microbatches < 1:
         raise ValueError(f"make_dpo_step: microbatches={microbatches!r} must be an int >= 1.")
-    beta_default = beta
+    beta_default, nll_weight_default = beta, nll_weight
 
     def init(params) -> DPOState:
         train, frozen = partition(params, trainable)
         return DPOState(step=jnp.zeros((), jnp.int32), trainable=train, frozen=frozen,
                         ref_trainable=jax.tree.map(jnp.copy, train), opt_state=optimizer.init(train))
 
-    def slice_loss(train, state, mb: PreferenceBatch, valid, keep, b, n_valid, n_keep, beta_):
+    def anchor_nll(train, state, anchor: PreferenceBatch, anchor_valid):
+        """Mean over the valid rows of the length-averaged NLL of `anchor`'s chosen side (a supervised anchor:
+        demonstrations replayed beside the pairs)."""
+        features = jax.lax.stop_gradient(model.apply({"params": state.params}, anchor.image,
+                                                     method=VLM.image_features))
+        attention = anchor.chosen_attention.astype(bool)
+        params = combine(train, state.frozen)
+        logits, _ = model.apply({"params": params}, features, anchor.chosen_tokens, attention,
+                                method=VLM.logits_from_features)
+        lp = sequence_logprobs(logits, anchor.chosen_tokens, anchor.chosen_response.astype(bool) & attention,
+                               average=True)
+        w = anchor_valid.astype(jnp.float32)
+        return -jnp.sum(lp * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+    def slice_loss(train, state, mb: PreferenceBatch, valid, keep, b, n_valid, n_keep, beta_, nll_w):
         """(the slice's share of the batch loss, its share of the metrics) for one slice `mb` of the batch."""
         bs = mb.chosen_tokens.shape[0]
         features = model.apply({"params": state.params}, mb.image, method=VLM.image_features)
@@ -126,7 +140,7 @@ def make_dpo_step(
         nll = -lp[:bs] if average else -lp[:bs] / chosen_len
         nll = jnp.where(valid, nll, 0.0) * (b / jnp.maximum(n_valid, 1.0))  # its batch mean: over valid rows
         _, m = dpo_loss(lp[:bs], lp[bs:], ref[:bs], ref[bs:], beta=beta_, loss_type=loss_type,
-                        label_smoothing=label_smoothing, chosen_nll=nll, nll_weight=nll_weight, pair_mask=keep)
+                        label_smoothing=label_smoothing, chosen_nll=nll, nll_weight=nll_w, pair_mask=keep)
         if b == bs:  # one slice: the batch itself (no re-weighting at all)
             w_pref = w_nll = 1.0
         else:  # this slice's means -> its share of the batch's means
@@ -134,16 +148,22 @@ def make_dpo_step(
             w_nll = bs / b
         metrics = {k: v * (w_nll if k == "loss/nll" else 1.0 if k == "pairs/masked" else w_pref)
                    for k, v in m.items()}
-        return metrics["loss/preference"] + nll_weight * metrics["loss/nll"], metrics
+        return metrics["loss/preference"] + nll_w * metrics["loss/nll"], metrics
 
     def step(state: DPOState, batch: PreferenceBatch, valid: jax.Array | None = None, *, beta=None,
-             update_scale=None):
+             update_scale=None, nll_weight=None, anchor: PreferenceBatch | None = None, anchor_valid=None,
+             anchor_weight=1.0):
         """`valid: bool[B]` (optional) drops rows from every term (the empty slots of a buffer's minibatch); a
         minibatch with no valid row leaves the state unchanged (no weight decay either).
 
-        `beta` (a float or a traced float32[]) overrides the step's beta; `update_scale` multiplies the optimizer's
-        update (for AdamW: the learning rate, weight decay included). Both may be values, so one compiled step
-        serves a sweep over them under `jax.vmap`."""
+        `beta` (a float or a traced float32[]) overrides the step's beta, `nll_weight` the step's NLL weight;
+        `update_scale` multiplies the optimizer's update (for AdamW: the learning rate, weight decay included). All
+        may be values, so one compiled step serves a sweep over them under `jax.vmap`.
+
+        `anchor` (a `PreferenceBatch` of N rows of which only the chosen side is read; `anchor_valid: bool[N]`)
+        adds `anchor_weight` x the mean length-averaged NLL of its chosen responses to the loss: supervised rows
+        (e.g. the demonstrations pi_ref was cloned from) replayed in every update, which keeps the policy near what
+        it already did well (metric `loss/anchor`). A traced `anchor_weight` of 0 turns it off in one program."""
         batch.validate()
         b = batch.chosen_tokens.shape[0]
         if valid is None:
@@ -155,6 +175,7 @@ def make_dpo_step(
         valid = valid.astype(bool)
         n_valid = jnp.sum(valid).astype(jnp.float32)
         beta_ = beta_default if beta is None else beta
+        nll_w = nll_weight_default if nll_weight is None else nll_weight
         # A pair whose two sides are the same sequence carries no preference.
         att_c, att_r = batch.chosen_attention.astype(bool), batch.rejected_attention.astype(bool)
         same = jnp.all((jnp.where(att_c, batch.chosen_tokens, -1) == jnp.where(att_r, batch.rejected_tokens, -1))
@@ -164,21 +185,29 @@ def make_dpo_step(
         n_keep = jnp.sum(keep).astype(jnp.float32)
         grad_fn = jax.value_and_grad(slice_loss, has_aux=True)
         if microbatches == 1:
-            (loss, metrics), grads = grad_fn(state.trainable, state, batch, valid, keep, b, n_valid, n_keep, beta_)
+            (loss, metrics), grads = grad_fn(state.trainable, state, batch, valid, keep, b, n_valid, n_keep, beta_,
+                                             nll_w)
         else:
             split = lambda x: x.reshape((microbatches, b // microbatches) + x.shape[1:])  # noqa: E731
             xs = jax.tree.map(split, (batch, valid, keep))
 
             def body(acc, x):
                 mb, mv, mk = x
-                (l, m), g = grad_fn(state.trainable, state, mb, mv, mk, b, n_valid, n_keep, beta_)
+                (l, m), g = grad_fn(state.trainable, state, mb, mv, mk, b, n_valid, n_keep, beta_, nll_w)
                 return jax.tree.map(jnp.add, acc, (l, m, g)), None
 
             zero = jax.tree.map(jnp.zeros_like, jax.eval_shape(
                 lambda: grad_fn(state.trainable, state, jax.tree.map(lambda x: x[0], xs[0]), xs[1][0], xs[2][0],
-                                b, n_valid, n_keep, beta_)))
+                                b, n_valid, n_keep, beta_, nll_w)))
             zero = (zero[0][0], zero[0][1], zero[1])
             (loss, metrics, grads), _ = jax.lax.scan(body, zero, xs)
+        if anchor is not None:
+            if anchor_valid is None:
+                anchor_valid = jnp.ones(anchor.chosen_tokens.shape[:1], bool)
+            a_loss, a_grads = jax.value_and_grad(anchor_nll)(state.trainable, state, anchor, anchor_valid)
+            grads = jax.tree.map(lambda g, ga: g + anchor_weight * ga, grads, a_grads)
+            loss = loss + anchor_weight * a_loss
+            metrics = {**metrics, "loss/anchor": a_loss}
         updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
         if update_scale is not None:
             updates = jax.tree.map(lambda u: u * update_scale, updates)

@@ -33,6 +33,7 @@ EMAC+ run per seed in one program (see `experiments/`).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Any
 
@@ -57,13 +58,23 @@ from emac_jax.nn.decoder import DecoderLM
 from emac_jax.nn.vlm import PROJECTION, VLM
 from emac_jax.train import buffer as buf
 from emac_jax.train.dpo import DPOState, PreferenceBatch, make_dpo_step
+from emac_jax.train.stages import expert_fn
 
 __all__ = ["EmacState", "Hyper", "HYPER_KEYS", "emac_config", "validate_config", "make_emac", "make_emac_host_loop",
-           "HOST_LOOP_PARTS", "LOSSES"]
+           "demo_pairs", "make_policy_update", "HOST_LOOP_PARTS", "LOSSES", "TEACHERS", "PAIRS"]
 
 LOSSES = ("dpo", "ce")
-# the DPO step's metrics that the iteration reports (as dpo/accuracies, dpo/margins, ...; zeros under loss="ce")
-_DPO_REWARDS = ("rewards/accuracies", "rewards/margins", "rewards/chosen", "rewards/rejected")
+# who labels the chosen side of every pair: the LM expert M_l (the method), the world's privileged scripted expert
+# (a perfect teacher: the control that tells a learner that cannot learn from a teacher that cannot teach), or a
+# uniformly random admissible command (what the "abla" row's untrained expert amounts to, made explicit)
+TEACHERS = ("lm", "oracle", "random")
+# which steps' pairs go into D: every live step (DAgger), or only the steps of failed episodes (EMMA)
+PAIRS = ("all", "failed")
+# the DPO step's metrics that the iteration reports, by the name it reports them under (zeros under loss="ce")
+_DPO_METRICS = {"rewards/accuracies": "dpo/accuracies", "rewards/margins": "dpo/margins",
+                "rewards/chosen": "dpo/chosen", "rewards/rejected": "dpo/rejected",
+                "logps/chosen": "dpo/logps_chosen", "logps/rejected": "dpo/logps_rejected",
+                "loss/nll": "policy/nll", "loss/anchor": "policy/anchor_nll"}
 
 
 def emac_config(**overrides) -> ml_collections.ConfigDict:
@@ -75,7 +86,16 @@ def emac_config(**overrides) -> ml_collections.ConfigDict:
       iterations: I, trials of the run (sets the learning-rate schedules' length).
       epochs: I_e passes over D per iteration; batch_size, num_batches: minibatches per epoch.
       buffer_capacity: |D| (oldest overwritten first).
-      loss: "dpo" or "ce"; beta, dpo_loss_type, label_smoothing, nll_weight, average: DPO options (`train.dpo`).
+      loss: "dpo" or "ce"; beta, dpo_loss_type, label_smoothing, nll_weight, average: DPO options (`train.dpo`;
+        nll_weight: EMMA's mix of the chosen command's NLL into the loss).
+      teacher: who labels the chosen side (`TEACHERS`): "lm" (M_l, the method), "oracle" (the world's privileged
+        scripted expert: a perfect teacher), "random" (a random admissible command).
+      pairs: which steps go into D (`PAIRS`): "all" live steps, or only those of "failed" episodes (EMMA).
+      demo_batch, demo_weight: rows of the demonstrations given to `make_emac` (stage C's, pi_ref's own data)
+        replayed in every minibatch, their NLL weighted by demo_weight (0 rows: off).
+      trust_region: the largest relative movement ||theta - theta_ref|| / ||theta_ref|| of the projection from
+        pi_ref's; an update that goes further is scaled back onto that sphere (0: no bound).
+      track_ref: also decode pi_ref's action at every step of the rollout (metrics actions/pi_ref, actions/third).
       learning_rate, warmup_steps, weight_decay: the projection's AdamW.
       history_len: past actions in the agent's prompt.
       replan, expert_finetune: the ablation switches above. lora_rank, lora_alpha, lora_targets, lora_lr,
@@ -88,6 +108,7 @@ def emac_config(**overrides) -> ml_collections.ConfigDict:
         num_envs=8, horizon=ml_collections.FieldReference(None, field_type=int), iterations=4,
         epochs=2, batch_size=16, num_batches=4, buffer_capacity=1024,
         loss="dpo", beta=0.1, dpo_loss_type="sigmoid", label_smoothing=0.0, nll_weight=0.0, average=True,
+        teacher="lm", pairs="all", demo_batch=0, demo_weight=1.0, trust_region=0.0, track_ref=False,
         learning_rate=1e-3, warmup_steps=2, weight_decay=0.0,
         history_len=2,
         replan=True, expert_finetune=True, lora_rank=8, lora_alpha=16.0, lora_targets="(q_proj|v_proj)",
@@ -112,6 +133,13 @@ def validate_config(cfg) -> None:
     for k in ("num_envs", "iterations", "epochs", "batch_size", "num_batches", "buffer_capacity", "lora_rank",
               "lora_steps"):
         pos(k)
+    need("teacher", cfg.teacher in TEACHERS, f"must be one of {TEACHERS}")
+    need("pairs", cfg.pairs in PAIRS, f"must be one of {PAIRS}")
+    need("demo_batch", isinstance(cfg.demo_batch, int) and not isinstance(cfg.demo_batch, bool)
+         and cfg.demo_batch >= 0, "must be an int >= 0")
+    for k in ("demo_weight", "trust_region"):
+        need(k, isinstance(cfg[k], (int, float)) and not isinstance(cfg[k], bool) and math.isfinite(cfg[k])
+             and cfg[k] >= 0, "must be a finite number >= 0")
     if cfg.horizon is not None:
         pos("horizon")
     need("history_len", isinstance(cfg.history_len, int) and cfg.history_len >= 0, "must be an int >= 0")
@@ -126,7 +154,7 @@ def validate_config(cfg) -> None:
          "must be in [0, 0.5)")
     need("nll_weight", isinstance(cfg.nll_weight, (int, float)) and not isinstance(cfg.nll_weight, bool)
          and cfg.nll_weight >= 0, "must be a number >= 0")
-    for k in ("replan", "expert_finetune", "greedy", "average"):
+    for k in ("replan", "expert_finetune", "greedy", "average", "track_ref"):
         need(k, isinstance(cfg[k], bool), "must be True or False")
     total = cfg.iterations * cfg.epochs * cfg.num_batches
     need("warmup_steps", isinstance(cfg.warmup_steps, int) and 0 <= cfg.warmup_steps <= total,
@@ -144,6 +172,8 @@ class Hyper:
     Attributes:
       beta: DPO's inverse temperature. lr_scale / lora_lr_scale: multipliers of the projection's and the LoRA
         adapters' learning-rate schedules (1: the config's). visual_noise / text_noise: the noise rates.
+      nll_weight: the chosen command's NLL in the loss. demo_weight: the replayed demonstrations' NLL.
+      trust_region: the projection's largest relative movement from pi_ref's (0: unbounded).
     """
 
     beta: jax.Array
@@ -151,6 +181,18 @@ class Hyper:
     lora_lr_scale: jax.Array
     visual_noise: jax.Array
     text_noise: jax.Array
+    nll_weight: jax.Array
+    demo_weight: jax.Array
+    trust_region: jax.Array
+
+    @classmethod
+    def from_config(cls, config) -> "Hyper":
+        """The values an `emac_config` sets (the learning-rate scales 1)."""
+        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return cls(beta=f32(config.beta), lr_scale=f32(1.0), lora_lr_scale=f32(1.0),
+                   visual_noise=f32(config.visual_noise), text_noise=f32(config.text_noise),
+                   nll_weight=f32(config.nll_weight), demo_weight=f32(config.demo_weight),
+                   trust_region=f32(config.trust_region))
 
 
 HYPER_KEYS = tuple(f.name for f in dataclasses.fields(Hyper))
@@ -175,7 +217,8 @@ class EmacState:
     Attributes:
       vlm: `DPOState` of pi_theta (projection trainable, pi_ref's projection beside it).
       lm_params: M_l's frozen base weights. adapters / lora_opt: its LoRA adapters and their AdamW state.
-      memory: P. buffer: D (preference pairs). iteration: int32[] trials done.
+      memory: P. buffer: D (preference pairs). demos: the demonstrations replayed beside D (identical pairs: the
+        expert's command on both sides; empty unless `make_emac` was given some). iteration: int32[] trials done.
       replan, expert_finetune: bool[], the ablation switches as values (so the paper's rows share one compiled
         step and can be vmapped together with seeds; `init` sets them from the config, `with_switches` changes them).
       hyper: `Hyper`, the hyperparameters that are values (`init` sets them from the config, `with_hyper` changes
@@ -188,6 +231,7 @@ class EmacState:
     lora_opt: Any
     memory: Memory
     buffer: buf.Buffer
+    demos: buf.Buffer
     iteration: jax.Array
     replan: jax.Array
     expert_finetune: jax.Array
@@ -208,6 +252,8 @@ class EmacState:
                     raise ValueError(f"with_hyper: {k}={values[k]} must be a rate in [0, 1].")
                 if k in ("beta", "lr_scale", "lora_lr_scale") and not bool(jnp.all(v > 0.0)):
                     raise ValueError(f"with_hyper: {k}={values[k]} must be > 0.")
+                if k in ("nll_weight", "demo_weight", "trust_region") and not bool(jnp.all(jnp.isfinite(v) & (v >= 0))):
+                    raise ValueError(f"with_hyper: {k}={values[k]} must be a finite number >= 0.")
             out[k] = v
         return self.replace(hyper=self.hyper.replace(**out))
 
@@ -245,7 +291,85 @@ class _Env:
         return 30 if self.alfworld else int(self.env.config.max_skill_steps)
 
 
-def _build(config, env, *, vlm, expert, world, expert_spec):
+def make_policy_update(config, vlm_model: VLM, *, trainable: str = PROJECTION):
+    """`(init(params) -> DPOState, update(vstate, batch, valid, hyper) -> (vstate, metrics))`: step 5's update of
+    pi_theta's projection on one minibatch, as the EMAC+ step runs it (usable on its own: a fixed batch of pairs).
+
+    `batch = (pairs PreferenceBatch [B], demos PreferenceBatch [N] or None)`, `valid = (bool[B], bool[N] or None)`:
+    DPO (`config.loss="dpo"`, with `hyper.nll_weight` x the chosen command's NLL) or token CE on the chosen
+    command (`"ce"`, the paper's ablation), plus `hyper.demo_weight` x the demonstrations' NLL; then the trust region
+    (`hyper.trust_region`). The optimizer is AdamW over `iterations * epochs * num_batches` updates (linear warm-up
+    of `warmup_steps`, linear decay to 0), its rate scaled by `hyper.lr_scale`. `trainable`: the regex of the
+    parameters that train (the method's: the projection; a wider one is a diagnostic, e.g. whether the frozen
+    vision features can express a teacher's labels at all)."""
+    validate_config(config)
+    cfg = config
+    n_updates = cfg.iterations * cfg.epochs * cfg.num_batches
+    vlm_tx = optim.adamw(cfg.learning_rate, n_updates, cfg.warmup_steps, weight_decay=cfg.weight_decay)
+    dpo_init, dpo_step = make_dpo_step(vlm_model, optimizer=vlm_tx, beta=cfg.beta, loss_type=cfg.dpo_loss_type,
+                                       label_smoothing=cfg.label_smoothing, nll_weight=cfg.nll_weight,
+                                       average=cfg.average, trainable=trainable)
+
+    def ce_update(vstate: DPOState, batch: PreferenceBatch, valid, update_scale, anchor, anchor_valid, anchor_w):
+        def ce(train, b_, ok):
+            params = optim.combine(train, vstate.frozen)
+            logits = vlm_model.apply({"params": params}, b_.image, b_.chosen_tokens, b_.chosen_attention)
+            mask = b_.chosen_response & b_.chosen_attention & ok[:, None]
+            return token_cross_entropy(logits, b_.chosen_tokens, mask, shift=True)
+
+        def loss_fn(train):
+            main = ce(train, batch, valid)
+            if anchor is None:
+                return main, jnp.zeros((), jnp.float32)
+            a_loss = ce(train, anchor, anchor_valid)
+            return main + anchor_w * a_loss, a_loss
+
+        (loss, a_loss), grads = jax.value_and_grad(loss_fn, has_aux=True)(vstate.trainable)
+        updates, opt = vlm_tx.update(grads, vstate.opt_state, vstate.trainable)
+        updates = jax.tree.map(lambda u: u * update_scale, updates)
+        train = optax.apply_updates(vstate.trainable, updates)
+        anyv = jnp.any(valid)
+        new = vstate.replace(step=vstate.step + anyv.astype(jnp.int32), trainable=select(anyv, train, vstate.trainable),
+                             opt_state=select(anyv, opt, vstate.opt_state))
+        zero = jnp.zeros((), jnp.float32)
+        return new, {"loss": loss, **{k: zero for k in _DPO_METRICS}, "loss/anchor": a_loss,
+                     "pairs/valid": jnp.sum(valid).astype(jnp.float32)}
+
+    def bound(vs: DPOState, radius) -> tuple[DPOState, jax.Array]:
+        """The trust region: the projection scaled back onto ||theta - theta_ref|| = radius ||theta_ref|| when an
+        update took it further (radius 0: unbounded); returns the state and its relative movement."""
+        delta = jax.tree.map(jnp.subtract, vs.trainable, vs.ref_trainable)
+        move = optax.tree.norm(delta) / jnp.maximum(optax.tree.norm(vs.ref_trainable), 1e-12)
+        scale = jnp.where((radius > 0) & (move > radius), radius / jnp.maximum(move, 1e-12), 1.0)
+        train = jax.tree.map(lambda t, r, d: jnp.where(scale < 1.0, r + scale * d, t), vs.trainable, vs.ref_trainable,
+                             delta)
+        return vs.replace(trainable=train), move * scale
+
+    def minibatch_update(vs: DPOState, batch, valid, hp: Hyper):
+        (pairs, anchor), (ok, anchor_ok) = batch, valid
+        if cfg.loss == "dpo":
+            vs, m = dpo_step(vs, pairs, ok, beta=hp.beta, update_scale=hp.lr_scale, nll_weight=hp.nll_weight,
+                             anchor=anchor, anchor_valid=anchor_ok, anchor_weight=hp.demo_weight)
+        else:
+            vs, m = ce_update(vs, pairs, ok, hp.lr_scale, anchor, anchor_ok, hp.demo_weight)
+        vs, move = bound(vs, hp.trust_region)
+        zero = jnp.zeros((), jnp.float32)
+        return vs, {"loss": m["loss"], **{kk: m.get(kk, zero) for kk in _DPO_METRICS}, "pairs/valid": m["pairs/valid"],
+                    "movement": move}
+
+    return dpo_init, minibatch_update
+
+
+def demo_pairs(spec: pol.PolicySpec, demos) -> tuple[PreferenceBatch, jax.Array]:
+    """`(PreferenceBatch [N], valid bool[N])` of a flat demonstration `stages.Trajectory` (`collect_demos(...)`,
+    stage C's data): each step's prompt with the expert's command on both sides (an identical pair, which DPO
+    masks out of the preference term: only its NLL counts), valid where the step was live."""
+    pairs = jax.vmap(lambda o, h, hl, t, n: pol.preference_example(spec, o, h, hl, t, n, t, n))(
+        demos.obs, demos.history, demos.history_len, demos.expert_tokens, demos.expert_len)
+    return pairs, demos.live.astype(bool)
+
+
+def _build(config, env, *, vlm, expert, world, expert_spec, demos=None):
     """`(init, step, pieces)`: see `make_emac`."""
     validate_config(config)
     cfg = config
@@ -260,31 +384,47 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
     spec = pol.PolicySpec.for_env(env, world.space, history_len=cfg.history_len)
     horizon = cfg.horizon or e.horizon()
     b, k = cfg.num_envs, spec.action_len
-    n_updates = cfg.iterations * cfg.epochs * cfg.num_batches
-    vlm_tx = optim.adamw(cfg.learning_rate, n_updates, cfg.warmup_steps, weight_decay=cfg.weight_decay)
-    dpo_init, dpo_step = make_dpo_step(vlm_model, optimizer=vlm_tx, beta=cfg.beta, loss_type=cfg.dpo_loss_type,
-                                       label_smoothing=cfg.label_smoothing, nll_weight=cfg.nll_weight,
-                                       average=cfg.average, trainable=PROJECTION)
+    dpo_init, minibatch_update = make_policy_update(cfg, vlm_model)
     lora_tx = optim.adamw(cfg.lora_lr, cfg.iterations * cfg.lora_steps, cfg.lora_warmup_steps, weight_decay=0.0)
+    oracle = expert_fn(env)
     ft_step = make_finetune_step(lm_model, lora_tx)
     commands_fn = (lambda s: pol.command_table(env, s))  # noqa: E731
     vocab = world.space.env_vocab
     example = _example_shapes(spec, env)
 
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    def check_demos(d):
+        pairs, valid = d
+        if jax.tree.structure(pairs) != jax.tree.structure(example) or any(
+                jnp.shape(x)[1:] != jnp.shape(e) for x, e in zip(jax.tree.leaves(pairs), jax.tree.leaves(example))
+        ) or jnp.shape(valid) != jnp.shape(pairs.chosen_tokens)[:1]:
+            raise ValueError("make_emac: `demos` do not have this env's pair shapes (image "
+                             f"{tuple(example.image.shape)}, tokens {tuple(example.chosen_tokens.shape)}, valid [N]); "
+                             "build them with emac.demo_pairs from demonstrations of the same env and PolicySpec.")
+        return d
 
-    def init(key, lm_params=None, vlm_params=None) -> EmacState:
+    demos = None if demos is None else check_demos(demos)
+
+    def init(key, lm_params=None, vlm_params=None, demo_data=None) -> EmacState:
         """The start of a run: pi_theta = pi_ref = `vlm_params` (default: the given pi_ref), M_l = `lm_params`
-        (default: the given expert's) with fresh LoRA adapters (B = 0: M_l starts exactly as given)."""
+        (default: the given expert's) with fresh LoRA adapters (B = 0: M_l starts exactly as given); the replayed
+        demonstrations `demo_data` (default: `make_emac`'s `demos`)."""
         lm_p = lm_params0 if lm_params is None else lm_params
         adapters = lora_init(key, lm_p, rank=cfg.lora_rank, alpha=cfg.lora_alpha, targets=cfg.lora_targets)
+        d = demos if demo_data is None else check_demos(demo_data)
+        if cfg.demo_batch and d is None:
+            raise ValueError(f"make_emac: demo_batch={cfg.demo_batch} replays demonstrations, but none were given; "
+                             "pass demos=emac.demo_pairs(spec, stage_c_demos) to make_emac (or demo_data= to init), "
+                             "or set demo_batch=0.")
+        demo_buf = buf.Buffer.create(example, int(jnp.shape(d[1])[0]) if d is not None else 1)
+        if d is not None:
+            demo_buf = buf.add(demo_buf, *d)
         return EmacState(vlm=dpo_init(ref_params if vlm_params is None else vlm_params), lm_params=lm_p,
                          adapters=adapters,
                          lora_opt=lora_tx.init(adapters), memory=espec.memory(e.num_tasks()),
-                         buffer=buf.Buffer.create(example, cfg.buffer_capacity), iteration=jnp.zeros((), jnp.int32),
+                         buffer=buf.Buffer.create(example, cfg.buffer_capacity), demos=demo_buf,
+                         iteration=jnp.zeros((), jnp.int32),
                          replan=jnp.asarray(cfg.replan, bool), expert_finetune=jnp.asarray(cfg.expert_finetune, bool),
-                         hyper=Hyper(beta=f32(cfg.beta), lr_scale=f32(1.0), lora_lr_scale=f32(1.0),
-                                     visual_noise=f32(cfg.visual_noise), text_noise=f32(cfg.text_noise)))
+                         hyper=Hyper.from_config(cfg))
 
     # ------------------------------------------------------------------------------ 1, 2, 4: rollout + labels
     def start(state: EmacState, key):
@@ -293,6 +433,21 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         s0 = jax.vmap(env.reset)(jax.random.split(key, b))
         tasks = jax.vmap(e.task_id)(s0)
         return s0, tasks, gather(state.memory, tasks)
+
+    def teacher(state: EmacState, s, ct, cl, mem, ehist, k_exp, k_txt):
+        """(x_a* id int32[], its tokens int32[K]): the chosen side of the step's pair, by `cfg.teacher`."""
+        if cfg.teacher == "lm":
+            text_obs = s.obs.replace(text=noise_fns.replace_tokens(k_txt, s.obs.text, s.obs.text_len,
+                                                                   state.hyper.text_noise, vocab))
+            return ex.next_action(lm_model, state.lm_params, state.adapters, espec, world, text_obs, mem, k_exp,
+                                  commands=(ct, cl), temperature=cfg.expert_temperature, history=ehist)
+        if cfg.teacher == "oracle":
+            a_star = oracle(s).astype(jnp.int32)
+        else:
+            ok = s.obs.admissible & (cl > 0)
+            a_star = jax.random.categorical(k_exp, jnp.where(ok, 0.0, -jnp.inf)).astype(jnp.int32)
+        star = jnp.where(jnp.arange(k) < cl[a_star], ct[a_star], 0).astype(jnp.int32)
+        return a_star, star
 
     def one(state: EmacState, s, hist, hlen, won, ehist, mem, key):
         """One skill of one environment: the agent acts, the expert labels, the env steps (a live-masked update).
@@ -306,10 +461,12 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
                                            enlarge_rate=hp.visual_noise, patch_rate=hp.visual_noise)
         a, said = pol.act(vlm_model, state.vlm.params, spec, seen, hist, hlen, ct, cl, k_act, greedy=cfg.greedy,
                           temperature=cfg.temperature)
-        text_obs = s.obs.replace(text=noise_fns.replace_tokens(k_txt, s.obs.text, s.obs.text_len, hp.text_noise,
-                                                               vocab))
-        a_star, star = ex.next_action(lm_model, state.lm_params, state.adapters, espec, world, text_obs, mem,
-                                      k_exp, commands=(ct, cl), temperature=cfg.expert_temperature, history=ehist)
+        a_star, star = teacher(state, s, ct, cl, mem, ehist, k_exp, k_txt)
+        if cfg.track_ref:  # pi_ref's own greedy action on the same observation and history
+            a_ref, _ = pol.act(vlm_model, optim.combine(state.vlm.ref_trainable, state.vlm.frozen), spec, seen, hist,
+                               hlen, ct, cl, k_act, greedy=cfg.greedy, temperature=cfg.temperature)
+        else:
+            a_ref = jnp.int32(-2)  # matches no command: the actions/pi_ref and actions/third metrics are not reported
         live = (s.done == 0) & ~won
         env_a = pol.env_action(a, s.obs.admissible)
         nxt = env.step(s, env_a)
@@ -321,7 +478,8 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         keep = lambda n, o: select(live, n, o)  # noqa: E731
         won = won | (live & e.won(nxt).astype(bool))
         rec = dict(pair=pair, live=live, action=env_a, ok=ok,
-                   invalid=live & (a < 0), agree=live & (a == a_star), state=keep(nxt, s))
+                   invalid=live & (a < 0), agree=live & (a == a_star), ref_agree=live & (a == a_ref),
+                   third=live & (a != a_star) & (a != a_ref), state=keep(nxt, s))
         return keep(nxt, s), keep(new_hist, hist), keep(new_hlen, hlen), won, keep(new_ehist, ehist), rec
 
     def first_carry(s0):
@@ -355,7 +513,11 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         return {"success": jnp.mean(won.astype(jnp.float32)),
                 "steps": jnp.mean(jnp.sum(live, axis=1).astype(jnp.float32)),
                 "invalid": jnp.sum(rec["invalid"]) / n_live,
-                "expert_agreement": jnp.sum(rec["agree"]) / n_live}
+                "expert_agreement": jnp.sum(rec["agree"]) / n_live,
+                # where pi_theta's command went: the teacher's, pi_ref's, or a third one (neither)
+                "actions/teacher": jnp.sum(rec["agree"]) / n_live,
+                **({"actions/pi_ref": jnp.sum(rec["ref_agree"]) / n_live,
+                    "actions/third": jnp.sum(rec["third"]) / n_live} if cfg.track_ref else {})}
 
     # ------------------------------------------------------------------------------ 3: feedback, verified replans
     def trajectory(states, won, rec):
@@ -376,45 +538,31 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         return remember(state, tasks, retro)
 
     # ------------------------------------------------------------------------------ 5: DPO / CE epochs on D
-    def ce_update(vstate: DPOState, batch: PreferenceBatch, valid, update_scale):
-        def loss_fn(train):
-            params = optim.combine(train, vstate.frozen)
-            logits = vlm_model.apply({"params": params}, batch.image, batch.chosen_tokens, batch.chosen_attention)
-            mask = batch.chosen_response & batch.chosen_attention & valid[:, None]
-            return token_cross_entropy(logits, batch.chosen_tokens, mask, shift=True)
-
-        loss, grads = jax.value_and_grad(loss_fn)(vstate.trainable)
-        updates, opt = vlm_tx.update(grads, vstate.opt_state, vstate.trainable)
-        updates = jax.tree.map(lambda u: u * update_scale, updates)
-        train = optax.apply_updates(vstate.trainable, updates)
-        anyv = jnp.any(valid)
-        new = vstate.replace(step=vstate.step + anyv.astype(jnp.int32), trainable=select(anyv, train, vstate.trainable),
-                             opt_state=select(anyv, opt, vstate.opt_state))
-        zero = jnp.zeros((), jnp.float32)
-        return new, {"loss": loss, **{k: zero for k in _DPO_REWARDS}, "pairs/valid": jnp.sum(valid).astype(jnp.float32)}
-
-    def minibatches(buffer, key):
-        return buf.minibatches(buffer, key, batch_size=cfg.batch_size, num_batches=cfg.num_batches)
-
-    def minibatch_update(vs: DPOState, batch, valid, hp: Hyper):
-        if cfg.loss == "dpo":
-            vs, m = dpo_step(vs, batch, valid, beta=hp.beta, update_scale=hp.lr_scale)
-        else:
-            vs, m = ce_update(vs, batch, valid, hp.lr_scale)
-        return vs, {kk: m[kk] for kk in ("loss", *_DPO_REWARDS, "pairs/valid")}
+    def minibatches(buffer, demos, key):
+        """One epoch's minibatches of D, `((pairs, demo rows), (valid, demo valid))`, leaves [num_batches, ...]:
+        D's without replacement; `demo_batch` demonstration rows per minibatch drawn with replacement (none when
+        demo_batch is 0)."""
+        pairs, mask = buf.minibatches(buffer, key, batch_size=cfg.batch_size, num_batches=cfg.num_batches)
+        if not cfg.demo_batch:
+            return (pairs, None), (mask, None)
+        idx = jax.random.randint(jax.random.fold_in(key, 1), (cfg.num_batches, cfg.demo_batch), 0,
+                                 jnp.maximum(demos.size, 1))
+        rows = jax.tree.map(lambda x: x[idx], demos.data)
+        return (pairs, rows), (mask, jnp.broadcast_to(demos.size > 0, idx.shape))
 
     def policy_metrics(ms):
         w = ms["pairs/valid"]
         mean = lambda x: jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)  # noqa: E731
         # dpo/chosen, dpo/rejected: beta x log(pi_theta / pi_ref) of the expert's and the agent's commands (TRL's
         # rewards/chosen and rewards/rejected); both falling while dpo/margins stays near 0 means the projection
-        # lowers the likelihood of every command, the expert's too
-        return {"policy/loss": mean(ms["loss"]),
-                **{"dpo/" + k.split("/")[1]: mean(ms[k]) for k in _DPO_REWARDS}}
+        # lowers the likelihood of every command, the expert's too. policy/movement: the projection's relative
+        # distance from pi_ref's after the iteration's last update
+        return {"policy/loss": mean(ms["loss"]), **{name: mean(ms[k]) for k, name in _DPO_METRICS.items()},
+                "policy/movement": ms["movement"].reshape(-1)[-1]}
 
-    def update_policy(vstate: DPOState, buffer, key, hp: Hyper):
+    def update_policy(vstate: DPOState, buffer, demos, key, hp: Hyper):
         def epoch(vs, k):
-            batches, mask = minibatches(buffer, k)
+            batches, mask = minibatches(buffer, demos, k)
             return jax.lax.scan(lambda v, xs: minibatch_update(v, *xs, hp), vs, (batches, mask))
 
         vstate, ms = jax.lax.scan(epoch, vstate, jax.random.split(key, cfg.epochs))
@@ -441,9 +589,10 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         (adapters, opt), losses = jax.lax.scan(body, (state.adapters, state.lora_opt), None, length=cfg.lora_steps)
         return adapters, opt, losses
 
-    def aggregate(buffer, rec):
+    def aggregate(buffer, won, rec):
         pairs = jax.tree.map(lambda x: x.reshape((b * horizon,) + x.shape[2:]), rec["pair"])
-        return buf.add(buffer, pairs, rec["live"].reshape(-1))
+        keep = rec["live"] & (~won[:, None] if cfg.pairs == "failed" else True)
+        return buf.add(buffer, pairs, keep.reshape(-1))
 
     def finish(state: EmacState, metrics, retro, memory, adapters, lora_opt, last_lora_loss, buffer, vstate, pm):
         metrics = dict(metrics)
@@ -462,8 +611,8 @@ def _build(config, env, *, vlm, expert, world, expert_spec):
         metrics = rollout_metrics(won, rec)
         retro, memory = feedback(state, tasks, entries, states, won, rec, k_fb)
         adapters, lora_opt, losses = update_expert(state, retro)
-        buffer = aggregate(state.buffer, rec)
-        vstate, pm = update_policy(state.vlm, buffer, k_pol, state.hyper)
+        buffer = aggregate(state.buffer, won, rec)
+        vstate, pm = update_policy(state.vlm, buffer, state.demos, k_pol, state.hyper)
         return finish(state, metrics, retro, memory, adapters, lora_opt, losses[-1], buffer, vstate, pm)
 
     pieces = _Pieces(start=start, one=one, first_carry=first_carry, finish_rollout=finish_rollout,
@@ -502,7 +651,7 @@ class _Pieces:
 
 
 def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any], world: TextWorld,
-              expert_spec: ex.ExpertSpec | None = None):
+              expert_spec: ex.ExpertSpec | None = None, demos: tuple[PreferenceBatch, jax.Array] | None = None):
     """`(init(key) -> EmacState, step(state, key) -> (state, metrics))` for `env` (a tabletop `SkillEnv` or the
     ALFWorld twin `AlfworldEnv`).
 
@@ -512,8 +661,9 @@ def make_emac(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any
       expert: (the `DecoderLM` of M_l, its pretrained params: stage A's result, or random ones for "abla").
       world: the domain's `TextWorld` (its TokenSpace must be the VLM's and the expert's).
       expert_spec: M_l's prompt shapes (default `ExpertSpec(world.space)`).
+      demos: `demo_pairs(spec, stage_c_demos)`, the demonstrations replayed beside D when `config.demo_batch` > 0.
     """
-    init, step, _ = _build(config, env, vlm=vlm, expert=expert, world=world, expert_spec=expert_spec)
+    init, step, _ = _build(config, env, vlm=vlm, expert=expert, world=world, expert_spec=expert_spec, demos=demos)
     return init, step
 
 
@@ -528,7 +678,8 @@ HOST_LOOP_PARTS = {
 
 
 def make_emac_host_loop(config, env, *, vlm: tuple[VLM, Any], expert: tuple[DecoderLM, Any], world: TextWorld,
-                        expert_spec: ex.ExpertSpec | None = None):
+                        expert_spec: ex.ExpertSpec | None = None,
+                        demos: tuple[PreferenceBatch, jax.Array] | None = None):
     """The same iteration as `make_emac`'s step, driven from the host: `(init, host_step)`.
 
     `host_step(state, key) -> (state, metrics)` runs the very functions the fused step is made of, each jitted on
@@ -543,7 +694,7 @@ def make_emac_host_loop(config, env, *, vlm: tuple[VLM, Any], expert: tuple[Deco
     under its part of the iteration, `HOST_LOOP_PARTS`' keys (rollout, retrospection, lora, dpo, finish): where the
     host loop's time goes. Waiting on each call loses a little overlap, so time the whole loop without it.
     """
-    init, _, p = _build(config, env, vlm=vlm, expert=expert, world=world, expert_spec=expert_spec)
+    init, _, p = _build(config, env, vlm=vlm, expert=expert, world=world, expert_spec=expert_spec, demos=demos)
     b, horizon = p.num_envs, p.horizon
     jitted = {name: jax.jit(getattr(p, name)) for names in HOST_LOOP_PARTS.values() for name in names}
     part_of = {name: part for part, names in HOST_LOOP_PARTS.items() for name in names}
@@ -586,12 +737,12 @@ def make_emac_host_loop(config, env, *, vlm: tuple[VLM, Any], expert: tuple[Deco
         adapters, lora_opt = state.adapters, state.lora_opt
         for _ in range(p.lora_steps):
             adapters, lora_opt, lora_loss = j["lora_update"](state, adapters, lora_opt, batch)
-        buffer = j["aggregate"](state.buffer, rec)
+        buffer = j["aggregate"](state.buffer, won, rec)
         vstate, ms = state.vlm, []
         for ke in jax.random.split(k_pol, p.epochs):
-            batches, mask = j["minibatches"](buffer, ke)
+            batches, mask = j["minibatches"](buffer, state.demos, ke)
             for n in range(p.num_batches):
-                vstate, m = j["minibatch_update"](vstate, row(batches, n), mask[n], state.hyper)
+                vstate, m = j["minibatch_update"](vstate, row(batches, n), row(mask, n), state.hyper)
                 ms.append(m)
         pm = j["policy_metrics"](stack(ms))
         return j["finish"](state, metrics, retro, memory, adapters, lora_opt, lora_loss, buffer, vstate, pm)

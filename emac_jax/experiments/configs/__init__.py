@@ -5,6 +5,9 @@ PRESETS = ("cpu", "gpu", "paper")
 # dpo_loss_type in sigmoid, hinge, ipo, robust; label_smoothing (conservative DPO); nll_weight adds the NLL of the
 # expert's command to the loss (RPO; EMMA's mix_ratio), against DPO lowering every command's likelihood.
 DPO_OPTIONS = dict(dpo_loss_type="sigmoid", label_smoothing=0.0, nll_weight=0.0)
+# the interactive update's anchors and controls (`train.emac.emac_config`): who labels the pairs, which steps give
+# pairs, stage C's demonstrations replayed in every minibatch, the trust region on the projection
+UPDATE_OPTIONS = dict(teacher="lm", pairs="all", demo_batch=0, demo_weight=1.0, trust_region=0.0, track_ref=True)
 
 
 def _check_preset(name: str, preset: str) -> bool:

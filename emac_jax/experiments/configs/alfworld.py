@@ -14,7 +14,8 @@ import os
 
 import ml_collections
 
-from emac_jax.experiments.configs import DPO_OPTIONS, PRESETS, base_config  # noqa: F401 (PRESETS: re-exported)
+from emac_jax.experiments.configs import (  # noqa: F401 (PRESETS: re-exported)
+    DPO_OPTIONS, PRESETS, UPDATE_OPTIONS, base_config)
 
 
 def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
@@ -67,7 +68,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.emac = ml_collections.ConfigDict(dict(
         iterations=10 if big else 3, num_envs=64 if big else 4, horizon=30 if big else 12, epochs=2,
         batch_size=64 if big else 16, num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1,
-        learning_rate=1e-3, warmup_steps=2, history_len=2, lora_steps=4, lora_lr=1e-3, **DPO_OPTIONS,
+        learning_rate=1e-3, warmup_steps=2, history_len=2, lora_steps=4, lora_lr=1e-3,
+        **DPO_OPTIONS, **UPDATE_OPTIONS,
     ))
     # The robustness figure (success vs noise rate; () skips it) and the expert-vs-EMAC+ curve (0 skips it), both on
     # noise_games of the split (the task types taking turns; 0: all). CPU: 16 games, ~5 min for both.

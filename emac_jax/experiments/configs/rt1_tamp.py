@@ -13,7 +13,8 @@ import os
 
 import ml_collections
 
-from emac_jax.experiments.configs import DPO_OPTIONS, PRESETS, base_config  # noqa: F401 (PRESETS: re-exported)
+from emac_jax.experiments.configs import (  # noqa: F401 (PRESETS: re-exported)
+    DPO_OPTIONS, PRESETS, UPDATE_OPTIONS, base_config)
 
 
 def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
@@ -64,7 +65,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.emac = ml_collections.ConfigDict(dict(
         iterations=10 if big else 3, num_envs=64 if big else 4, epochs=2, batch_size=64 if big else 16,
         num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, learning_rate=1e-3, warmup_steps=2,
-        history_len=2, lora_steps=4, lora_lr=1e-3, **DPO_OPTIONS,
+        history_len=2, lora_steps=4, lora_lr=1e-3,
+        **DPO_OPTIONS, **UPDATE_OPTIONS,
     ))
     # Evaluation: rounds x num_envs fresh scenes per distribution, the planning families (p1, p2) in turn (as many
     # episodes of each: _tabletop.eval_families); VQA questions per family.

@@ -1,0 +1,152 @@
+"""The interactive update on a fixed batch, with a perfect teacher: does it install the teacher's actions without
+losing what pi_ref already did right?
+
+    python experiments/update_control.py --workdir runs/rt1_tamp              # the default run's cached stages
+    python experiments/update_control.py --workdir runs/rt1_tamp --states 32 --updates 64
+
+pi_ref (the run's stage C) acts greedily in `--states` fresh TAMP scenes for an episode each; every live step is a
+state, labelled by the privileged scripted expert (the oracle). The steps of the first half of the scenes are the
+fixed training batch (pairs: chosen = the oracle's command, rejected = pi_ref's own); the other half are held out.
+Each setting of the update (`train.emac.make_policy_update`, the function the EMAC+ step runs on each minibatch:
+DPO or CE, the NLL mix, stage C's demonstrations replayed, the trust region) takes `--updates` minibatch updates
+on the training batch, then pi_theta decodes greedily on every state again. Printed per setting: on the training
+states, where the greedy command now goes (the oracle's, pi_ref's old one when it differed, a third command); on
+the held-out states, the agreement with the oracle and how much of pi_ref's correct behaviour survives (of the
+held-out states where pi_ref chose the oracle's command, the fraction still chosen); and the projection's
+relative movement. Pass the same `--config.*` overrides as the run whose stages you read (a missing stage is built).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+# (name, emac config overrides, the trainable part): the update as it was (lr 1e-3, plain DPO), the anchors one at a
+# time, the bounded update (the experiments' default), CE (DAgger on the oracle's labels); last, the same CE with the
+# vision tower trainable too, which the method never does: whether the frozen features can express the labels at all
+SETTINGS = (
+    ("dpo lr 1e-3 (old default)", dict(learning_rate=1e-3), "projection"),
+    ("dpo lr 1e-4", dict(learning_rate=1e-4), "projection"),
+    ("dpo lr 1e-3 + nll 1", dict(learning_rate=1e-3, nll_weight=1.0), "projection"),
+    ("dpo lr 1e-3 + nll 1 + demos", dict(learning_rate=1e-3, nll_weight=1.0, demo_batch=16), "projection"),
+    ("dpo lr 3e-4 + nll 1 + demos + tr 0.05 (default)", dict(learning_rate=3e-4, nll_weight=1.0, demo_batch=16,
+                                                            trust_region=0.05), "projection"),
+    ("ce lr 1e-3", dict(loss="ce", learning_rate=1e-3), "projection"),
+    ("ce lr 1e-3 + demos + tr 0.05", dict(loss="ce", learning_rate=1e-3, demo_batch=16, trust_region=0.05),
+     "projection"),
+    ("ce lr 1e-3, vision tower trainable (diagnostic)", dict(loss="ce", learning_rate=1e-3), "vision"),
+)
+
+
+def states_of(traj):
+    """The live steps of a flat `stages.Trajectory` (numpy boolean index)."""
+    live = np.asarray(traj.live)
+    return jax.tree.map(lambda x: x[live], traj)
+
+
+def main(config, workdir, resume: bool = False, *, states: int = 32, updates: int = 64, batch_size: int = 16,
+         seed: int = 5) -> dict:
+    from emac_jax.agents import policy as pol
+    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.train import stages
+    from emac_jax.train.emac import Hyper, make_policy_update
+
+    del resume
+    tt.compilation_cache()
+    envs, models, _, pi_ref = tt.build_pipeline(config, workdir)
+    steps = config.env.max_skill_steps
+    traj = stages.rollout(envs.train, models.vlm, envs.spec, pi_ref, jax.random.key(seed),
+                          jnp.int32(stages.MODES["policy"]), num_envs=states, num_steps=steps).flat()
+    scene = np.repeat(np.arange(states), steps)[np.asarray(traj.live)]
+    data = states_of(traj)
+    train, held = scene < states // 2, scene >= states // 2
+    ct, cl = pol.command_table(envs.train)
+    spec = envs.spec
+    star_len = data.expert_len
+    said_len = jax.vmap(pol.tokens_length)(data.action_tokens)
+    pairs = jax.vmap(lambda o, h, hl, c, cn, r, rn: pol.preference_example(spec, o, h, hl, c, cn, r, rn))(
+        data.obs, data.history, data.history_len, data.expert_tokens, star_len, data.action_tokens, said_len)
+    oracle, old = np.asarray(data.expert_action), np.asarray(data.action)
+    demos = tt.stage_c_demos(config, envs, models, pi_ref)
+
+    @jax.jit
+    def greedy(params):
+        return jax.vmap(lambda o, h, hl: pol.act(models.vlm, params, spec, o, h, hl, ct, cl, jax.random.key(0))[0])(
+            data.obs, data.history, data.history_len)
+
+    assert np.array_equal(np.asarray(greedy(pi_ref)), old), "greedy decoding of pi_ref is not the rollout's"
+    idx_train = np.flatnonzero(train)
+    right_held = held & (old == oracle)
+    print(f"{int(train.sum())} training states, {int(held.sum())} held out; pi_ref agrees with the oracle on "
+          f"{100 * np.mean(old[train] == oracle[train]):.1f}% / {100 * np.mean(old[held] == oracle[held]):.1f}%",
+          flush=True)
+    rows = {}
+    for name, over, part in SETTINGS:
+        t0 = time.perf_counter()
+        cfg = tt.emac_cfg(config).unlock()
+        cfg.update(iterations=1, epochs=updates, num_batches=1, batch_size=batch_size, warmup_steps=updates // 10,
+                   **{k: v for k, v in over.items()})
+        cfg.lock()
+        init, update = make_policy_update(cfg, models.vlm, trainable=stages.TRAINABLE[part])
+        hp = Hyper.from_config(cfg)
+
+        @jax.jit
+        def run(vs, key):
+            def body(vs, k):
+                k1, k2 = jax.random.split(k)
+                rows_ = jax.random.choice(k1, jnp.asarray(idx_train), (batch_size,))
+                batch = jax.tree.map(lambda x: x[rows_], pairs)
+                anchor = anchor_ok = None
+                if cfg.demo_batch:
+                    d = jax.random.randint(k2, (cfg.demo_batch,), 0, demos[1].shape[0])
+                    anchor, anchor_ok = jax.tree.map(lambda x: x[d], demos[0]), demos[1][d]
+                vs, m = update(vs, (batch, anchor), (jnp.ones((batch_size,), bool), anchor_ok), hp)
+                return vs, m["movement"]
+
+            return jax.lax.scan(body, vs, jax.random.split(key, updates))
+
+        vs, moves = run(init(pi_ref), jax.random.key(seed + 1))
+        rows_out = {"trainable": part}
+        new = np.asarray(greedy(vs.params))
+        tr = lambda m: float(100 * np.mean(m[train]))  # noqa: E731
+        differ = train & (old != oracle)
+        rows[name] = {
+            **rows_out,
+            "train/oracle": tr(new == oracle),
+            "train/old (where it differed)": float(100 * np.mean(new[differ] == old[differ])) if differ.any() else 0.0,
+            "train/third": tr((new != oracle) & (new != old)),
+            "held/oracle": float(100 * np.mean(new[held] == oracle[held])),
+            "held/kept right": float(100 * np.mean(new[right_held] == oracle[right_held])) if right_held.any()
+            else float("nan"),
+            "movement": float(np.asarray(moves)[-1]),
+        }
+        print(f"{name}: " + ", ".join(f"{k} {v:.3g}" for k, v in rows[name].items() if k != "trainable")
+              + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
+    start = {"train/oracle": float(100 * np.mean(old[train] == oracle[train])),
+             "held/oracle": float(100 * np.mean(old[held] == oracle[held]))}
+    cols = [k for k in next(iter(rows.values())) if k != "trainable"]
+    lines = ["| setting | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols),
+             "| pi_ref (start) | " + " | ".join(f"{start[c]:.1f}" if c in start else "-" for c in cols) + " |"]
+    lines += [f"| {name} | " + " | ".join(f"{r[c]:.3g}" for c in cols) + " |" for name, r in rows.items()]
+    print("\n" + "\n".join(lines), flush=True)
+    return {"start": start, "settings": rows, "train_states": int(train.sum()), "held_states": int(held.sum())}
+
+
+def cli(argv=None) -> dict:
+    from emac_jax.experiments._cli import run_cli
+    from emac_jax.experiments.configs.rt1_tamp import get_config
+
+    return run_cli("update_control", get_config, main, argv, workdir="runs/rt1_tamp",
+                   extra={"states": (32, "scenes pi_ref plays (half train, half held out)"),
+                          "updates": (64, "minibatch updates per setting"),
+                          "batch_size": (16, "pairs per minibatch"), "seed": (5, "the scenes' key")}, runs=False)
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,132 @@
+"""The interactive update's controls (train.emac): the teacher switch, the bounded and anchored projection update
+(`make_policy_update`), and the paired difference the experiments report (experiments.report)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from emac_jax.agents import policy as pol
+from emac_jax.experiments import report
+from emac_jax.testing import tiny_emac
+from emac_jax.train import emac
+from emac_jax.train.dpo import PreferenceBatch
+from emac_jax.train.stages import expert_fn
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    config, env, kw = tiny_emac("tiny")
+    return config, env, kw
+
+
+def _with(config, **values):
+    """A copy of the (locked) config with `values` set."""
+    cfg = config.copy_and_resolve_references()
+    cfg.update(values)
+    return cfg
+
+
+def _pairs(spec, image, n, key):
+    """n pairs over random prompts: chosen and rejected differ in their last response token."""
+    t = spec.seq_len
+    k1, k2 = jax.random.split(key)
+    vocab = spec.space.vocab_size
+    toks = jax.random.randint(k1, (n, t), 1, vocab)
+    resp = jnp.broadcast_to(jnp.arange(t) >= t - 3, (n, t))
+    rej = toks.at[:, -1].set((toks[:, -1] + 1) % vocab)
+    att = jnp.ones((n, t), bool)
+    img = jnp.broadcast_to(image, (n,) + image.shape)
+    return PreferenceBatch(image=img, chosen_tokens=toks, chosen_attention=att, chosen_response=resp,
+                           rejected_tokens=rej, rejected_attention=att, rejected_response=resp)
+
+
+def test_new_keys_are_validated():
+    for kw, msg in ((dict(teacher="human"), r"teacher='human' must be one of \('lm', 'oracle', 'random'\)"),
+                    (dict(pairs="won"), r"pairs='won' must be one of"),
+                    (dict(demo_batch=-1), r"demo_batch=-1 must be an int >= 0"),
+                    (dict(trust_region=float("inf")), r"trust_region=inf must be a finite number >= 0"),
+                    (dict(demo_weight=-0.5), r"demo_weight=-0.5 must be a finite number >= 0")):
+        with pytest.raises(ValueError, match=msg):
+            emac.validate_config(emac.emac_config(**kw))
+
+
+def test_demo_replay_needs_demos(tiny):
+    config, env, kw = tiny
+    cfg = _with(config, demo_batch=4)
+    with pytest.raises(ValueError, match=r"demo_batch=4 replays demonstrations, but none were given"):
+        emac.make_emac(cfg, env, **kw)[0](jax.random.key(0))
+
+
+def test_trust_region_bounds_the_projection_and_the_anchor_is_fit(tiny):
+    """At a large learning rate the projection leaves pi_ref's fast; trust_region keeps it on the sphere of that
+    relative radius. The anchor's NLL (replayed demonstrations) falls when weighted, and is only reported at weight
+    0; nll_weight is a value of the same compiled update."""
+    config, env, kw = tiny
+    model, params = kw["vlm"]
+    spec = pol.PolicySpec.for_env(env, kw["world"].space, history_len=config.history_len)
+    image = env.reset(jax.random.key(0)).obs.image
+    pairs = _pairs(spec, image, 4, jax.random.key(1))
+    demos = _pairs(spec, image, 4, jax.random.key(2))
+    cfg = emac.emac_config(iterations=1, epochs=8, num_batches=1, batch_size=4, learning_rate=0.05, warmup_steps=0)
+    init, update = emac.make_policy_update(cfg, model)
+    valid, dvalid = jnp.ones((4,), bool), jnp.ones((4,), bool)
+
+    @jax.jit
+    def run(hp):
+        def body(vs, _):
+            vs, m = update(vs, (pairs, demos), (valid, dvalid), hp)
+            return vs, (m["movement"], m["loss/anchor"])
+        return jax.lax.scan(body, init(params), None, length=8)[1]
+
+    hp = emac.Hyper.from_config(cfg)
+    free, free_anchor = run(hp.replace(demo_weight=jnp.float32(0.0)))
+    assert float(free[-1]) > 0.05, free
+    bounded, _ = run(hp.replace(trust_region=jnp.float32(0.02), demo_weight=jnp.float32(0.0)))
+    assert float(jnp.max(bounded)) <= 0.02 + 1e-5 and float(bounded[-1]) == pytest.approx(0.02, rel=1e-3)
+    _, anchored = run(hp.replace(demo_weight=jnp.float32(1.0), nll_weight=jnp.float32(1.0)))
+    # the demonstrations are being fit (as far as a projection can fit random text), and not without their weight
+    assert float(anchored[-1]) < float(anchored[0]) - 0.2, anchored
+    assert float(free_anchor[-1]) > float(anchored[-1]) + 0.2, (free_anchor, anchored)
+
+
+def test_the_oracle_teacher_labels_the_chosen_side(tiny):
+    """teacher="oracle": every pair's chosen response is the privileged expert's command (+ <eos>) in that state."""
+    teacher = "oracle"
+    config, env, kw = tiny
+    cfg = _with(config, teacher=teacher)
+    init, _, p = emac._build(cfg, env, vlm=kw["vlm"], expert=kw["expert"], world=kw["world"],
+                             expert_spec=kw.get("expert_spec"))
+    state = init(jax.random.key(0))
+    s0, _, entries = jax.jit(p.start)(state, jax.random.key(1))
+    carry = p.first_carry(s0)
+    row = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+    one = jax.jit(p.one)
+    ct, cl = pol.command_table(env)
+    eos = kw["world"].space.id("<eos>")
+    for i in range(cfg.num_envs):
+        s = row(s0, i)
+        *_, rec = one(state, *row(carry, i), row(entries, i), jax.random.key(2 + i))
+        pair = rec["pair"]
+        said = np.asarray(pair.chosen_tokens)[np.asarray(pair.chosen_response & pair.chosen_attention)]
+        a = int(expert_fn(env)(s))
+        np.testing.assert_array_equal(said, np.append(np.asarray(ct[a])[: int(cl[a])], eos))
+
+
+def test_paired_difference():
+    base = [0, 1, 0, 1, 0, 0, 1, 0]
+    m, lo, hi, n = report.paired_difference([[1] * 8, [1] * 8], base)
+    assert m == 62.5 and n == 16 and 0 < lo < m < hi <= 100
+    m, lo, hi, _ = report.paired_difference([base], base)
+    assert (m, lo, hi) == (0.0, 0.0, 0.0)
+    rng = np.random.default_rng(0)
+    agent = [(rng.random(64) < 0.6).astype(int) for _ in range(3)]
+    b = (rng.random(64) < 0.4).astype(int)
+    m, lo, hi, n = report.paired_difference(agent, b)
+    assert lo < m < hi and n == 192
+    assert m == pytest.approx(100 * np.mean([a - b for a in agent]))
+    with pytest.raises(ValueError, match="must have the base's 64 episodes"):
+        report.paired_difference([agent[0][:10]], b)
+    diffs = report.difference_rows({"A": [{"p1": agent[0].tolist()}], "base": [{"p1": b.tolist()}]}, "base", ["p1"])
+    text = report.difference_table(diffs, ["p1"], ["p1"], base="base")
+    assert "| A |" in text and "64 episodes" in text
