@@ -3,6 +3,7 @@ losing what pi_ref already did right?
 
     python experiments/update_control.py --workdir runs/rt1_tamp              # the default run's cached stages
     python experiments/update_control.py --workdir runs/rt1_tamp --states 32 --updates 64
+    python experiments/update_control.py --workdir runs/rt1_tamp --updates 300 --fit_only 1   # can CE fit the batch?
 
 pi_ref (the run's stage C) acts greedily in `--states` fresh TAMP scenes for an episode each; every live step is a
 state, labelled by the privileged scripted expert (the oracle). The steps of the first half of the scenes are the
@@ -27,15 +28,16 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-# (name, emac config overrides, the trainable part): the update as it was (lr 1e-3, plain DPO), the anchors one at a
-# time, the bounded update (the experiments' default), CE (DAgger on the oracle's labels); last, the same CE with the
-# vision tower trainable too, which the method never does: whether the frozen features can express the labels at all
+# (name, emac config overrides, the trainable part): the experiments' default update (lr 1e-3, plain DPO), the
+# anchors one at a time, the bounded update (lr 3e-4, NLL, demonstrations, trust region), CE (DAgger on the oracle's
+# labels); last, CE with the vision tower trainable too, which the method never does: whether the frozen features can
+# express the labels at all
 SETTINGS = (
-    ("dpo lr 1e-3 (old default)", dict(learning_rate=1e-3), "projection"),
+    ("dpo lr 1e-3 (default)", dict(learning_rate=1e-3), "projection"),
     ("dpo lr 1e-4", dict(learning_rate=1e-4), "projection"),
     ("dpo lr 1e-3 + nll 1", dict(learning_rate=1e-3, nll_weight=1.0), "projection"),
     ("dpo lr 1e-3 + nll 1 + demos", dict(learning_rate=1e-3, nll_weight=1.0, demo_batch=16), "projection"),
-    ("dpo lr 3e-4 + nll 1 + demos + tr 0.05 (default)", dict(learning_rate=3e-4, nll_weight=1.0, demo_batch=16,
+    ("dpo lr 3e-4 + nll 1 + demos + tr 0.05 (bounded)", dict(learning_rate=3e-4, nll_weight=1.0, demo_batch=16,
                                                             trust_region=0.05), "projection"),
     ("ce lr 1e-3", dict(loss="ce", learning_rate=1e-3), "projection"),
     ("ce lr 1e-3 + demos + tr 0.05", dict(loss="ce", learning_rate=1e-3, demo_batch=16, trust_region=0.05),
@@ -51,7 +53,7 @@ def states_of(traj):
 
 
 def main(config, workdir, resume: bool = False, *, states: int = 32, updates: int = 64, batch_size: int = 16,
-         seed: int = 5) -> dict:
+         seed: int = 5, fit_only: int = 0) -> dict:
     from emac_jax.agents import policy as pol
     from emac_jax.experiments import _tabletop as tt
     from emac_jax.train import stages
@@ -87,7 +89,8 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
           f"{100 * np.mean(old[train] == oracle[train]):.1f}% / {100 * np.mean(old[held] == oracle[held]):.1f}%",
           flush=True)
     rows = {}
-    for name, over, part in SETTINGS:
+    settings = [s for s in SETTINGS if not fit_only or (s[1].get("loss") == "ce" and len(s[1]) == 2)]
+    for name, over, part in settings:
         t0 = time.perf_counter()
         cfg = tt.emac_cfg(config).unlock()
         cfg.update(iterations=1, epochs=updates, num_batches=1, batch_size=batch_size, warmup_steps=updates // 10,
@@ -145,7 +148,9 @@ def cli(argv=None) -> dict:
     return run_cli("update_control", get_config, main, argv, workdir="runs/rt1_tamp",
                    extra={"states": (32, "scenes pi_ref plays (half train, half held out)"),
                           "updates": (64, "minibatch updates per setting"),
-                          "batch_size": (16, "pairs per minibatch"), "seed": (5, "the scenes' key")}, runs=False)
+                          "batch_size": (16, "pairs per minibatch"), "seed": (5, "the scenes' key"),
+                          "fit_only": (0, "1: only plain CE with the projection and with the vision tower trainable "
+                                          "(can the batch be fit at all?)")}, runs=False)
 
 
 if __name__ == "__main__":

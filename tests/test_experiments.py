@@ -10,6 +10,7 @@ from emac_jax.experiments import report, rt1_manipulation, rt1_planning, rt1_tam
 from emac_jax.experiments.configs import rt1_manipulation as manip_configs
 from emac_jax.experiments.configs import rt1_planning as planning_configs
 from emac_jax.experiments.configs import rt1_tamp as configs
+from emac_jax.train.emac import emac_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -170,9 +171,9 @@ def test_a_members_key_depends_on_its_row_and_seed_only(monkeypatch):
             return self
 
     jax.tree_util.register_pytree_node(FakeState, lambda s: ((s["x"],), None), lambda _, c: FakeState(x=c[0]))
-    monkeypatch.setattr(tt, "emac_cfg", lambda c, loss=None: None)
+    monkeypatch.setattr(tt, "emac_cfg", lambda c, loss=None: emac_config())
     monkeypatch.setattr(tt, "make_emac", lambda *a, **k: (
-        lambda key, lm, vlm_params: FakeState(x=jnp.zeros(2, jnp.uint32)),
+        lambda key, lm, vlm_params, demo_data=None: FakeState(x=jnp.zeros(2, jnp.uint32)),
         lambda state, key: (FakeState(x=jax.random.key_data(key)), {})))
     lm = type("L", (), {"init": staticmethod(lambda k, x: {"params": {}})})()
     models = type("M", (), {"vlm": None, "lm": lm})()

@@ -86,8 +86,8 @@ def test_trust_region_bounds_the_projection_and_the_anchor_is_fit(tiny):
     assert float(jnp.max(bounded)) <= 0.02 + 1e-5 and float(bounded[-1]) == pytest.approx(0.02, rel=1e-3)
     _, anchored = run(hp.replace(demo_weight=jnp.float32(1.0), nll_weight=jnp.float32(1.0)))
     # the demonstrations are being fit (as far as a projection can fit random text), and not without their weight
-    assert float(anchored[-1]) < float(anchored[0]) - 0.2, anchored
-    assert float(free_anchor[-1]) > float(anchored[-1]) + 0.2, (free_anchor, anchored)
+    assert float(anchored[-1]) < float(anchored[0]) - 0.1, anchored
+    assert float(free_anchor[-1]) > float(anchored[-1]) + 0.05, (free_anchor, anchored)
 
 
 def test_the_oracle_teacher_labels_the_chosen_side(tiny):

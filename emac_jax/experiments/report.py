@@ -2,7 +2,7 @@
 
 Numbers are means over seeds with a 95% confidence interval (Student's t over the seeds; none for one seed). The
 difference of an agent to its BC start is paired (both played the same scenes) and its interval comes from a
-bootstrap over seeds and, within each seed, over the paired episodes (`paired_difference`).
+bootstrap over seeds and over the shared scenes (`paired_difference`).
 """
 
 from __future__ import annotations
@@ -43,20 +43,24 @@ def paired_difference(agent: Sequence[Sequence[float]], base: Sequence[float], *
 
     `agent`: one outcome vector per seed (0/1 per episode, the episodes in the same scene order as `base`'s: each
     seed of the agent played the scenes the base played). The mean is over seeds of each seed's mean difference;
-    the 95% interval is a percentile bootstrap that resamples seeds, then episodes within each resampled seed (the
-    same episodes for agent and base: the pairing is kept), so it holds both sources of variance."""
+    the 95% interval is a percentile bootstrap that resamples the seeds and, once for all of them, the scenes (the
+    same scenes for agent and base: the pairing is kept), so it holds both sources of variance and counts a scene once
+    however many seeds played it."""
     b = np.asarray(base, np.float64)
-    d = np.asarray([np.asarray(a, np.float64) - b for a in agent])
-    if d.ndim != 2 or d.shape[1] != b.size:
+    runs = [np.asarray(a, np.float64) for a in agent]
+    if not runs or any(a.shape != b.shape for a in runs):
         raise ValueError(f"paired_difference: every seed's outcomes must have the base's {b.size} episodes; got "
-                         f"shape {d.shape}.")
+                         f"{[a.size for a in runs]}.")
+    d = np.stack(runs) - b
     if b.size == 0:
         return float("nan"), float("nan"), float("nan"), 0
     rng = np.random.default_rng(seed)
     s, n = d.shape
     seeds = rng.integers(0, s, (resamples, s))
-    eps = rng.integers(0, n, (resamples, s, n))
-    boot = d[seeds[:, :, None], eps].mean(axis=(1, 2))
+    # the scenes are shared by every seed (and by the base): one draw of scenes per resample, for all seeds alike, so
+    # that seeds which play the same scenes alike do not count as independent episodes
+    scenes = rng.integers(0, n, (resamples, n))
+    boot = d[seeds[:, :, None], scenes[:, None, :]].mean(axis=(1, 2))
     lo, hi = np.percentile(boot, [2.5, 97.5])
     return float(100 * d.mean()), float(100 * lo), float(100 * hi), int(s * n)
 

@@ -16,9 +16,13 @@ One call of `step` does the six steps of DESIGN section 1, with no host round tr
      (`agents.expert.next_action`) and the agent's action x_a form a preference pair (chosen x*_a, rejected x_a)
      that goes into the device-resident buffer D;
   5. `epochs` epochs of minibatches of D: DPO (Eq. 2) on the projection only (`train.dpo`), or token CE on x*_a
-     (`loss="ce"`, the paper's ablation);
+     (`loss="ce"`, the paper's ablation); optionally anchored (the NLL of x*_a mixed in, stage C's demonstrations
+     replayed in every minibatch) and bounded (a trust region on the projection's distance from pi_ref's):
+     `make_policy_update`, usable on its own;
   6. LoRA fine-tune of M_l (Eq. 3, `agents.finetune`) on the verified replans.
 
+Who labels x*_a is `teacher`: "lm" (M_l, the method), "oracle" (the world's privileged scripted expert, a perfect
+teacher: the control that separates a learner that cannot learn from a teacher that cannot teach) or "random".
 Ablation switches: `loss` in {"dpo", "ce"} (config, static); `expert_finetune` False = the "frozen LLM" row (no
 step 6) and `replan` False = "w/o LLM re-planning" (no memory, no step 6) are *values* in the state (set from the
 config by `init`, changed by `EmacState.with_switches`), so those rows share one compiled step and vmap together;
