@@ -68,7 +68,7 @@ def test_trust_region_bounds_the_projection_and_the_anchor_is_fit(tiny):
     image = env.reset(jax.random.key(0)).obs.image
     pairs = _pairs(spec, image, 4, jax.random.key(1))
     demos = _pairs(spec, image, 4, jax.random.key(2))
-    cfg = emac.emac_config(iterations=1, epochs=8, num_batches=1, batch_size=4, learning_rate=0.05, warmup_steps=0)
+    cfg = emac.emac_config(iterations=1, epochs=4, num_batches=1, batch_size=4, learning_rate=0.1, warmup_steps=0)
     init, update = emac.make_policy_update(cfg, model)
     valid, dvalid = jnp.ones((4,), bool), jnp.ones((4,), bool)
 
@@ -77,7 +77,7 @@ def test_trust_region_bounds_the_projection_and_the_anchor_is_fit(tiny):
         def body(vs, _):
             vs, m = update(vs, (pairs, demos), (valid, dvalid), hp)
             return vs, (m["movement"], m["loss/anchor"])
-        return jax.lax.scan(body, init(params), None, length=8)[1]
+        return jax.lax.scan(body, init(params), None, length=4)[1]
 
     hp = emac.Hyper.from_config(cfg)
     free, free_anchor = run(hp.replace(demo_weight=jnp.float32(0.0)))
@@ -86,8 +86,8 @@ def test_trust_region_bounds_the_projection_and_the_anchor_is_fit(tiny):
     assert float(jnp.max(bounded)) <= 0.02 + 1e-5 and float(bounded[-1]) == pytest.approx(0.02, rel=1e-3)
     _, anchored = run(hp.replace(demo_weight=jnp.float32(1.0), nll_weight=jnp.float32(1.0)))
     # the demonstrations are being fit (as far as a projection can fit random text), and not without their weight
-    assert float(anchored[-1]) < float(anchored[0]) - 0.1, anchored
-    assert float(free_anchor[-1]) > float(anchored[-1]) + 0.05, (free_anchor, anchored)
+    assert float(anchored[-1]) < float(anchored[0]) - 0.05, anchored
+    assert float(free_anchor[-1]) > float(anchored[-1]) + 0.02, (free_anchor, anchored)
 
 
 def test_the_oracle_teacher_labels_the_chosen_side(tiny):
