@@ -29,7 +29,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from emac_jax import _checks
+from emac_jax import checks
 
 __all__ = [
     "LOSS_TYPES",
@@ -44,12 +44,12 @@ LOSS_TYPES = ("sigmoid", "hinge", "ipo", "robust")
 
 
 def _check_lm_inputs(fn: str, logits: Any, tokens: Any, mask: Any, tokens_name: str) -> None:
-    shape = _checks.check_rank(fn, "logits", logits, 3, "float[B, T, V]")
-    _checks.check_floating(fn, "logits", logits, "float[B, T, V]")
-    _checks.check_shape(fn, tokens_name, tokens, shape[:2], "int[B, T]", "the first two axes of `logits`")
-    _checks.check_integer(fn, tokens_name, tokens, "int[B, T]")
-    _checks.check_shape(fn, "mask", mask, shape[:2], "bool[B, T]", "the first two axes of `logits`")
-    _checks.check_mask_dtype(fn, "mask", mask, "bool[B, T]")
+    shape = checks.check_rank(fn, "logits", logits, 3, "float[B, T, V]")
+    checks.check_floating(fn, "logits", logits, "float[B, T, V]")
+    checks.check_shape(fn, tokens_name, tokens, shape[:2], "int[B, T]", "the first two axes of `logits`")
+    checks.check_integer(fn, tokens_name, tokens, "int[B, T]")
+    checks.check_shape(fn, "mask", mask, shape[:2], "bool[B, T]", "the first two axes of `logits`")
+    checks.check_mask_dtype(fn, "mask", mask, "bool[B, T]")
 
 
 def token_logprobs(logits: jax.Array, targets: jax.Array) -> jax.Array:
@@ -152,17 +152,17 @@ def dpo_loss(
         raise ValueError(f"{fn}: label_smoothing must be in [0, 0.5) (got {label_smoothing}).")
     names = ("policy_chosen_logps", "policy_rejected_logps", "reference_chosen_logps", "reference_rejected_logps")
     arrays = (policy_chosen_logps, policy_rejected_logps, reference_chosen_logps, reference_rejected_logps)
-    (batch,) = _checks.check_rank(fn, names[0], arrays[0], 1, "float[B]")
+    (batch,) = checks.check_rank(fn, names[0], arrays[0], 1, "float[B]")
     for name, x in zip(names, arrays):
-        _checks.check_shape(fn, name, x, (batch,), "float[B]", f"the batch of `{names[0]}`")
-        _checks.check_floating(fn, name, x, "float[B]")
+        checks.check_shape(fn, name, x, (batch,), "float[B]", f"the batch of `{names[0]}`")
+        checks.check_floating(fn, name, x, "float[B]")
     pc, pr, rc, rr = (x.astype(jnp.float32) for x in arrays)
 
     if pair_mask is None:
         keep = jnp.ones((batch,), jnp.float32)
     else:
-        _checks.check_shape(fn, "pair_mask", pair_mask, (batch,), "bool[B]", f"the batch of `{names[0]}`")
-        _checks.check_mask_dtype(fn, "pair_mask", pair_mask, "bool[B]")
+        checks.check_shape(fn, "pair_mask", pair_mask, (batch,), "bool[B]", f"the batch of `{names[0]}`")
+        checks.check_mask_dtype(fn, "pair_mask", pair_mask, "bool[B]")
         keep = pair_mask.astype(jnp.float32)
     kept = jnp.sum(keep)
     denom = jnp.maximum(kept, 1.0)
@@ -173,8 +173,8 @@ def dpo_loss(
     preference = jnp.sum(jnp.where(keep > 0, per_pair, 0.0)) / denom
 
     if chosen_nll is not None:
-        _checks.check_shape(fn, "chosen_nll", chosen_nll, (batch,), "float[B]", f"the batch of `{names[0]}`")
-        _checks.check_floating(fn, "chosen_nll", chosen_nll, "float[B]")
+        checks.check_shape(fn, "chosen_nll", chosen_nll, (batch,), "float[B]", f"the batch of `{names[0]}`")
+        checks.check_floating(fn, "chosen_nll", chosen_nll, "float[B]")
         nll = jnp.mean(chosen_nll.astype(jnp.float32))
     elif not (isinstance(nll_weight, (int, float)) and nll_weight == 0.0):
         raise ValueError(f"{fn}: nll_weight={nll_weight} needs `chosen_nll` (float[B]); pass it or set 0.")

@@ -6,7 +6,7 @@ no memory, greedy), success per planning family in and out of distribution.
         --config.stage_a.num_envs=96
 
 Pass the same `--config.*` overrides (and `--config.preset`) as the run whose stage A you read: its cache key is its
-stage-A config; a missing stage A is built. The command line is the experiments' (`_cli.run_cli`). EMAC+ prefers
+stage-A config; a missing stage A is built. The command line is the experiments' (`cli.run_cli`). EMAC+ prefers
 this expert's skills over the VLM's (DPO), so where it plans worse than the VLM's BC start, EMAC+ can only lose
 (experiments/results/rt1_tamp.md). `expert_table.py --tamp-workdir` adds a round of retrospection and LoRA to the
 same measurement (default config only).
@@ -58,7 +58,7 @@ def main(config, workdir, resume: bool = False, *, episodes: int = 64, seed: int
 
 
 def cli(argv=None) -> dict:
-    from emac_jax.experiments._cli import run_cli
+    from emac_jax.experiments.cli import run_cli
     from emac_jax.experiments.configs.rt1_tamp import get_config
 
     return run_cli("tamp_teacher", get_config, main, argv, workdir="runs/rt1_tamp",

@@ -142,7 +142,7 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
 
 
 def cli(argv=None) -> dict:
-    from emac_jax.experiments._cli import run_cli
+    from emac_jax.experiments.cli import run_cli
     from emac_jax.experiments.configs.rt1_tamp import get_config
 
     return run_cli("update_control", get_config, main, argv, workdir="runs/rt1_tamp",

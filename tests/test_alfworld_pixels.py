@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from emac_jax.envs.alfworld import noise
+from emac_jax.envs import noise
 from emac_jax.envs.alfworld.render import _DIGITS, _digit_bit
 
 DATA = os.environ.get("ALFWORLD_DATA")

@@ -134,7 +134,7 @@ def test_push_plan_rolls_the_pushing_rule_forward():
     lut = jnp.asarray(experts.id_lookup(senv))
     rows = np.asarray(senv.tasks.rows)
     plan = jax.jit(lambda data, row, start: cp.push_plan(senv, lut, data, row, 6, start))
-    c = skills._CORNER_XY
+    c = skills.CORNER_XY
 
     def words(acts):
         return [texts[a] for a in np.asarray(acts) if a >= 0], int(np.sum(np.asarray(acts) < 0))

@@ -60,7 +60,7 @@ def test_help_prints_the_usage_the_flags_and_every_config_key(flag, tmp_path, ca
 
 
 def test_a_second_run_into_a_run_directory_needs_resume_or_overwrite(tmp_path, monkeypatch):
-    from emac_jax.experiments import _cli
+    from emac_jax.experiments import cli
 
     for d in ("emac/checkpoints/3", "stages/lm-0/checkpoints/100", "stages/stage_b-0/60"):
         (tmp_path / d).mkdir(parents=True)
@@ -81,21 +81,21 @@ def test_a_second_run_into_a_run_directory_needs_resume_or_overwrite(tmp_path, m
     rt1_tamp.cli(argv + ["--overwrite"])  # the EMAC+ run goes, the cached stages stay
     assert calls[-1] == (tmp_path, False) and not (tmp_path / "emac").exists()
     assert (tmp_path / "stages" / "lm-0" / "checkpoints" / "100").is_dir()
-    assert _cli.held_runs(tmp_path) == []
+    assert cli.held_runs(tmp_path) == []
     rt1_tamp.cli(argv)  # and now a plain second run starts
     assert len(calls) == 3
     # a run killed during its first save left only orbax's temporary folder: no finished run, nothing to refuse
     (tmp_path / "emac" / "checkpoints" / "2.orbax-checkpoint-tmp-17").mkdir(parents=True)
-    assert _cli.held_runs(tmp_path) == []
+    assert cli.held_runs(tmp_path) == []
     rt1_tamp.cli(argv)
     assert len(calls) == 4
     # a command that only reads a run's stages (runs=False) has no --overwrite and is not stopped by the runs
     (tmp_path / "emac" / "checkpoints" / "1").mkdir(parents=True)
-    _cli.run_cli("reader", configs.get_config, lambda config, workdir, resume: calls.append("reader"), argv,
+    cli.run_cli("reader", configs.get_config, lambda config, workdir, resume: calls.append("reader"), argv,
                  workdir="runs/x", runs=False)
     assert calls[-1] == "reader"
     with pytest.raises(SystemExit, match="overwrite"):
-        _cli.run_cli("reader", configs.get_config, lambda *a: None, argv + ["--overwrite"], workdir="x", runs=False)
+        cli.run_cli("reader", configs.get_config, lambda *a: None, argv + ["--overwrite"], workdir="x", runs=False)
 
 
 def test_expert_rows_plan_trains_a_second_lm_on_the_corpus_without_its_agent_rows(tmp_path, monkeypatch):

@@ -113,7 +113,7 @@ def test_push_task_2_sorts_colours_into_corners():
     def at(corners):  # colour c's two blocks (objects 2c, 2c + 1) just inside corner corners[c]
         out = {}
         for c, k in enumerate(corners):
-            x, y = skills._CORNER_XY[k]
+            x, y = skills.CORNER_XY[k]
             out[2 * c] = ((x * 0.9, y * 0.85, h), UP)
             out[2 * c + 1] = ((x * 0.75, y * 0.8, h), UP)
         return out

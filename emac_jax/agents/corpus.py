@@ -218,7 +218,7 @@ def push_plan(senv, lut, data, row, num_steps: int, start=None):
     pos = physics.object_pos(data, info)
     args, pos0 = (tasks.task_args(data, info, row), pos) if start is None else start
     pres = physics.present(data, info)
-    corner = jnp.asarray(skills._CORNER_XY)[jnp.asarray(tasks._colour_ids(info)) % 4]
+    corner = jnp.asarray(skills.CORNER_XY)[jnp.asarray(tasks.colour_ids(info)) % 4]
     mine = pres & ((pos0[:, 0] > 0) == (side == 1))
     a, b = args[0], args[1]
     anchor = experts.push_anchor(pos[:, :2], mine)  # kept for the whole plan

@@ -52,7 +52,7 @@ from emac_jax.agents import textworld as tw
 from emac_jax.agents.finetune import PlanBatch
 from emac_jax.agents.memory import Memory, MemoryEntries, push
 from emac_jax.agents.tokens import TokenSpace, fallback_candidates, history_pieces, pack, push_history
-from emac_jax.envs.alfworld.noise import replace_tokens
+from emac_jax.envs.noise import replace_tokens
 from emac_jax.envs.core import Observation, select
 from emac_jax.lora import with_lora
 from emac_jax.nn.decoder import DecoderLM

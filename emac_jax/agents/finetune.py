@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from emac_jax import _checks, optim
+from emac_jax import checks, optim
 from emac_jax.lora import LoraAdapters, with_lora
 from emac_jax.losses import token_logprobs
 from emac_jax.nn.decoder import DecoderLM
@@ -40,11 +40,11 @@ class PlanBatch:
 
     def validate(self) -> None:
         fn = "PlanBatch"
-        b, t = _checks.check_rank(fn, "tokens", self.tokens, 2, "int32[B, T]")
-        _checks.check_integer(fn, "tokens", self.tokens, "int32[B, T]")
-        _checks.check_shape(fn, "attention", self.attention, (b, t), "bool[B, T]", "the shape of `tokens`")
-        _checks.check_shape(fn, "plan_mask", self.plan_mask, (b, t), "bool[B, T]", "the shape of `tokens`")
-        _checks.check_shape(fn, "weight", self.weight, (b,), "float32[B]", "the batch of `tokens`")
+        b, t = checks.check_rank(fn, "tokens", self.tokens, 2, "int32[B, T]")
+        checks.check_integer(fn, "tokens", self.tokens, "int32[B, T]")
+        checks.check_shape(fn, "attention", self.attention, (b, t), "bool[B, T]", "the shape of `tokens`")
+        checks.check_shape(fn, "plan_mask", self.plan_mask, (b, t), "bool[B, T]", "the shape of `tokens`")
+        checks.check_shape(fn, "weight", self.weight, (b,), "float32[B]", "the batch of `tokens`")
 
 
 def plan_logprobs(model: DecoderLM, params, adapters: LoraAdapters | None, batch: PlanBatch, dropout_rng=None):

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from emac_jax import _checks
+from emac_jax import checks
 
 __all__ = ["Memory", "MemoryEntries", "push", "gather"]
 
@@ -79,12 +79,12 @@ def push(memory: Memory, task_ids, fail_step, feedback, plan, valid) -> Memory:
       Several rows may name the same task: they are applied in row order, as a sequence of pushes.
     """
     fn = "memory.push"
-    (b,) = _checks.check_rank(fn, "task_ids", task_ids, 1, "int32[B]")
-    _checks.check_shape(fn, "fail_step", fail_step, (b,), "int32[B]", "the batch of `task_ids`")
-    _checks.check_shape(fn, "feedback", feedback, (b, memory.feedback.shape[-1]), "int32[B, Lf]",
+    (b,) = checks.check_rank(fn, "task_ids", task_ids, 1, "int32[B]")
+    checks.check_shape(fn, "fail_step", fail_step, (b,), "int32[B]", "the batch of `task_ids`")
+    checks.check_shape(fn, "feedback", feedback, (b, memory.feedback.shape[-1]), "int32[B, Lf]",
                         "Lf = the memory's feedback_len")
-    _checks.check_shape(fn, "plan", plan, (b, memory.plan.shape[-1]), "int32[B, Lp]", "Lp = the memory's plan_len")
-    _checks.check_shape(fn, "valid", valid, (b,), "bool[B]", "the batch of `task_ids`")
+    checks.check_shape(fn, "plan", plan, (b, memory.plan.shape[-1]), "int32[B, Lp]", "Lp = the memory's plan_len")
+    checks.check_shape(fn, "valid", valid, (b,), "bool[B]", "the batch of `task_ids`")
 
     def one(mem: Memory, row):
         tid, step, fb, pl, ok = row
@@ -108,7 +108,7 @@ def push(memory: Memory, task_ids, fail_step, feedback, plan, valid) -> Memory:
 
 def gather(memory: Memory, task_ids) -> MemoryEntries:
     """The entries of each task in `task_ids: int32[B]`, oldest first (empty slots last, masked out)."""
-    _checks.check_rank("memory.gather", "task_ids", task_ids, 1, "int32[B]")
+    checks.check_rank("memory.gather", "task_ids", task_ids, 1, "int32[B]")
     c = memory.capacity
     held = jnp.minimum(memory.count[task_ids], c)  # [B]
     # oldest entry sits at next_slot when the task is full, else at slot 0

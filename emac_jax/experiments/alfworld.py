@@ -474,7 +474,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
 
 
 def cli(argv=None) -> None:
-    from emac_jax.experiments._cli import run_cli
+    from emac_jax.experiments.cli import run_cli
     from emac_jax.experiments.configs import alfworld as configs
 
     run_cli("alfworld", configs.get_config, main, argv, workdir="runs/alfworld", check=check)

@@ -57,7 +57,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
 
 
 def cli(argv=None) -> None:
-    from emac_jax.experiments._cli import run_cli
+    from emac_jax.experiments.cli import run_cli
     from emac_jax.experiments.configs import rt1_planning as configs
 
     run_cli("rt1_planning", configs.get_config, main, argv, workdir="runs/rt1_planning", check=check)

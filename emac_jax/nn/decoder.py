@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from emac_jax import _checks
+from emac_jax import checks
 from emac_jax.lora import COLLECTION as _LORA
 from emac_jax.nn.config import DecoderConfig
 from emac_jax.nn.layers import dtypes, maybe_remat
@@ -222,7 +222,7 @@ class DecoderLM(nn.Module):
 
     def embed(self, tokens):
         """int[B, T] -> float[B, T, dim]. Raises on non-integer tokens."""
-        _checks.check_integer("DecoderLM.embed", "tokens", tokens, "int[B, T]")
+        checks.check_integer("DecoderLM.embed", "tokens", tokens, "int[B, T]")
         return self.embed_tokens(tokens)
 
     def __call__(self, tokens=None, attention_mask=None, *, inputs_embeds=None, cache: KVCache | None = None):
@@ -231,10 +231,10 @@ class DecoderLM(nn.Module):
         if (tokens is None) == (inputs_embeds is None):
             raise ValueError(f"{fn}: pass exactly one of `tokens` (int[B, T]) and `inputs_embeds` (float[B, T, D]).")
         if inputs_embeds is None:
-            _checks.check_rank(fn, "tokens", tokens, 2, "int[B, T]")
+            checks.check_rank(fn, "tokens", tokens, 2, "int[B, T]")
             x = self.embed(tokens)
         else:
-            _checks.check_rank(fn, "inputs_embeds", inputs_embeds, 3, "float[B, T, dim]")
+            checks.check_rank(fn, "inputs_embeds", inputs_embeds, 3, "float[B, T, dim]")
             if inputs_embeds.shape[-1] != cfg.dim:
                 raise ValueError(f"{fn}: `inputs_embeds` has width {inputs_embeds.shape[-1]}; expected "
                                  f"dim={cfg.dim} (float[B, T, dim]).")
@@ -242,7 +242,7 @@ class DecoderLM(nn.Module):
         b, t = x.shape[:2]
         if attention_mask is None:
             attention_mask = jnp.ones((b, t), bool)
-        _checks.check_shape(fn, "attention_mask", attention_mask, (b, t), "bool[B, T]", "the tokens' shape")
+        checks.check_shape(fn, "attention_mask", attention_mask, (b, t), "bool[B, T]", "the tokens' shape")
         attention_mask = attention_mask.astype(bool)
         steps = jnp.cumsum(attention_mask.astype(jnp.int32), axis=-1)
 

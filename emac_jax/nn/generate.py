@@ -14,7 +14,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from emac_jax import _checks
+from emac_jax import checks
 from emac_jax.nn.decoder import DecoderLM, KVCache, init_cache
 
 __all__ = ["sample", "beam_search", "lm_prefill", "lm_generate", "lm_beam_search"]
@@ -139,10 +139,10 @@ def beam_search(
 
 
 def _check_prompt(fn, tokens, mask):
-    shape = _checks.check_rank(fn, "tokens", tokens, 2, "int[B, T]")
-    _checks.check_integer(fn, "tokens", tokens, "int[B, T]")
+    shape = checks.check_rank(fn, "tokens", tokens, 2, "int[B, T]")
+    checks.check_integer(fn, "tokens", tokens, "int[B, T]")
     if mask is not None:
-        _checks.check_shape(fn, "attention_mask", mask, shape, "bool[B, T]", "the shape of `tokens`")
+        checks.check_shape(fn, "attention_mask", mask, shape, "bool[B, T]", "the shape of `tokens`")
     return shape
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-from emac_jax import _checks
+from emac_jax import checks
 from emac_jax.nn.config import QFormerConfig
 from emac_jax.nn.layers import MLP, Attention, dtypes
 
@@ -44,7 +44,7 @@ class QFormer(nn.Module):
     def __call__(self, image_features):
         cfg = self.config
         dtype, pdtype = dtypes(cfg)
-        shape = _checks.check_rank("QFormer", "image_features", image_features, 3, "float[B, N, encoder_width]")
+        shape = checks.check_rank("QFormer", "image_features", image_features, 3, "float[B, N, encoder_width]")
         if shape[-1] != cfg.encoder_width:
             raise ValueError(f"QFormer: `image_features` has width {shape[-1]}; expected encoder_width="
                              f"{cfg.encoder_width} (float[B, N, encoder_width]).")

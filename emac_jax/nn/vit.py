@@ -5,7 +5,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-from emac_jax import _checks
+from emac_jax import checks
 from emac_jax.lora import COLLECTION as _LORA
 from emac_jax.nn.config import ViTConfig
 from emac_jax.nn.layers import MLP, Attention, dtypes, maybe_remat
@@ -22,8 +22,8 @@ def preprocess_image(image, image_size: int):
 
     Raises a ValueError naming the expected shape when the image is not `[B, image_size, image_size, 3]`.
     """
-    shape = _checks.check_rank("ViT", "image", image, 4, "uint8 or float[B, H, W, 3]")
-    _checks.check_shape("ViT", "image", image, (shape[0], image_size, image_size, 3), "[B, H, W, 3]",
+    shape = checks.check_rank("ViT", "image", image, 4, "uint8 or float[B, H, W, 3]")
+    checks.check_shape("ViT", "image", image, (shape[0], image_size, image_size, 3), "[B, H, W, 3]",
                         f"the config's image_size={image_size}")
     x = image.astype(jnp.float32)
     if jnp.issubdtype(image.dtype, jnp.integer):

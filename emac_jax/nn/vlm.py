@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from emac_jax import _checks
+from emac_jax import checks
 from emac_jax.losses import sequence_logprobs
 from emac_jax.nn.config import VLMConfig
 from emac_jax.nn.decoder import DecoderLM, KVCache, init_cache
@@ -53,13 +53,13 @@ class VLM(nn.Module):
         `logits[:, t]` predicts `tokens[:, t + 1]`; with a cache, the visual tokens and the text are written to it.
         """
         fn = "VLM"
-        b, t = _checks.check_rank(fn, "tokens", tokens, 2, "int[B, T]")
-        _checks.check_integer(fn, "tokens", tokens, "int[B, T]")
+        b, t = checks.check_rank(fn, "tokens", tokens, 2, "int[B, T]")
+        checks.check_integer(fn, "tokens", tokens, "int[B, T]")
         if features.shape[0] != b:
             raise ValueError(f"{fn}: image batch {features.shape[0]} != text batch {b} (`tokens`: int[B, T]).")
         if attention_mask is None:
             attention_mask = jnp.ones((b, t), bool)
-        _checks.check_shape(fn, "attention_mask", attention_mask, (b, t), "bool[B, T]", "the shape of `tokens`")
+        checks.check_shape(fn, "attention_mask", attention_mask, (b, t), "bool[B, T]", "the shape of `tokens`")
         visual = self.project(features)
         q = visual.shape[1]
         text = self.lm.embed(tokens)
@@ -92,7 +92,7 @@ def vlm_sequence_logprobs(model: VLM, params, image, tokens, attention_mask, res
 def vlm_prefill(model: VLM, params, image, tokens, attention_mask=None, *, cache_len: int):
     """Visual tokens + left-padded prompt into a fresh cache. Returns `(first_logits [B, V], cache, decode_fn)`."""
     variables = {"params": params}
-    b, t = _checks.check_rank("vlm_prefill", "tokens", tokens, 2, "int[B, T]")
+    b, t = checks.check_rank("vlm_prefill", "tokens", tokens, 2, "int[B, T]")
     q = model.config.qformer.num_queries
     cache = init_cache(model.config.lm, b, q + cache_len)
     features = model.apply(variables, image, method=VLM.image_features)

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from emac_jax import _checks
+from emac_jax import checks
 from emac_jax.losses import dpo_loss, sequence_logprobs
 from emac_jax.nn.vlm import PROJECTION, VLM
 from emac_jax.optim import combine, partition
@@ -49,12 +49,12 @@ class PreferenceBatch:
 
     def validate(self) -> None:
         fn = "PreferenceBatch"
-        b, t = _checks.check_rank(fn, "chosen_tokens", self.chosen_tokens, 2, "int32[B, T]")
-        _checks.check_integer(fn, "chosen_tokens", self.chosen_tokens, "int32[B, T]")
-        _checks.check_integer(fn, "rejected_tokens", self.rejected_tokens, "int32[B, T]")
+        b, t = checks.check_rank(fn, "chosen_tokens", self.chosen_tokens, 2, "int32[B, T]")
+        checks.check_integer(fn, "chosen_tokens", self.chosen_tokens, "int32[B, T]")
+        checks.check_integer(fn, "rejected_tokens", self.rejected_tokens, "int32[B, T]")
         for name in ("chosen_attention", "chosen_response", "rejected_tokens", "rejected_attention",
                      "rejected_response"):
-            _checks.check_shape(fn, name, getattr(self, name), (b, t), "[B, T]", "the shape of `chosen_tokens`")
+            checks.check_shape(fn, name, getattr(self, name), (b, t), "[B, T]", "the shape of `chosen_tokens`")
         if jnp.shape(self.image)[:1] != (b,):
             raise ValueError(f"{fn}: `image` has shape {jnp.shape(self.image)}; expected [B={b}, S, S, 3].")
 
@@ -168,7 +168,7 @@ def make_dpo_step(
         b = batch.chosen_tokens.shape[0]
         if valid is None:
             valid = jnp.ones((b,), bool)
-        _checks.check_shape("dpo step", "valid", valid, (b,), "bool[B]", "the batch of `chosen_tokens`")
+        checks.check_shape("dpo step", "valid", valid, (b,), "bool[B]", "the batch of `chosen_tokens`")
         if b % microbatches:
             raise ValueError(f"dpo step: a batch of {b} pairs does not split into microbatches={microbatches}; "
                              "use a batch size that is a multiple of it.")

@@ -54,7 +54,7 @@ from emac_jax.agents.finetune import make_finetune_step
 from emac_jax.agents.memory import Memory, gather
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.agents.tokens import push_history
-from emac_jax.envs.alfworld import noise as noise_fns
+from emac_jax.envs import noise as noise_fns
 from emac_jax.envs.core import select
 from emac_jax.lora import LoraAdapters, lora_init
 from emac_jax.losses import LOSS_TYPES, token_cross_entropy

@@ -43,7 +43,7 @@ from flax import struct
 from emac_jax import optim
 from emac_jax.agents import policy as pol
 from emac_jax.agents.tokens import TokenSpace
-from emac_jax.envs.alfworld.noise import noisy_image
+from emac_jax.envs.noise import noisy_image
 from emac_jax.envs.core import Observation
 from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.vlm import PROJECTION, VLM, vlm_sequence_logprobs

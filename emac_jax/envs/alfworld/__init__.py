@@ -6,7 +6,7 @@
 
 Modules: `pddl` (parsing), `names` (demangling), `phrases` (grammar templates), `info` (per-game structure and
 goal), `vocab`, `scene` (limits and arrays), `commands` (id layout, admissible mask), `text` (token assembly),
-`engine` (rules and feedback), `env`, `render` (pixels), `noise`, `data` (finding games on disk), `reference` (pure-Python oracle), `host`,
+`engine` (rules and feedback), `env`, `render` (pixels), `data` (finding games on disk), `reference` (pure-Python oracle), `host`,
 `expert` (scripted policies), `generator` (procedural games), `dynamics` (optional hidden rules), `conformance`.
 """
 

@@ -71,8 +71,8 @@ def push_rule(senv: SkillEnv, lut: jax.Array, fam, args, xy, pres, mine, anchor)
     Task 1: push block args[0] to its partner args[1]. Task 2: colour c goes to corner c; push the block farthest
     from its corner. Task 3: push the side's (`mine`) block farthest from `anchor` to the anchor."""
     K = skills.K
-    col = jnp.asarray(tasks._colour_ids(senv.info)) % 4
-    corner = jnp.asarray(skills._CORNER_XY)[col]
+    col = jnp.asarray(tasks.colour_ids(senv.info)) % 4
+    corner = jnp.asarray(skills.CORNER_XY)[col]
     a, b = args[0], args[1]
     worst = jnp.argmax(jnp.where(pres, jnp.linalg.norm(xy - corner, axis=-1), -1.0))
     others = mine & (jnp.arange(senv.info.num_objects) != anchor)

@@ -50,7 +50,7 @@ DIRECTIONS = ("left", "right", "forward", "back")
 RECEPTACLES = ("bowl", "drawer")
 NSEG = 8
 SKILL_STEPS = 96
-_CORNER_XY = np.array([[-1, 1], [1, 1], [-1, -1], [1, -1]], np.float32) * np.array(
+CORNER_XY = np.array([[-1, 1], [1, 1], [-1, -1], [1, -1]], np.float32) * np.array(
     [TABLE_X - 0.07, TABLE_Y - 0.07], np.float32
 )
 _DIR_XY = np.array([[-1, 0], [1, 0], [0, 1], [0, -1]], np.float32)
@@ -238,7 +238,7 @@ def waypoints(data: mjx.Data, info: SceneInfo, entry: jax.Array, hover: float, r
     # Pushes: approach behind a (opposite the goal), go down, push through, lift.
     goal = jnp.select(
         [kind == K["push_to"], kind == K["push_corner"], kind == K["push_dir"], kind == K["knock"]],
-        [yb[:2], jnp.asarray(_CORNER_XY)[jnp.clip(b, 0, 3)], xa[:2] + 0.1 * jnp.asarray(_DIR_XY)[jnp.clip(b, 0, 3)],
+        [yb[:2], jnp.asarray(CORNER_XY)[jnp.clip(b, 0, 3)], xa[:2] + 0.1 * jnp.asarray(_DIR_XY)[jnp.clip(b, 0, 3)],
          xa[:2] + jnp.array([0.12, 0.0])],
         xa[:2],
     )
@@ -327,7 +327,7 @@ def succeeded(p0: jax.Array, cont0: jax.Array, after: mjx.Data, info: SceneInfo,
     cont1 = containment(after, info)
     reg = jnp.clip(jnp.floor((p1[a, 0] + TABLE_X) / (2 * TABLE_X / 3)), 0, 2)
     dxy = jnp.linalg.norm(p1[a, :2] - p1[b, :2])
-    corner = jnp.asarray(_CORNER_XY)[jnp.clip(b, 0, 3)]
+    corner = jnp.asarray(CORNER_XY)[jnp.clip(b, 0, 3)]
     disp = jnp.dot(p1[a, :2] - p0[a, :2], jnp.asarray(_DIR_XY)[jnp.clip(b, 0, 3)],
                    precision=jax.lax.Precision.HIGHEST)
     opening = physics.drawer_opening(after, info)

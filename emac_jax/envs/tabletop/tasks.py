@@ -212,15 +212,15 @@ def task_args(data0: mjx.Data, info: SceneInfo, row: jax.Array) -> jax.Array:
     partner of the same colour)."""
     pos = physics.object_pos(data0, info)
     pres = physics.present(data0, info)
-    corner = jnp.asarray(skills._CORNER_XY)[jnp.clip(row[1], 0, 3)]
+    corner = jnp.asarray(skills.CORNER_XY)[jnp.clip(row[1], 0, 3)]
     d = jnp.where(pres, jnp.linalg.norm(pos[:, :2] - corner, axis=-1), jnp.inf)
     a = jnp.argmin(d)
-    col = jnp.asarray(_colour_ids(info))
+    col = jnp.asarray(colour_ids(info))
     partner = jnp.argmax((col == col[a]) & (jnp.arange(info.num_objects) != a) & pres)
     return jnp.stack([a, partner, 0, 0]).astype(jnp.int32)
 
 
-def _colour_ids(info: SceneInfo) -> np.ndarray:
+def colour_ids(info: SceneInfo) -> np.ndarray:
     cols = list(dict.fromkeys(o.colour for o in info.spec.objects))
     return np.array([cols.index(o.colour) for o in info.spec.objects], np.int32)
 
@@ -239,17 +239,17 @@ def task_success(data: mjx.Data, data0_pos: jax.Array, cont0: jax.Array, info: S
         stacked = physics.on_top(data, info)[a, b] & physics.resting(data, info)[a]
         return jnp.where(fam == 0, grasped, stacked)
     if domain == "push":
-        col = jnp.asarray(_colour_ids(info))
+        col = jnp.asarray(colour_ids(info))
         # task 1: the two blocks of the colour touch (within PUSH_TOUCH m centre to centre).
         t1 = jnp.linalg.norm(pos[args[0], :2] - pos[args[1], :2]) < PUSH_TOUCH
         # task 2: each colour's blocks together in one quadrant, colours in distinct quadrants; a quadrant's index
-        # is its corner's in `skills._CORNER_XY` (0 top left, 1 top right, 2 bottom left, 3 bottom right)
+        # is its corner's in `skills.CORNER_XY` (0 top left, 1 top right, 2 bottom left, 3 bottom right)
         quad = (pos[:, 0] > 0).astype(jnp.int32) + 2 * (pos[:, 1] < 0).astype(jnp.int32)
         same = col[:, None] == col[None, :]
         both = pres[:, None] & pres[None, :]
         t2 = jnp.all(jnp.where(same & both, quad[:, None] == quad[None, :], True))
         t2 &= jnp.all(jnp.where(~same & both, quad[:, None] != quad[None, :], True))
-        t2 &= jnp.all(jnp.where(pres, jnp.linalg.norm(pos[:, :2] - jnp.asarray(skills._CORNER_XY)[quad], axis=-1)
+        t2 &= jnp.all(jnp.where(pres, jnp.linalg.norm(pos[:, :2] - jnp.asarray(skills.CORNER_XY)[quad], axis=-1)
                                 < PUSH_CORNER, True))
         # task 3: the side's blocks within PUSH_TOUCH m of their centroid; no block changed side.
         side0 = data0_pos[:, 0] > 0
