@@ -28,7 +28,7 @@ def games():
 @needs_data
 def test_alfworld_corpus_labels_are_the_searching_experts_plans(games):
     from emac_jax.agents import expert as ex
-    from emac_jax.agents.corpus import alfworld_corpus
+    from emac_jax.agents.alfworld_corpus import alfworld_corpus
     from emac_jax.agents.textworld import TextWorld
     from emac_jax.envs.alfworld import AlfworldEnv
     from emac_jax.envs.alfworld.reference import ReferenceGame

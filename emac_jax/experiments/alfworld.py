@@ -130,7 +130,7 @@ def stage_a_lms(config, envs, models, games: Games, workdir):
     causal-LM training; cached under `workdir/stages` by the config and the train games (other scripts, e.g.
     `experiments/expert_table.py`, reuse a run's LM by pointing at its workdir). Returns (the expert's params, the
     VLM's LM params, metrics): one LM unless `config.stage_a.expert_rows="plan"` (`_tabletop.build_lms`)."""
-    from emac_jax.agents.corpus import alfworld_corpus
+    from emac_jax.agents.alfworld_corpus import alfworld_corpus
     from emac_jax.experiments import _tabletop as tt
 
     a = config.stage_a
