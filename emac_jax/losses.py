@@ -227,7 +227,8 @@ def token_cross_entropy(
 
 
 def plan_nll(
-    logits: jax.Array, targets: jax.Array, mask: jax.Array, *, shift: bool = False, average: bool = False
+    logits: jax.Array, targets: jax.Array, mask: jax.Array, *, shift: bool = False, average: bool = False,
+    weight: jax.Array | None = None,
 ) -> jax.Array:
     """Eq. 3: `-sum_i log P(x*_{a,i} | s_t, g, x*_{a,<i})` over the corrected plan's tokens, mean over plans.
 
@@ -236,13 +237,20 @@ def plan_nll(
       targets: int[B, T]. mask: bool[B, T], True exactly on the corrected plan's tokens (prompt tokens excluded).
       shift: as in `token_cross_entropy`.
       average: divide each plan's NLL by its length before the batch mean.
+      weight: optional float[B] row weights (e.g. 0 for the empty slots of a fixed-size batch): the mean is then
+        `sum(nll * weight) / max(sum(weight), 1)`.
 
     Returns:
       float32 scalar: the batch mean of per-plan summed (or length-averaged) NLL; all-masked rows contribute 0.
     """
     logits, targets, mask = _aligned("plan_nll", logits, targets, mask, shift)
-    weight = mask.astype(jnp.float32)
-    per_plan = -jnp.sum(token_logprobs(logits, targets) * weight, axis=-1)
+    tokens = mask.astype(jnp.float32)
+    per_plan = -jnp.sum(token_logprobs(logits, targets) * tokens, axis=-1)
     if average:
-        per_plan = per_plan / jnp.maximum(jnp.sum(weight, axis=-1), 1.0)
-    return jnp.mean(per_plan)
+        per_plan = per_plan / jnp.maximum(jnp.sum(tokens, axis=-1), 1.0)
+    if weight is None:
+        return jnp.mean(per_plan)
+    w = jnp.asarray(weight, jnp.float32)
+    if w.shape != per_plan.shape:
+        raise ValueError(f"plan_nll: `weight` has shape {w.shape}; expected float[B={per_plan.shape[0]}].")
+    return jnp.sum(per_plan * w) / jnp.maximum(jnp.sum(w), 1.0)

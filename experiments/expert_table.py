@@ -90,17 +90,17 @@ def tamp(args, workdir: pathlib.Path) -> list[dict]:
 
     t0 = time.time()
     if args.tamp_workdir:  # the main job's expert: rt1_tamp's stage A, ExpertSpec and episode length
-        from emac_jax.experiments import _tabletop as tt
+        from emac_jax.experiments import pipeline
         from emac_jax.experiments.configs.rt1_tamp import get_config
 
         c = get_config(args.preset)
         c.stage_a.expert_rows = args.expert_rows
-        envs = tt.make_envs(c)
-        models = tt.build_models(c, envs)
-        params, _, _ = tt.build_lms(c, envs, models, pathlib.Path(args.tamp_workdir))
+        envs = pipeline.make_envs(c)
+        models = pipeline.build_models(c, envs)
+        params, _, _ = pipeline.build_lms(c, envs, models, pathlib.Path(args.tamp_workdir))
         senv, world, spec, model, T = envs.train, envs.world, envs.espec, models.lm, c.env.max_skill_steps
         lm_name, steps = f"{c.model.lm}, rt1_tamp's stage A", c.stage_a.steps
-        eenv = tt._env(c, (c.env.id_objects[0], c.env.ood_objects[1]), render=False)
+        eenv = pipeline.make_env(c, (c.env.id_objects[0], c.env.ood_objects[1]), render=False)
         print(f"[tamp] rt1_tamp's stage A ready ({time.time() - t0:.0f}s)", flush=True)
     else:
         senv = tabletop.make_skill_env("tamp", render=False)
@@ -162,7 +162,7 @@ def alfworld(args, workdir: pathlib.Path) -> list[dict]:
     alfworld experiment's (same config, same cache): pointing --alfworld-workdir at a finished
     `python -m emac_jax.experiments.alfworld` run reuses its LM."""
     from emac_jax.envs.alfworld import data_root
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import pipeline
     from emac_jax.experiments import alfworld as alf
     from emac_jax.experiments.configs.alfworld import get_config
 
@@ -174,7 +174,7 @@ def alfworld(args, workdir: pathlib.Path) -> list[dict]:
         c.data.max_eval_games, c.data.generated_per_type = 24, 1
     games = alf.load_splits(c, workdir)
     envs = alf.make_envs(c, games)
-    models = tt.build_models(c, envs)
+    models = pipeline.build_models(c, envs)
     params, _ = alf.stage_a(c, envs, models, games, workdir)
     print(f"[alfworld] stage A ready ({time.time() - t0:.0f}s); "
           + ", ".join(f"{len(g)} {k} games" for k, g in games.evals.items()), flush=True)

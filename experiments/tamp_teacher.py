@@ -27,17 +27,17 @@ def main(config, workdir, resume: bool = False, *, episodes: int = 64, seed: int
     """Success (%, episodes) per `{split}/p{k}` of the stage-A expert of `config` cached under `workdir`."""
     from emac_jax.agents import expert as ex
     from emac_jax.agents.memory import gather
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import pipeline
 
     del resume  # the command line's; nothing here to continue
-    tt.compilation_cache()
-    envs = tt.make_envs(config)
-    models = tt.build_models(config, envs)
-    lm, _, _ = tt.build_lms(config, envs, models, workdir)  # the expert
+    pipeline.compilation_cache()
+    envs = pipeline.make_envs(config)
+    models = pipeline.build_models(config, envs)
+    lm, _, _ = pipeline.build_lms(config, envs, models, workdir)  # the expert
     steps = config.env.max_skill_steps
     out = {}
     for split, objects in (("id", config.env.id_objects), ("ood", config.env.ood_objects)):
-        senv = tt._env(config, tuple(objects), render=False)
+        senv = pipeline.make_env(config, tuple(objects), render=False)
         memory = envs.espec.memory(len(senv.tasks.texts))
 
         def episode(k, senv=senv, memory=memory):

@@ -47,7 +47,7 @@ SETTINGS = (
 
 
 def states_of(traj):
-    """The live steps of a flat `stages.Trajectory` (numpy boolean index)."""
+    """The live steps of a flat `ro.Trajectory` (numpy boolean index)."""
     live = np.asarray(traj.live)
     return jax.tree.map(lambda x: x[live], traj)
 
@@ -55,27 +55,28 @@ def states_of(traj):
 def main(config, workdir, resume: bool = False, *, states: int = 32, updates: int = 64, batch_size: int = 16,
          seed: int = 5, fit_only: int = 0) -> dict:
     from emac_jax.agents import policy as pol
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness, members, pipeline
+    from emac_jax.train import rollout as ro
     from emac_jax.train import stages
     from emac_jax.train.emac import Hyper, make_policy_update
 
     del resume
-    tt.compilation_cache()
-    envs, models, _, pi_ref = tt.build_pipeline(config, workdir)
+    pipeline.compilation_cache()
+    envs, models, _, pi_ref = harness.build_pipeline(config, workdir)
     steps = config.env.max_skill_steps
-    traj = stages.rollout(envs.train, models.vlm, envs.spec, pi_ref, jax.random.key(seed),
-                          jnp.int32(stages.MODES["policy"]), num_envs=states, num_steps=steps).flat()
+    traj = ro.rollout(envs.train, models.vlm, envs.spec, pi_ref, jax.random.key(seed),
+                      jnp.int32(ro.MODES["policy"]), num_envs=states, num_steps=steps).flat()
     scene = np.repeat(np.arange(states), steps)[np.asarray(traj.live)]
     data = states_of(traj)
     train, held = scene < states // 2, scene >= states // 2
-    ct, cl = pol.command_table(envs.train)
+    ct, cl = envs.train.command_table()
     spec = envs.spec
     star_len = data.expert_len
     said_len = jax.vmap(pol.tokens_length)(data.action_tokens)
     pairs = jax.vmap(lambda o, h, hl, c, cn, r, rn: pol.preference_example(spec, o, h, hl, c, cn, r, rn))(
         data.obs, data.history, data.history_len, data.expert_tokens, star_len, data.action_tokens, said_len)
     oracle, old = np.asarray(data.expert_action), np.asarray(data.action)
-    demos = tt.stage_c_demos(config, envs, models, pi_ref)
+    demos = pipeline.stage_c_demos(config, envs, models, pi_ref)
 
     @jax.jit
     def greedy(params):
@@ -92,7 +93,7 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     settings = [s for s in SETTINGS if not fit_only or (s[1].get("loss") == "ce" and len(s[1]) == 2)]
     for name, over, part in settings:
         t0 = time.perf_counter()
-        cfg = tt.emac_cfg(config).unlock()
+        cfg = members.emac_cfg(config).unlock()
         cfg.update(iterations=1, epochs=updates, num_batches=1, batch_size=batch_size, warmup_steps=updates // 10,
                    **{k: v for k, v in over.items()})
         cfg.lock()

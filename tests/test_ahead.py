@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import pytest
 from jax._src import compilation_cache as cc
 
-from emac_jax.experiments._ahead import CompileAhead
+from emac_jax.experiments.ahead import CompileAhead
 
 
 @pytest.fixture

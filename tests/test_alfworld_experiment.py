@@ -144,13 +144,12 @@ def test_game_subsets_share_the_vocab_and_match_the_full_set(games):
 def test_stage_cache_keys_do_not_depend_on_how_alfworld_data_is_spelled(games):
     """A relative $ALFWORLD_DATA and an absolute one name the same games: one cache entry for stages B and C."""
     from emac_jax.envs.alfworld import AlfworldEnv, Limits, load_games
-    from emac_jax.train.stages import _env_fingerprint
 
     paths = [i.path for i in games.infos[:2]]
     rel = load_games([os.path.relpath(p) for p in paths], Limits(image_size=64))
     absolute = load_games([os.path.abspath(p) for p in paths], Limits(image_size=64))
     assert rel.infos[0].path != absolute.infos[0].path
-    assert _env_fingerprint(AlfworldEnv(rel)) == _env_fingerprint(AlfworldEnv(absolute))
+    assert AlfworldEnv(rel).fingerprint() == AlfworldEnv(absolute).fingerprint()
 
 
 def test_balanced_cuts_and_task_types_of_generated_games():
@@ -178,7 +177,7 @@ def test_run_rows_groups_rows_by_loss_and_keeps_row_order(monkeypatch):
     back the state and history in row_members' order."""
     import ml_collections
 
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import members as ms
 
     calls = []
 
@@ -187,9 +186,9 @@ def test_run_rows_groups_rows_by_loss_and_keeps_row_order(monkeypatch):
         vals = np.array([10.0 * len(calls) + i for i in range(len(members))])
         return {"x": vals}, [{"iteration": 0, "success": vals, "time_s": 1.0}]
 
-    monkeypatch.setattr(tt, "run_members", run_members)
+    monkeypatch.setattr(ms, "run_members", run_members)
     cfg = ml_collections.ConfigDict(dict(rows=("emac", "ce", "frozen_llm"), seeds=2, emac=dict()))
-    state, history, labels = tt.run_rows(cfg, None, None, None, None, "w")
+    state, history, labels = ms.run_rows(cfg, None, None, None, None, "w")
     assert calls == [("dpo", "emac", ["emac", "emac", "frozen_llm", "frozen_llm"]), ("ce", "emac_ce", ["ce", "ce"])]
     assert labels == [("emac", 0), ("emac", 1), ("ce", 0), ("ce", 1), ("frozen_llm", 0), ("frozen_llm", 1)]
     np.testing.assert_array_equal(state["x"], [10, 11, 20, 21, 12, 13])
@@ -201,8 +200,8 @@ def test_run_rows_groups_rows_by_loss_and_keeps_row_order(monkeypatch):
 def test_alfworld_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
     """alfworld.main end to end with the compiled stages replaced by stand-ins: the games loaded and split, the
     rows, pi_ref and the text expert in both tables, the paper's rows beside ours, the files written."""
-    from emac_jax.experiments import _tabletop as tt
-    from emac_jax.experiments import alfworld
+    from emac_jax.experiments import alfworld, pipeline
+    from emac_jax.experiments import members as ms
     from emac_jax.experiments.configs import alfworld as configs
 
     seen = {}
@@ -229,12 +228,12 @@ def test_alfworld_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
         return [{"results": {f"{k}/avg": 20.0 + t - 10 * (text_noise or 0) for k in games.evals},
                  "verified": {k: t for k in games.evals}} for t in range(trials)]
 
-    monkeypatch.setattr(tt, "build_models", lambda c, e: "models")
-    monkeypatch.setattr(tt, "build_stage_a", build_stage_a)
-    monkeypatch.setattr(tt, "build_vision", lambda c, e, m, lm, w: ("pi_ref", {}))
-    monkeypatch.setattr(tt, "run_rows", lambda c, e, m, lm, pi, w, resume: (
+    monkeypatch.setattr(pipeline, "build_models", lambda c, e: "models")
+    monkeypatch.setattr(pipeline, "build_stage_a", build_stage_a)
+    monkeypatch.setattr(pipeline, "build_vision", lambda c, e, m, lm, w: ("pi_ref", {}))
+    monkeypatch.setattr(ms, "run_rows", lambda c, e, m, lm, pi, w, resume: (
         [50.0, 60.0, 70.0], [], [("emac", 0), ("ce", 0), ("frozen_llm", 0)]))
-    monkeypatch.setattr(tt, "params_of", lambda state, j: state[j])
+    monkeypatch.setattr(ms, "params_of", lambda state, j: state[j])
     monkeypatch.setattr(alfworld, "evaluate", evaluate)
     monkeypatch.setattr(alfworld, "evaluate_text_expert", lambda c, e, m, lm, g: {
         f"{k}/{col}{s}": 5.0 for k in g.evals for col in alfworld.COLUMNS for s in ("", "/steps")})
@@ -296,12 +295,12 @@ def test_rollout_from_given_start_states_checks_their_count():
 
     import jax.numpy as jnp
 
-    from emac_jax.train import stages
+    from emac_jax.train import rollout as ro
 
     states = types.SimpleNamespace(obs=jnp.zeros((2, 1)))
     with pytest.raises(ValueError, match="init_state holds 2 environments but num_envs=3"):
-        stages.rollout(None, None, None, None, jax.random.key(0), jnp.int32(2), num_envs=3, num_steps=1,
-                       init_state=states)
+        ro.rollout(None, None, None, None, jax.random.key(0), jnp.int32(2), num_envs=3, num_steps=1,
+                   init_state=states)
 
 
 @needs_data

@@ -5,6 +5,7 @@ that still exercise every part: 2 blocks, 16 px camera, 2 skills per episode, th
 (`emac_jax.testing.tiny_emac`).
 """
 
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from emac_jax.testing import DISCRETE_METRICS, tiny_emac
-from emac_jax.train.emac import HOST_LOOP_PARTS, emac_config, make_emac, make_emac_host_loop, validate_config
+from emac_jax.train.emac import emac_config, make_emac, validate_config
 from emac_jax.train.loop import run
 
 
@@ -102,9 +103,22 @@ def test_resume_is_bit_identical_and_no_retrace(setup, tmp_path):
     assert len(setup["traces"]) == 1
 
 
+def _host_loop():
+    import importlib.util
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "benchmarks" / "host_loop.py"
+    spec = importlib.util.spec_from_file_location("host_loop", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def test_host_loop_is_the_same_run_and_times_its_parts(setup):
-    """`make_emac_host_loop` (the baseline of experiments/benchmarks/emac_step.py) calls the fused step's pieces one
-    environment at a time: from one state and key it reaches the same run; `timings=` fills one entry per part."""
+    """`make_emac_host_loop` (experiments/benchmarks/host_loop.py, the baseline of emac_step.py) calls the fused
+    step's pieces one environment at a time: from one state and key it reaches the same run; `timings=` fills one
+    entry per part."""
+    host_loop = _host_loop()
+    make_emac_host_loop, HOST_LOOP_PARTS = host_loop.make_emac_host_loop, host_loop.HOST_LOOP_PARTS
     s0, key = setup["state0"], jax.random.key(2)
     _, host = make_emac_host_loop(setup["config"], setup["env"], **setup["kw"])
     fused, mf = setup["step"](s0, key)

@@ -2,6 +2,7 @@
 
 import math
 import pathlib
+import types
 
 import numpy as np
 import pytest
@@ -102,7 +103,7 @@ def test_expert_rows_plan_trains_a_second_lm_on_the_corpus_without_its_agent_row
     import types
 
     from emac_jax.agents.corpus import AGENT_KIND, Corpus
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness, pipeline
 
     kind = np.array([0, AGENT_KIND, 1, AGENT_KIND, 2, 0])
     toks = np.arange(6 * 4, dtype=np.int32).reshape(6, 4) + 1
@@ -116,14 +117,14 @@ def test_expert_rows_plan_trains_a_second_lm_on_the_corpus_without_its_agent_row
         trained.append((np.asarray(corpus.kind).tolist(), np.asarray(corpus.tokens)[:, 0].tolist(), desc))
         return f"lm{len(trained)}"
 
-    monkeypatch.setattr(tt, "pretrain_lm", pretrain_lm)
+    monkeypatch.setattr(pipeline, "pretrain_lm", pretrain_lm)
     envs = types.SimpleNamespace(espec=types.SimpleNamespace(prompt_shapes=lambda: {"prompt": 8}), spec=None)
     models = types.SimpleNamespace(lm=types.SimpleNamespace(config=None))
     c = configs.get_config("cpu")
     c.stage_a.agent_rows = False  # (the corpus here is corpus_fn's; its agent rows stand in for the real ones)
-    assert tt.build_lms(c, envs, models, tmp_path, corpus_fn=corpus_fn)[:2] == ("lm1", "lm1")  # "all": one LM
+    assert pipeline.build_lms(c, envs, models, tmp_path, corpus_fn=corpus_fn)[:2] == ("lm1", "lm1")  # "all": one LM
     c.stage_a.expert_rows = "plan"
-    expert, vlm_lm, m = tt.build_lms(c, envs, models, tmp_path, corpus_fn=corpus_fn)
+    expert, vlm_lm, m = pipeline.build_lms(c, envs, models, tmp_path, corpus_fn=corpus_fn)
     assert (expert, vlm_lm) == ("lm3", "lm2") and m["expert_corpus_rows"] == 4 and m["corpus_rows"] == 6
     # one corpus (built once: expert_rows is not part of its cache key), every row for the VLM's LM, the plan rows
     # in order for the expert's
@@ -132,23 +133,23 @@ def test_expert_rows_plan_trains_a_second_lm_on_the_corpus_without_its_agent_row
     assert trained[2][:2] == ([0, 1, 2, 0], [1, 9, 17, 21]) and "plan rows" in trained[2][2]
     c.stage_a.expert_rows = "agent"
     with pytest.raises(ValueError, match=r"config.stage_a.expert_rows='agent'; valid: 'all', 'plan'"):
-        tt.check_config(c)
+        harness.check_config(c)
 
 
 def test_config_expert_sets_the_experts_retrospection(tmp_path):
     from emac_jax.agents import expert as ex
     from emac_jax.agents.tokens import TokenSpace
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import pipeline
 
     space = TokenSpace(env_vocab=40, max_steps=8)
     c = configs.get_config("cpu")
-    assert tt.expert_spec(c, space) == ex.ExpertSpec(space)  # the default: the paper's open-loop, one-try replans
+    assert pipeline.expert_spec(c, space) == ex.ExpertSpec(space)  # the default: the paper's open-loop, one-try replans
     c.expert.replan_closed, c.expert.replan_samples = True, 4
-    e = tt.expert_spec(c, space)
+    e = pipeline.expert_spec(c, space)
     assert e.replan_closed and e.replan_samples == 4 and e.prompt_shapes() == ex.ExpertSpec(space).prompt_shapes()
     c.expert.replan_tries = 2
     with pytest.raises(ValueError, match=r"config.expert has unknown key\(s\) \['replan_tries'\]"):
-        tt.expert_spec(c, space)
+        pipeline.expert_spec(c, space)
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['replan_tries'\]"):
         rt1_tamp.main(c, tmp_path, False)
     assert not (tmp_path / "stages").exists()
@@ -161,7 +162,7 @@ def test_a_members_key_depends_on_its_row_and_seed_only(monkeypatch):
     import jax.numpy as jnp
     import ml_collections
 
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import members as ms
 
     class FakeState(dict):  # what the program needs of an EmacState: switches, hyper, a pytree
         def with_switches(self, **kw):
@@ -171,8 +172,8 @@ def test_a_members_key_depends_on_its_row_and_seed_only(monkeypatch):
             return self
 
     jax.tree_util.register_pytree_node(FakeState, lambda s: ((s["x"],), None), lambda _, c: FakeState(x=c[0]))
-    monkeypatch.setattr(tt, "emac_cfg", lambda c, loss=None: emac_config())
-    monkeypatch.setattr(tt, "make_emac", lambda *a, **k: (
+    monkeypatch.setattr(ms, "emac_cfg", lambda c, loss=None: emac_config())
+    monkeypatch.setattr(ms, "make_emac", lambda *a, **k: (
         lambda key, lm, vlm_params, demo_data=None: FakeState(x=jnp.zeros(2, jnp.uint32)),
         lambda state, key: (FakeState(x=jax.random.key_data(key)), {})))
     lm = type("L", (), {"init": staticmethod(lambda k, x: {"params": {}})})()
@@ -181,8 +182,8 @@ def test_a_members_key_depends_on_its_row_and_seed_only(monkeypatch):
 
     def keys(rows, seeds, key=jax.random.key(7)):
         cfg = ml_collections.ConfigDict(dict(rows=rows, seeds=seeds, seed=0))
-        members = tt.row_members(cfg)
-        step, make_state = tt.members_program(cfg, envs, models, None, None, members)
+        members = ms.row_members(cfg)
+        step, make_state = ms.members_program(cfg, envs, models, None, None, members)
         out = np.asarray(step(make_state(), key)[0]["x"])
         return {(m["row"], m["seed"]): tuple(out[i]) for i, m in enumerate(members)}
 
@@ -192,25 +193,25 @@ def test_a_members_key_depends_on_its_row_and_seed_only(monkeypatch):
     assert keys(("frozen_llm",), 2) == {k: v for k, v in three.items() if k[0] == "frozen_llm" and k[1] < 2}
     sweep = [dict(label=f"lr={lr}", row="emac", seed=s, hyper={}) for lr in (1, 2) for s in range(2)]
     cfg = ml_collections.ConfigDict(dict(rows=("emac",), seeds=2, seed=0))
-    step, make_state = tt.members_program(cfg, envs, models, None, None, sweep)
+    step, make_state = ms.members_program(cfg, envs, models, None, None, sweep)
     out = np.asarray(step(make_state(), jax.random.key(7))[0]["x"])
     np.testing.assert_array_equal(out[:2], out[2:])  # the settings share the seeds' keys
     assert tuple(out[1]) == three[("emac", 1)]
 
 
 def test_evaluation_gives_every_task_family_as_many_episodes():
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import evaluation
 
     c = configs.get_config("cpu")  # tamp: p1, p2 in turn, continued across the rounds
-    per = [np.asarray(tt.eval_families(c, r)) for r in range(c.eval.rounds)]
+    per = [np.asarray(evaluation.eval_families(c, r)) for r in range(c.eval.rounds)]
     assert all(f.shape == (c.eval.num_envs,) for f in per)
     counts = np.bincount(np.concatenate(per), minlength=2)
     assert counts.sum() == c.eval.num_envs * c.eval.rounds and counts.max() - counts.min() <= 1
     p = planning_configs.get_config("cpu")  # push: tasks 1-3, 30 episodes: 10 each
-    np.testing.assert_array_equal(np.bincount(np.asarray(tt.eval_families(p, 0)), minlength=3), [10, 10, 10])
+    np.testing.assert_array_equal(np.bincount(np.asarray(evaluation.eval_families(p, 0)), minlength=3), [10, 10, 10])
     p.eval.num_envs = 8
-    np.testing.assert_array_equal(np.asarray(tt.eval_families(p, 1)), [2, 0, 1, 2, 0, 1, 2, 0])
-    assert tt.eval_families(manip_configs.get_config("cpu"), 0) is None  # one family: resets draw as elsewhere
+    np.testing.assert_array_equal(np.asarray(evaluation.eval_families(p, 1)), [2, 0, 1, 2, 0, 1, 2, 0])
+    assert evaluation.eval_families(manip_configs.get_config("cpu"), 0) is None  # one family: resets draw as elsewhere
 
 
 @pytest.mark.parametrize("preset", manip_configs.PRESETS)
@@ -225,7 +226,7 @@ def test_rt1_manipulation_config_is_the_manipulation_scene(preset):
 
 @pytest.mark.parametrize("preset", planning_configs.PRESETS)
 def test_rt1_planning_config_is_the_few_shot_pushing_scene(preset):
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import pipeline
 
     c = planning_configs.get_config(preset)
     assert c.env.domain == "push" and c.env.ood_objects is None and c.env.stack_prob == 0.0
@@ -234,7 +235,7 @@ def test_rt1_planning_config_is_the_few_shot_pushing_scene(preset):
     assert c.stage_a.num_steps == c.stage_b.num_steps == c.stage_c.num_steps == c.env.max_skill_steps
     assert c.stage_b.num_envs == c.stage_c.num_envs == c.eval.num_envs == 30  # ~10 demonstrations per task
     assert set(c.rows) <= {"emac", "abla", "frozen_llm"} and "emac" in c.rows
-    assert tt.vqa_families(c) == () and tt.FAMILY_NAMES["push"] == rt1_planning.COLUMNS
+    assert pipeline.vqa_families(c) == () and pipeline.FAMILY_NAMES["push"] == rt1_planning.COLUMNS
 
 
 @pytest.mark.parametrize("module,domain", [(rt1_planning, "pushing"), (rt1_manipulation, "manipulation")])
@@ -275,14 +276,14 @@ def test_markdown_table_and_gif(tmp_path):
 
 
 def test_write_outputs_table_curves_and_cut_gifs(tmp_path, capsys):
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness
 
     keys = ("success", "expert_agreement", "dpo/accuracies", "replans/verified")
     history = [{"iteration": i, **{k: np.array([0.1 * i, 0.2]) for k in keys}} for i in range(3)]
     frames = (np.arange(5, dtype=np.uint8) * 40)[:, None, None, None] * np.ones((5, 4, 4, 3), np.uint8)
     live = np.array([True, True, False, False, False])  # two live steps: the GIF keeps them and the last frame
-    tt.write_outputs(tmp_path, "| a |", {"x": 1}, history, [("emac", 0), ("emac", 1)], title="t",
-                     gifs={"p1": (frames, live)})
+    harness.write_outputs(tmp_path, "| a |", {"x": 1}, history, [("emac", 0), ("emac", 1)], title="t",
+                          gifs={"p1": (frames, live)})
     from PIL import Image
 
     with Image.open(tmp_path / "p1.gif") as im:
@@ -355,21 +356,22 @@ def test_sweep_summary_table_and_plot(tmp_path):
 
 def test_sweep_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
     """sweep.main end to end with the compiled pipeline replaced by recorders: groups, members, files."""
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import evaluation, pipeline
+    from emac_jax.experiments import members as ms
 
     calls = []
-    monkeypatch.setattr(tt, "make_envs", lambda c: ("envs", c.emac.epochs))
-    monkeypatch.setattr(tt, "build_models", lambda c, e: "models")
-    monkeypatch.setattr(tt, "build_stage_a", lambda c, e, m, w: ("lm", {}))
-    monkeypatch.setattr(tt, "build_vision", lambda c, e, m, lm, w: ("pi_ref", {}))
+    monkeypatch.setattr(pipeline, "make_envs", lambda c: ("envs", c.emac.epochs))
+    monkeypatch.setattr(pipeline, "build_models", lambda c, e: "models")
+    monkeypatch.setattr(pipeline, "build_stage_a", lambda c, e, m, w: ("lm", {}))
+    monkeypatch.setattr(pipeline, "build_vision", lambda c, e, m, lm, w: ("pi_ref", {}))
 
     def run_members(c, envs, models, lm, pi_ref, workdir, members, *, resume, subdir):
         calls.append((c.emac.epochs, [m["label"] for m in members], subdir))
         return list(range(len(members))), []
 
-    monkeypatch.setattr(tt, "run_members", run_members)
-    monkeypatch.setattr(tt, "params_of", lambda state, j: state[j])
-    monkeypatch.setattr(tt, "evaluate", lambda c, e, m, ps: [{"id/p1": float(p), "ood/p1": 1.0} for p in ps])
+    monkeypatch.setattr(ms, "run_members", run_members)
+    monkeypatch.setattr(ms, "params_of", lambda state, j: state[j])
+    monkeypatch.setattr(evaluation, "evaluate", lambda c, e, m, ps: [{"id/p1": float(p), "ood/p1": 1.0} for p in ps])
     monkeypatch.setenv("EMAC_JAX_CACHE", "0")
     sweep.cli(["sweep", "--config.grid=emac.beta=0.1,0.5;emac.epochs=1,2", "--config.seeds=2",
                f"--workdir={tmp_path}"])
@@ -385,16 +387,18 @@ def test_sweep_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
 
 
 def test_rt1_planning_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
-    """rt1_planning.main (tt.run_one_table) end to end with the compiled pipeline replaced by stand-ins: rows and
+    """rt1_planning.main (harness.run_one_table) end to end with the compiled pipeline replaced by stand-ins: rows and
     pi_ref in the table, the paper's rows beside them, the files written."""
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness
 
-    monkeypatch.setattr(tt, "build_pipeline", lambda c, w: ("envs", "models", "lm", "pi_ref"))
-    monkeypatch.setattr(tt, "run_rows", lambda c, e, m, lm, pi, w, resume: (
+    # run_one_table's own names (harness imports them): what it calls
+    monkeypatch.setattr(harness, "build_pipeline", lambda c, w: ("envs", "models", "lm", "pi_ref"))
+    monkeypatch.setattr(harness, "run_rows", lambda c, e, m, lm, pi, w, resume: (
         [10.0, 20.0], [], [("emac", 0), ("frozen_llm", 0)]))
-    monkeypatch.setattr(tt, "params_of", lambda state, j: state[j])
+    monkeypatch.setattr(harness, "params_of", lambda state, j: state[j])
+    monkeypatch.setattr(harness, "close_ahead", lambda models: None)
     frames = {f: (np.zeros((3, 8, 8, 3), np.uint8), np.array([True, True, False]), False) for f in range(3)}
-    monkeypatch.setattr(tt, "evaluate", lambda c, e, m, ps, keep_frames: (
+    monkeypatch.setattr(harness, "evaluate", lambda c, e, m, ps, keep_frames: (
         [{"id/task1": 0.0 if p == "pi_ref" else p, "id/task2": 5.0, "id/task3": 50.0} for p in ps], frames))
     monkeypatch.setenv("EMAC_JAX_CACHE", "0")
     data = rt1_planning.main(planning_configs.get_config("cpu"), tmp_path, False)
@@ -424,14 +428,14 @@ def test_tamp_teacher_rejects_a_bad_override_before_compiling(tmp_path):
 def test_dpo_options_reach_the_emac_step_and_bad_ones_fail_first(tmp_path):
     """`--config.emac.nll_weight` / `dpo_loss_type` / `label_smoothing` are keys of every experiment's config, passed
     to the EMAC+ step's config; a bad value is refused before anything is built, naming the key."""
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import members as ms
     from emac_jax.experiments.configs import alfworld as alfworld_configs
 
     for get in (configs.get_config, alfworld_configs.get_config, planning_configs.get_config):
         c = get("cpu")
-        assert tt.emac_cfg(c).nll_weight == 0.0 and tt.emac_cfg(c).dpo_loss_type == "sigmoid"
+        assert ms.emac_cfg(c).nll_weight == 0.0 and ms.emac_cfg(c).dpo_loss_type == "sigmoid"
         c.emac.nll_weight, c.emac.dpo_loss_type, c.emac.label_smoothing = 0.5, "ipo", 0.1
-        e = tt.emac_cfg(c)
+        e = ms.emac_cfg(c)
         assert (e.nll_weight, e.dpo_loss_type, e.label_smoothing) == (0.5, "ipo", 0.1)
     with pytest.raises(SystemExit, match=r"rt1_tamp: emac config: dpo_loss_type='kto' must be one of"):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.dpo_loss_type=kto", f"--workdir={tmp_path}"])
@@ -442,7 +446,8 @@ def test_dpo_options_reach_the_emac_step_and_bad_ones_fail_first(tmp_path):
 def test_a_resumed_run_reports_every_iteration(tmp_path, monkeypatch):
     """run_members with --resume returns the whole run's metrics, not only the iterations after the restart: the
     curves of a resumed run that had finished EMAC+ came out empty (the gpu preset's run on an H100, session 32)."""
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import members as ms
+    from emac_jax.experiments.ahead import CompileAhead
 
     kill_at = [2]  # the first call is killed in its third iteration, after the checkpoint of the second
 
@@ -454,14 +459,15 @@ def test_a_resumed_run_reports_every_iteration(tmp_path, monkeypatch):
             return state, {"success": state / 10, "dpo/accuracies": state / 20, "replans/verified": state}
         return step, lambda: np.zeros(len(members))
 
-    monkeypatch.setattr(tt, "members_program", members_program)
+    monkeypatch.setattr(ms, "members_program", members_program)
+    models = types.SimpleNamespace(ahead=CompileAhead(enabled=False))  # nothing compiled ahead
     members = [dict(label="emac", row="emac", seed=s, hyper={}) for s in range(2)]
     cfg = configs.get_config("cpu")
     with pytest.raises(KeyboardInterrupt):
-        tt.run_members(cfg, None, None, None, None, tmp_path, members)
+        ms.run_members(cfg, None, models, None, None, tmp_path, members)
     kill_at[0] = -1
-    state, cont = tt.run_members(cfg, None, None, None, None, tmp_path, members, resume=True)  # runs iteration 2
-    _, again = tt.run_members(cfg, None, None, None, None, tmp_path, members, resume=True)  # nothing left to run
+    state, cont = ms.run_members(cfg, None, models, None, None, tmp_path, members, resume=True)  # runs iteration 2
+    _, again = ms.run_members(cfg, None, models, None, None, tmp_path, members, resume=True)  # nothing left to run
     np.testing.assert_array_equal(state, [3, 3])
     assert cfg.emac.iterations == 3
     assert [h["iteration"] for h in cont] == [h["iteration"] for h in again] == [0, 1, 2]

@@ -225,8 +225,8 @@ def test_tabletop_command_table_spells_the_dictionary():
     from emac_jax.envs.tabletop import text
 
     env = tabletop.make_skill_env("tamp", num_objects=3, image_size=32)
-    tokens, lens = P.command_table(env)
-    assert tokens.shape == (env.num_actions, P.action_len(env))
+    tokens, lens = env.command_table()
+    assert tokens.shape == (env.num_actions, env.command_width)
     for a, want in enumerate(env.dictionary.texts):
         assert text.decode(tokens[a], lens[a]) == want
         assert int(lens[a]) == int(P.tokens_length(tokens[a]))
@@ -242,7 +242,7 @@ def test_alfworld_command_table_is_the_admissible_strings():
     paths = sorted(glob.glob(os.path.join(DATA, "json_2.1.1", "valid_seen", "*", "*", "game.tw-pddl")))[:30:10]
     games = load_games(paths)
     env = AlfworldEnv(games, render=False)
-    table = jax.jit(lambda s: P.command_table(env, s))
+    table = jax.jit(env.command_table)
     step, reset = jax.jit(env.step), jax.jit(env.reset_to)
     for i in range(len(games)):
         state = reset(env.scene(i))

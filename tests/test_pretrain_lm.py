@@ -63,8 +63,7 @@ def test_pretrain_trains_resumes_and_caches(tmp_path, monkeypatch):
     loss = float(token_cross_entropy(logits, b.tokens, b.plan_mask, shift=True))
     assert loss < 0.7 * np.log(SPACE.vocab_size), loss  # learned something of the copy task
     # the second call with the same config loads: no step function is built or run
-    monkeypatch.setattr(pl, "make_lm_step", lambda *a, **k: pytest.fail("retrained a cached stage"))
-    monkeypatch.setattr(pl, "_STEPS", {})
+    monkeypatch.setattr(pl, "lm_step", lambda *a, **k: pytest.fail("retrained a cached stage"))
     again = pl.pretrain_lm(cfg, corpus, workdir=tmp_path / "a", progress=False)
     for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(again)):
         np.testing.assert_array_equal(x, y)

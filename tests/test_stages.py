@@ -13,6 +13,7 @@ from emac_jax import optim
 from emac_jax.agents import policy as P
 from emac_jax.agents.tokens import TokenSpace
 from emac_jax.nn import DecoderLM, get_preset, init_vlm
+from emac_jax.train import rollout as R
 from emac_jax.train import stages as S
 
 NUM_ENVS, NUM_STEPS = 4, 4
@@ -35,7 +36,7 @@ def setup():
 @pytest.fixture(scope="module")
 def demos(setup):
     env, model, params, spec = setup
-    return S.collect_demos(env, model, spec, params, jax.random.key(0), num_envs=NUM_ENVS, num_steps=NUM_STEPS)
+    return R.collect_demos(env, model, spec, params, jax.random.key(0), num_envs=NUM_ENVS, num_steps=NUM_STEPS)
 
 
 def _cfg(fn, **kw):
@@ -47,7 +48,7 @@ def test_expert_demos_are_consistent(setup, demos):
 
     env, model, params, spec = setup
     d = jax.tree.map(lambda x: np.asarray(x).reshape((NUM_ENVS, NUM_STEPS) + x.shape[1:]), demos)
-    tokens, lens = P.command_table(env)
+    tokens, lens = env.command_table()
     for b in range(NUM_ENVS):
         for t in range(NUM_STEPS):
             a = int(d.expert_action[b, t])
@@ -115,46 +116,46 @@ def test_stage_c_raises_expert_likelihood_projection_only_and_caches(setup, demo
     for a, b in zip(jax.tree.leaves(again.params), jax.tree.leaves(res.params)):
         np.testing.assert_array_equal(a, b)
     # one compiled rollout served expert demos and both evaluations (mode is traced)
-    assert S._rollout_from._cache_size() == 1
+    assert R._rollout_from._cache_size() == 1
 
 
 def test_one_compiled_rollout_serves_other_starting_layouts(setup):
     from emac_jax.envs import tabletop
-    from emac_jax.experiments._tabletop import task_families
+    from emac_jax.experiments.evaluation import task_families
 
     env, model, params, spec = setup
-    key, mode = jax.random.key(5), jnp.int32(S.MODES["policy"])
+    key, mode = jax.random.key(5), jnp.int32(R.MODES["policy"])
     kw = dict(num_envs=NUM_ENVS, num_steps=NUM_STEPS)
-    a = S.rollout(env, model, spec, params, key, mode, **kw)
-    n = S._rollout_from._cache_size()
+    a = R.rollout(env, model, spec, params, key, mode, **kw)
+    n = R._rollout_from._cache_size()
     # other starting layouts (fewer objects) run in the same compiled scan
     few = tabletop.make_skill_env("tamp", num_objects=3, min_objects=1, max_objects=1, image_size=32,
                                   max_skill_steps=NUM_STEPS)
     assert env.same_dynamics(few) and few.same_dynamics(env)
-    c = S.rollout(env, model, spec, params, key, mode, init_env=few, **kw)
-    assert S._rollout_from._cache_size() == n
+    c = R.rollout(env, model, spec, params, key, mode, init_env=few, **kw)
+    assert R._rollout_from._cache_size() == n
     k_reset, _ = jax.random.split(key)
     start = jax.jit(jax.vmap(few.reset))(jax.random.split(k_reset, NUM_ENVS))
     np.testing.assert_array_equal(c.obs.text[:, 0], start.obs.text)
     assert not np.array_equal(c.obs.text[:, 0], a.obs.text[:, 0])
     # resets with a task family each (p2, p1, p2, p1): the same scenes the key draws without them, in the same scan
     fams = jnp.asarray([1, 0, 1, 0], jnp.int32)
-    f = S.rollout(env, model, spec, params, key, mode, families=fams, **kw)
-    assert S._rollout_from._cache_size() == n
+    f = R.rollout(env, model, spec, params, key, mode, families=fams, **kw)
+    assert R._rollout_from._cache_size() == n
     np.testing.assert_array_equal(f.obs.text[:, 0], a.obs.text[:, 0])  # the scene described: the same
     np.testing.assert_array_equal(task_families(env, f.obs.task[:, 0]), np.asarray(fams))
     # in scenes of one block no stack task is open: asked for p2, they fall back to p1
-    f1 = S.rollout(env, model, spec, params, key, mode, init_env=few, families=fams, **kw)
+    f1 = R.rollout(env, model, spec, params, key, mode, init_env=few, families=fams, **kw)
     np.testing.assert_array_equal(f1.obs.text[:, 0], c.obs.text[:, 0])
     np.testing.assert_array_equal(task_families(few, f1.obs.task[:, 0]), np.zeros(4))
     with pytest.raises(ValueError, match=r"families must be int32\[num_envs=4\]"):
-        S.rollout(env, model, spec, params, key, mode, families=jnp.zeros(3, jnp.int32), **kw)
+        R.rollout(env, model, spec, params, key, mode, families=jnp.zeros(3, jnp.int32), **kw)
     # another camera is other dynamics (observations): refused, naming both
     other = tabletop.make_skill_env("tamp", num_objects=3, min_objects=3, max_objects=3, image_size=16,
                                     max_skill_steps=NUM_STEPS)
     assert not env.same_dynamics(other)
     with pytest.raises(ValueError, match="does not have the dynamics of env"):
-        S.rollout(env, model, spec, params, key, mode, init_env=other, **kw)
+        R.rollout(env, model, spec, params, key, mode, init_env=other, **kw)
 
 
 def test_bc_step_donated_equals_undonated_and_does_not_retrace(setup, demos):

@@ -11,7 +11,6 @@ from emac_jax.experiments import report
 from emac_jax.testing import tiny_emac
 from emac_jax.train import emac
 from emac_jax.train.dpo import PreferenceBatch
-from emac_jax.train.stages import expert_fn
 
 
 @pytest.fixture(scope="module")
@@ -102,14 +101,14 @@ def test_the_oracle_teacher_labels_the_chosen_side(tiny):
     carry = p.first_carry(s0)
     row = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
     one = jax.jit(p.one)
-    ct, cl = pol.command_table(env)
+    ct, cl = env.command_table()
     eos = kw["world"].space.id("<eos>")
     for i in range(cfg.num_envs):
         s = row(s0, i)
         *_, rec = one(state, *row(carry, i), row(entries, i), jax.random.key(2 + i))
         pair = rec["pair"]
         said = np.asarray(pair.chosen_tokens)[np.asarray(pair.chosen_response & pair.chosen_attention)]
-        a = int(expert_fn(env)(s))
+        a = int(env.expert_action(s))
         np.testing.assert_array_equal(said, np.append(np.asarray(ct[a])[: int(cl[a])], eos))
 
 

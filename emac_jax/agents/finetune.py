@@ -16,7 +16,7 @@ from flax import struct
 
 from emac_jax import checks, optim
 from emac_jax.lora import LoraAdapters, with_lora
-from emac_jax.losses import token_logprobs
+from emac_jax.losses import plan_nll, token_logprobs
 from emac_jax.nn.decoder import DecoderLM
 
 __all__ = ["PlanBatch", "make_finetune_step", "finetune_adapters"]
@@ -62,9 +62,10 @@ def make_finetune_step(model: DecoderLM, optimizer: optax.GradientTransformation
     metrics)`; `update_scale` (a float or traced float32[]) multiplies the optimizer's update (AdamW: the learning
     rate).
 
-    The loss is Eq. 3, `-sum_i log P(x*_{a,i} | s_t, g, x*_{a,<i})`, averaged over the rows with weight > 0
-    (per-token averaged within a row when `average`). Gradients exist for the adapters only; `params` (the frozen
-    base LM) is an argument rather than a closed-over constant so that large models are not baked into the program.
+    The loss is Eq. 3 (`losses.plan_nll`), `-sum_i log P(x*_{a,i} | s_t, g, x*_{a,<i})`, averaged over the rows
+    with weight > 0 (per-token averaged within a row when `average`). Gradients exist for the adapters only;
+    `params` (the frozen base LM) is an argument rather than a closed-over constant so that large models are not
+    baked into the program.
     """
 
     def step(adapters: LoraAdapters, opt_state, batch: PlanBatch, params, dropout_rng=None, *,
@@ -72,9 +73,11 @@ def make_finetune_step(model: DecoderLM, optimizer: optax.GradientTransformation
         w = batch.weight.astype(jnp.float32)
 
         def loss_fn(ad):
-            lp, n = plan_logprobs(model, params, ad, batch, dropout_rng)
-            nll = -lp / jnp.maximum(n, 1.0) if average else -lp
-            return jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0), n
+            batch.validate()
+            logits, _ = with_lora(model.apply)(params, ad, batch.tokens, batch.attention, dropout_rng=dropout_rng)
+            mask = batch.plan_mask & batch.attention
+            n = jnp.sum(mask[:, 1:].astype(jnp.float32), axis=-1)
+            return plan_nll(logits, batch.tokens, mask, shift=True, average=average, weight=w), n
 
         (loss, n), grads = jax.value_and_grad(loss_fn, has_aux=True)(adapters)
         updates, opt_state = optimizer.update(grads, opt_state, adapters)

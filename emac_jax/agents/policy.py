@@ -24,9 +24,9 @@ Sequence layout for scoring (`vlm_sequence_logprobs`, `dpo.PreferenceBatch`, beh
 `response` True exactly on the response tokens (the action and its `<eos>`). For generation the prompt is
 left-padded; rotary positions count only real tokens, so both layouts give the model the same positions.
 
-Command tables: `command_table(env, state)` gives them for the tabletop skill envs (constant: the action
-dictionary's texts) and for the ALFWorld twin (per state, inside jit: names of the game's receptacles and objects,
-the held object; exactly the strings ALFWorld lists, as `Vocab` pieces).
+Command tables come from the environment (`env.command_table(state)` of the `envs.protocol.Env`): constant for the
+tabletop skill envs (the action dictionary's texts), per state inside jit for the ALFWorld twin (names of the
+game's receptacles and objects, the held object; exactly the strings ALFWorld lists, as `Vocab` pieces).
 """
 
 from __future__ import annotations
@@ -38,11 +38,12 @@ import jax.numpy as jnp
 from flax import struct
 
 from emac_jax.agents.tokens import TokenSpace, fallback_candidates, history_pieces, pack, push_history, tokens_length
+from emac_jax.batches import PreferenceBatch
 from emac_jax.envs.core import Observation
 from emac_jax.nn.vlm import VLM, vlm_generate, vlm_sequence_logprobs
 
 __all__ = ["PolicySpec", "SequenceExample", "agent_prompt", "act", "match_command", "env_action", "push_history",
-           "preference_example", "bc_example", "caption_example", "command_table", "action_len", "tokens_length"]
+           "preference_example", "bc_example", "caption_example", "tokens_length"]
 
 FALLBACKS = ("invalid", "score", "nearest")
 
@@ -91,7 +92,7 @@ class PolicySpec:
     def for_env(env, space: TokenSpace, history_len: int = 4) -> "PolicySpec":
         """The spec that fits `env`'s task width and command table, with the smallest prompt."""
         task_len = int(jax.eval_shape(env.reset, jax.random.key(0)).obs.task.shape[-1])
-        k = action_len(env)
+        k = env.command_width
         return PolicySpec(space=space, prompt_len=4 + task_len + history_len * (k + 1), action_len=k,
                           history_len=history_len, task_len=task_len)
 
@@ -179,7 +180,6 @@ def preference_example(spec: PolicySpec, obs: Observation, history, history_len,
                        rejected_tokens, rejected_len):
     """One DPO pair as a `dpo.PreferenceBatch` without the batch axis (vmap for a batch): chosen = the expert's
     action x_a*, rejected = the agent's x_a, each `int32[K]` with its length; both share the prompt and image."""
-    from emac_jax.train.dpo import PreferenceBatch
 
     _check_obs(spec, obs, history)
     _check_response("preference_example", spec, "chosen_tokens", chosen_tokens)
@@ -252,7 +252,7 @@ def act(model: VLM, params, spec: PolicySpec, obs: Observation, history: jax.Arr
 
     Args:
       obs: one `Observation` (image uint8[S, S, 3] at the ViT's size). history: int32[H, K]; history_len: int32[].
-      command_tokens: int32[A, K]; command_len: int32[A] (from `command_table`).
+      command_tokens: int32[A, K]; command_len: int32[A] (from `env.command_table`).
       key: PRNG key (used when `greedy=False`: temperature sampling).
       fallback: "invalid" (default): -1 when the text is no command. "score": the admissible command the VLM
         scores highest instead (length-averaged log-prob). "nearest": the same over the `candidates` admissible
@@ -293,45 +293,3 @@ def act(model: VLM, params, spec: PolicySpec, obs: Observation, history: jax.Arr
         best = cand[jnp.argmax(jnp.where(ok[cand], scores, -jnp.inf))].astype(jnp.int32)
         action = jnp.where((action < 0) & jnp.any(ok), best, action)
     return action, said
-
-
-# ------------------------------------------------------------------------------------------- command tables
-def _is_alfworld(env) -> bool:
-    return hasattr(env, "layout") and hasattr(env, "games")
-
-
-def _world(env):
-    """The `agents.textworld.TextWorld` of `env` (built once, kept on the env): the expert's command tables, so the
-    VLM's LM (stage A's) reads and writes actions exactly as the expert's corpus spelled them."""
-    from emac_jax.agents import textworld
-
-    world = env.__dict__.get("_policy_world")
-    if world is None:
-        world = (textworld.TextWorld.for_alfworld(env.games) if _is_alfworld(env)
-                 else textworld.TextWorld.for_tabletop(env))
-        env.__dict__["_policy_world"] = world
-    return world
-
-
-def action_len(env) -> int:
-    """K: the width of `env`'s command table (static)."""
-    return int(_world(env).max_command_len)
-
-
-def command_table(env, state=None) -> tuple[jax.Array, jax.Array]:
-    """`(command_tokens int32[A, K], command_len int32[A])` of `env` (one environment; vmap for batches).
-
-    Tabletop skill envs: the action dictionary (constant; `state` unused). ALFWorld twin: the commands of `state`
-    (receptacle and object names, the held object, the receptacles at the agent's location), jittable; ids that
-    name nothing have length 0. Environment tokens, so they go into prompts unchanged. The tables are
-    `agents.textworld`'s (the expert's), so both LMs spell commands alike.
-    """
-    world = _world(env)
-    if _is_alfworld(env):
-        from emac_jax.agents.textworld import alfworld_command_tokens
-
-        if state is None:
-            raise ValueError("command_table: the ALFWorld twin's commands depend on the state; pass `state`.")
-        ps = state.pipeline_state
-        return alfworld_command_tokens(world, ps.scene, ps.game, env.layout)
-    return world.commands()

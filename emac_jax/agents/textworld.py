@@ -162,10 +162,8 @@ class TextWorld:
         """The static command table of a tabletop `SkillEnv` (its action dictionary's texts, `text.encode`d)."""
         from emac_jax.envs.tabletop import text
 
-        toks = [text.encode(t) for t in senv.dictionary.texts]
-        k = max(len(t) for t in toks)
-        table = np.stack([np.pad(t, (0, k - len(t))) for t in toks]).astype(np.int32)
-        lens = np.array([len(t) for t in toks], np.int32)
+        table, lens = senv.command_arrays()
+        k = senv.command_width
         return TextWorld(name=senv.domain, space=TokenSpace(env_vocab=len(text.VOCAB), max_steps=max_steps),
                          command_tokens=table, command_len=lens, words=tuple(text.VOCAB), joiner=" ",
                          stop_token=text.tok("."), success_key="task_success", ok_key="skill_success",
@@ -176,22 +174,14 @@ class TextWorld:
     def for_alfworld(games, *, max_steps: int = 24, max_command_len: int = 16) -> "TextWorld":
         """ALFWorld over a `GameSet`'s vocabulary and phrasing; the command table comes per state from
         `alfworld_command_tokens(world, scene, gs, layout)`."""
-        import re
+        from emac_jax.envs.alfworld.commands import command_templates
 
         v = games.vocab
-        templates = []
-        for kind, fmt in games.infos[0].phrases.commands:
-            parts: list = []
-            for piece in re.split(r"(\{[rok]\})", fmt):
-                if re.fullmatch(r"\{[rok]\}", piece):
-                    parts.append(piece[1])
-                elif piece:
-                    parts.extend(int(t) for t in v.encode(piece))
-            templates.append((kind, tuple(parts)))
+        templates = command_templates(games)
         return TextWorld(name="alfworld", space=TokenSpace(env_vocab=len(v), max_steps=max_steps),
                          command_tokens=None, command_len=None, words=tuple(v.pieces), joiner="",
                          stop_token=v.id("."), success_key="won", ok_key="valid", max_command_len=max_command_len,
-                         encoder=v.encode, templates=tuple(templates))
+                         encoder=v.encode, templates=templates)
 
     def commands(self):
         """(int32[A, K], int32[A]) as jnp arrays (static tables only)."""
@@ -308,53 +298,11 @@ def rows_plan_tokens(world: TextWorld, rows, lens, start_step, length: int, *, e
 # ------------------------------------------------------------------------------------------------ ALFWorld
 def alfworld_command_tokens(world: TextWorld, scene, gs, layout):
     """Jittable: (int32[A, K], int32[A]) env tokens of every ALFWorld command id in state `gs` of `scene`
-    (one game; vmap for batches), in the layout of `envs.alfworld.commands` and the texts of `command_text`.
+    (one game; vmap for batches), in the layout of `envs.alfworld.commands` and the texts of `command_text`:
+    `envs.alfworld.commands.command_tokens` with the world's templates and K = world.max_command_len."""
+    from emac_jax.envs.alfworld.commands import command_tokens
 
-    Ids that name nothing (padding receptacles or objects, `put`/`heat`/... or `slice` with empty hands, `take`
-    from an empty rank, `noop`) get length 0, so no plan step matches them. K = world.max_command_len."""
     if world.templates is None:
         raise ValueError(f"alfworld_command_tokens: TextWorld {world.name!r} has no ALFWorld templates; build it "
                          "with TextWorld.for_alfworld(games).")
-    k = world.max_command_len
-    lim = layout.limits
-    R, O, P = lim.max_receptacles, lim.max_objects, lim.max_per_location
-    tmpl = dict(world.templates)
-    h = jnp.maximum(gs.held, 0)
-    have = gs.held >= 0
-    held_nm = (scene.obj_name[h], scene.obj_num[h])
-    rec = (scene.recep_name, scene.recep_num)
-
-    def build(kind, n, slots, valid):
-        cols = []
-        for p in tmpl[kind]:
-            if isinstance(p, str):
-                nm, nu = slots[p]
-                cols += [jnp.broadcast_to(nm, (n,)), jnp.broadcast_to(nu, (n,))]
-            else:
-                cols.append(jnp.full((n,), p, jnp.int32))
-        toks = jnp.stack(cols, -1).astype(jnp.int32) if cols else jnp.zeros((n, 0), jnp.int32)
-        nz = toks != 0  # an entity without a number has the empty piece (id 0 after squeezing)
-        order = jnp.argsort(~nz, axis=-1, stable=True)
-        toks = jnp.take_along_axis(jnp.where(nz, toks, 0), order, -1)
-        lens = jnp.sum(nz, -1).astype(jnp.int32)
-        toks = jnp.pad(toks, ((0, 0), (0, max(k - toks.shape[-1], 0))))[:, :k]
-        return toks, jnp.where(valid & (lens <= k), lens, 0)
-
-    one = jnp.ones((1,), bool)
-    rows = [build("look", 1, {}, one), build("inventory", 1, {}, one)]
-    for kind in ("goto", "open", "close", "examine_r"):
-        rows.append(build(kind, R, {"r": rec}, scene.recep_valid))
-    for kind in ("put", "heat", "cool", "clean"):
-        rows.append(build(kind, R, {"r": rec, "o": held_nm}, scene.recep_valid & have))
-    o_idx, j_idx = layout.take_split(jnp.arange(O * P))  # the take block's ids, in order
-    r_here = scene.loc_slots[gs.loc][j_idx]
-    rh = jnp.maximum(r_here, 0)
-    rows.append(build("take", O * P, {"o": (scene.obj_name[o_idx], scene.obj_num[o_idx]),
-                                      "r": (scene.recep_name[rh], scene.recep_num[rh])},
-                      scene.obj_valid[o_idx] & (r_here >= 0)))
-    obj = (scene.obj_name, scene.obj_num)
-    rows.append(build("use", O, {"o": obj}, scene.obj_valid))
-    rows.append(build("slice", O, {"o": obj, "k": held_nm}, scene.obj_valid & have))
-    rows.append(build("examine_o", O, {"o": obj}, scene.obj_valid))
-    rows.append((jnp.zeros((1, k), jnp.int32), jnp.zeros((1,), jnp.int32)))  # noop
-    return jnp.concatenate([r[0] for r in rows]), jnp.concatenate([r[1] for r in rows])
+    return command_tokens(world.templates, world.max_command_len, scene, gs, layout)

@@ -12,16 +12,18 @@ info`), so Brax's wrappers (`VmapWrapper`, `EpisodeWrapper`, `AutoResetWrapper`)
 environments unchanged. `state.obs` is an `Observation` (below). Actions are int32 ids into the environment's
 fixed command space of size `env.num_actions`; `obs.admissible` masks the ids that are valid now.
 
-Batching is by `jax.vmap` (or Brax's `VmapWrapper`): every function here is written for one environment.
+Batching is by `jax.vmap` (or Brax's `VmapWrapper`): every function here is written for one environment. What training asks
+of an environment beyond `reset` and `step` is the protocol `envs.protocol.Env`.
 """
 
 from __future__ import annotations
+
+import sys
 
 import jax
 import jax.numpy as jnp
 from brax.envs.base import State
 from flax import struct
-from mujoco import mjx
 
 __all__ = ["Observation", "State", "select"]
 
@@ -35,10 +37,13 @@ def select(pred: jax.Array, new, old):
     being selected per scene (a plain `jnp.where` would give them a batch axis that Warp rejects). Those buffers
     are rebuilt by every physics step, so nothing that persists is lost.
     """
-    def leaf(n, o):
-        return n.where(~pred, o) if isinstance(n, mjx.Data) else jnp.where(pred, n, o)
+    mjx = sys.modules.get("mujoco.mjx")  # no mjx.Data can exist before MJX is imported (the ALFWorld twin needs none)
+    is_data = (lambda x: False) if mjx is None else (lambda x: isinstance(x, mjx.Data))  # noqa: E731
 
-    return jax.tree.map(leaf, new, old, is_leaf=lambda x: isinstance(x, mjx.Data))
+    def leaf(n, o):
+        return n.where(~pred, o) if is_data(n) else jnp.where(pred, n, o)
+
+    return jax.tree.map(leaf, new, old, is_leaf=is_data)
 
 
 @struct.dataclass

@@ -6,7 +6,7 @@
 
 Needs `ALFWORLD_DATA` (the folder holding `json_2.1.1/`). The pipeline of the tabletop experiments on the ALFWorld
 twin (`envs.alfworld`, real games): stage A trains the expert M_l on the searching expert's plans in the text
-world (`agents.corpus.alfworld_corpus`), stage B aligns the VLM's vision with the text observations (captions),
+world (`agents.alfworld_corpus.alfworld_corpus`), stage B aligns the VLM's vision with the text observations (captions),
 stage C clones the privileged expert in the visual world (pi_ref), then EMAC+ (Algorithm 1) trains the rows, all
 seeds of one loss in one vmapped program, on the `train_split` games (default `valid_train`).
 
@@ -97,13 +97,13 @@ def make_envs(config, games: Games):
     from emac_jax.agents import policy as pol
     from emac_jax.agents.textworld import TextWorld
     from emac_jax.envs.alfworld import AlfworldEnv
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import pipeline
 
     train = AlfworldEnv(games.train)
     # step markers for the longest plan: a replan from the corpus' last step, stage_a.plan_steps (<= 16) ahead
     world = TextWorld.for_alfworld(games.all, max_steps=max(config.env.max_steps, config.stage_a.num_steps) + 16)
     spec = pol.PolicySpec.for_env(train, world.space, history_len=config.emac.history_len)
-    return tt.Envs(train=train, ood=None, world=world, spec=spec, espec=tt.expert_spec(config, world.space))
+    return pipeline.Envs(train=train, ood=None, world=world, spec=spec, espec=pipeline.expert_spec(config, world.space))
 
 
 def task_types(games) -> list[str]:
@@ -126,21 +126,22 @@ def _chunks(env, games, size: int) -> list:
 
 
 def stage_a_lms(config, envs, models, games: Games, workdir):
-    """Stage A on ALFWorld: the searching expert's plans on the train games (`agents.corpus.alfworld_corpus`), then
+    """Stage A on ALFWorld: the searching expert's plans on the train games (`agents.alfworld_corpus.alfworld_corpus`), then
     causal-LM training; cached under `workdir/stages` by the config and the train games (other scripts, e.g.
     `experiments/expert_table.py`, reuse a run's LM by pointing at its workdir). Returns (the expert's params, the
-    VLM's LM params, metrics): one LM unless `config.stage_a.expert_rows="plan"` (`_tabletop.build_lms`)."""
+    VLM's LM params, metrics): one LM unless `config.stage_a.expert_rows="plan"` (`pipeline.build_lms`)."""
     from emac_jax.agents.alfworld_corpus import alfworld_corpus
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import pipeline
 
     a = config.stage_a
 
     def corpus_fn(key):
         return alfworld_corpus(envs.train, envs.world, envs.espec, key, num_envs=a.num_envs, num_steps=a.num_steps,
-                               epsilon=a.epsilon, plan_steps=a.plan_steps, agent_spec=tt.agent_rows_spec(config, envs))
+                               epsilon=a.epsilon, plan_steps=a.plan_steps,
+                               agent_spec=pipeline.agent_rows_spec(config, envs))
 
     data_key = [os.path.realpath(p) for p in games.paths["train"]]  # any spelling of $ALFWORLD_DATA: one cache entry
-    return tt.build_lms(config, envs, models, workdir, corpus_fn=corpus_fn, data_key=data_key)
+    return pipeline.build_lms(config, envs, models, workdir, corpus_fn=corpus_fn, data_key=data_key)
 
 
 def stage_a(config, envs, models, games: Games, workdir):
@@ -164,10 +165,10 @@ def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bo
              progress: bool = True):
     """Per params: success and average steps per task type on every game of each evaluation set (the VLM's greedy
     episodes of `config.env.max_steps` commands), as `{set}/{column}` and `{set}/{column}/steps`. `visual_noise`:
-    the VLM sees its images under the paper's noise at this rate (`stages.rollout`)."""
+    the VLM sees its images under the paper's noise at this rate (`ro.rollout`)."""
     from tqdm.auto import tqdm
 
-    from emac_jax.train import stages
+    from emac_jax.train import rollout as ro
 
     size, T = config.stage_c.num_envs, config.env.max_steps
     out = [dict() for _ in params_list]
@@ -181,9 +182,9 @@ def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bo
         for i, p in enumerate(params_list):
             won, steps = [], []
             for c, (init, real) in enumerate(starts):
-                t = stages.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41),
-                                   jnp.int32(stages.MODES["policy"]), num_envs=size, num_steps=T, init_state=init,
-                                   visual_noise=visual_noise, fallback=config.eval.get("fallback", "invalid"))
+                t = ro.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41),
+                               jnp.int32(ro.MODES["policy"]), num_envs=size, num_steps=T, init_state=init,
+                               visual_noise=visual_noise, fallback=config.eval.get("fallback", "invalid"))
                 bar.update(1)
                 won.append(np.asarray(t.won)[:real]), steps.append(np.asarray(t.steps)[:real])
                 if keep_frames and i == 0 and name == next(iter(games.evals)):
@@ -210,9 +211,7 @@ def _expert_chunk(env, lm, spec, world, params, adapters, entries, states, keys,
     `Retrospection` of every episode, else None). One program per env, model, spec and batch; the adapters, the
     memory entries and the noise rate (None: no noise ops) are arguments."""
     from emac_jax.agents import expert as ex
-    from emac_jax.agents.policy import command_table
-
-    cmds = lambda s: command_table(env, s)  # noqa: E731
+    cmds = env.command_table
 
     def one(e, state, k):
         traj = ex.run_expert(lm, params, adapters, spec, world, env.step, state, e, k, num_steps, commands_fn=cmds,
@@ -404,14 +403,14 @@ def _tables(results: dict, sets, split: str) -> str:
 def check(config) -> None:
     """The config's values and the data folder, checked before anything is built or deleted (a ValueError names the
     bad key)."""
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness, members, pipeline
 
-    if tt.domain_of(config) != "alfworld":
-        raise ValueError(f"alfworld: config.env.domain={tt.domain_of(config)!r}; this experiment is ALFWorld's "
+    if pipeline.domain_of(config) != "alfworld":
+        raise ValueError(f"alfworld: config.env.domain={pipeline.domain_of(config)!r}; this experiment is ALFWorld's "
                          "(rt1_tamp, rt1_planning, rt1_manipulation are the tabletop ones).")
     for r in config.rows:
-        if r not in tt.ROWS:
-            raise ValueError(f"alfworld: unknown row {r!r} in config.rows; valid: {', '.join(tt.ROWS)}.")
+        if r not in members.ROWS:
+            raise ValueError(f"alfworld: unknown row {r!r} in config.rows; valid: {', '.join(members.ROWS)}.")
     e = config.eval
     if any(not 0.0 <= float(r) <= 1.0 for r in e.noise_rates) or e.noise_games < 0 or e.expert_trials < 0:
         raise ValueError(f"alfworld: config.eval.noise_rates={tuple(e.noise_rates)} must be rates in [0, 1], "
@@ -423,30 +422,30 @@ def check(config) -> None:
     from emac_jax.envs.alfworld import data_root
 
     data_root()  # a clear error when ALFWORLD_DATA is unset or wrong
-    tt.check_config(config)
+    harness.check_config(config)
 
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import evaluation, harness, members, pipeline
     from emac_jax.experiments.configs.alfworld import eval_split
 
     check(config)  # before anything compiles
-    cfg_dict = tt.start_run("alfworld", config, workdir, resume)
+    cfg_dict = harness.start_run("alfworld", config, workdir, resume)
     t_start = time.perf_counter()
     games = load_splits(config, workdir)
     split = eval_split(config)
     print(f"games: {len(games.train)} to train on ({config.data.train_split}), "
           + ", ".join(f"{len(g)} to evaluate on ({k})" for k, g in games.evals.items()), flush=True)
     envs = make_envs(config, games)
-    models = tt.build_models(config, envs)
+    models = pipeline.build_models(config, envs)
     lm_params, vlm_lm, a_metrics = stage_a_lms(config, envs, models, games, workdir)
     print(f"stage A done: {a_metrics}", flush=True)
-    pi_ref, v_metrics = tt.build_vision(config, envs, models, vlm_lm, workdir)
+    pi_ref, v_metrics = pipeline.build_vision(config, envs, models, vlm_lm, workdir)
     print(f"stages B, C done: {v_metrics}", flush=True)
-    state, history, labels = tt.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
-    params = [tt.params_of(state, i) for i in range(len(labels))] + [pi_ref]
+    state, history, labels = members.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
+    params = [members.params_of(state, i) for i in range(len(labels))] + [pi_ref]
     evals, frames = evaluate(config, envs, models, params, games, keep_frames=True)
-    results = tt.results_by_row(labels, evals, ROW_NAMES)
+    results = evaluation.results_by_row(labels, evals, ROW_NAMES)
     if config.eval.text_expert:
         results[ROW_NAMES["text_expert"]] = [evaluate_text_expert(config, envs, models, lm_params, games)]
     rob = curve = None
@@ -469,7 +468,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     data = {"config": cfg_dict, "labels": labels, "results": results, "eval_split": split,
             "games": {k: len(v) for k, v in games.paths.items()}, "robustness": rob, "expert_curve": curve}
     gifs = {f"episode_{ty.lower()}": fr for ty, fr in frames.items()} if config.eval.gif else {}
-    tt.write_outputs(workdir, text, data, history, labels, gifs=gifs, title="ALFWorld: EMAC+ training")
+    harness.write_outputs(workdir, text, data, history, labels, gifs=gifs, title="ALFWorld: EMAC+ training")
     return data
 
 

@@ -32,14 +32,14 @@ HEADERS = ("failure detection (%)", "affordance (%)", "skill success (%)")
 
 def check(config) -> None:
     """The config's values, checked before anything is built or deleted (a ValueError names the bad key)."""
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness
 
-    tt.check_domain("rt1_manipulation", config, "manipulation")
-    tt.check_config(config)
+    harness.check_domain("rt1_manipulation", config, "manipulation")
+    harness.check_config(config)
 
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness
 
     def note(wall):
         return (f"\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}), accuracy of the VLM's "
@@ -47,7 +47,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
                 f"The paper's rows are its Table 4 (reported as fractions; shown here as %). Wall time "
                 f"{wall / 60:.1f} min.")
 
-    return tt.run_one_table(
+    return harness.run_one_table(
         "rt1_manipulation", config, workdir, resume, domain="manipulation", row_names=ROW_NAMES, columns=COLUMNS,
         headers=HEADERS, paper=PAPER, title="RT-1 mobile manipulation (Table 4)", note=note,
         gifs=lambda frames: {"skill": frames[0][:2]} if 0 in frames else {},

@@ -32,14 +32,14 @@ HEADERS = ("task 1 (%)", "task 2 (%)", "task 3 (%)")
 
 def check(config) -> None:
     """The config's values, checked before anything is built or deleted (a ValueError names the bad key)."""
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness
 
-    tt.check_domain("rt1_planning", config, "push")
-    tt.check_config(config)
+    harness.check_domain("rt1_planning", config, "push")
+    harness.check_config(config)
 
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness
 
     def note(wall):
         e = config.env
@@ -49,7 +49,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
                 f"three tasks in turn (as many episodes of each). The paper's rows are its Table 3 (Language-Table "
                 f"scenes, 10 demonstrations per task). Wall time {wall / 60:.1f} min.")
 
-    return tt.run_one_table(
+    return harness.run_one_table(
         "rt1_planning", config, workdir, resume, domain="push", row_names=ROW_NAMES, columns=COLUMNS,
         headers=HEADERS, paper=PAPER, title="RT-1 planning, long-horizon pushing (Table 3)", note=note,
         gifs=lambda frames: {f"task{f + 1}": (imgs, live) for f, (imgs, live, _) in frames.items()},

@@ -29,26 +29,25 @@ COLUMNS = ("q1", "q2", "q3", "q4", "p1", "p2")
 
 def check(config) -> None:
     """The config's values, checked before anything is built or deleted (a ValueError names the bad key)."""
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness
 
-    tt.check_domain("rt1_tamp", config, "tamp")
-    tt.check_config(config)
+    harness.check_domain("rt1_tamp", config, "tamp")
+    harness.check_config(config)
 
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
-    from emac_jax.experiments import _tabletop as tt
-    from emac_jax.experiments import report
+    from emac_jax.experiments import evaluation, harness, members, report
 
-    tt.check_domain("rt1_tamp", config, "tamp")
-    cfg_dict = tt.start_run("rt1_tamp", config, workdir, resume)
+    harness.check_domain("rt1_tamp", config, "tamp")
+    cfg_dict = harness.start_run("rt1_tamp", config, workdir, resume)
     t_start = time.perf_counter()
-    envs, models, lm_params, pi_ref = tt.build_pipeline(config, workdir)
-    state, history, labels = tt.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
+    envs, models, lm_params, pi_ref = harness.build_pipeline(config, workdir)
+    state, history, labels = members.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
 
-    params = [tt.params_of(state, i) for i in range(len(labels))] + [pi_ref]
-    evals, frames = tt.evaluate(config, envs, models, params, keep_frames=True)
-    tt.close_ahead()
-    results = tt.results_by_row(labels, evals, ROW_NAMES)
+    params = [members.params_of(state, i) for i in range(len(labels))] + [pi_ref]
+    evals, frames = evaluation.evaluate(config, envs, models, params, keep_frames=True)
+    harness.close_ahead(models)
+    results = evaluation.results_by_row(labels, evals, ROW_NAMES)
     md, data = [], {"config": cfg_dict, "labels": labels, "results": results}
     for split, title in (("id", "in distribution (3-5 blocks)"), ("ood", "out of distribution (6-8 blocks)")):
         cols = [f"{split}/{c}" for c in COLUMNS]
@@ -58,7 +57,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
                                         paper=PAPER if split == "id" else None, title=f"RT-1 TAMP, {title}"))
     # the paired difference of every row to its BC start, on the planning columns (the same scenes for every agent)
     plan = [f"{split}/{c}" for split in ("id", "ood") for c in ("p1", "p2")]
-    diffs = report.difference_rows(tt.outcomes_by_row(results, plan), ROW_NAMES["pi_ref"], plan)
+    diffs = report.difference_rows(evaluation.outcomes_by_row(results, plan), ROW_NAMES["pi_ref"], plan)
     data["difference_to_pi_ref"] = diffs
     md.append(report.difference_table(diffs, plan, ["p1 id", "p2 id", "p1 ood", "p2 ood"], base=ROW_NAMES["pi_ref"],
                                       title="RT-1 TAMP: success minus the BC start's, paired"))
@@ -67,8 +66,8 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
             f"numbers printed in its Table 2 (one setting, not split by distribution). Wall time {wall / 60:.1f} min.")
     text = "\n\n".join(md) + "\n" + note
     gifs = {f"p{f + 1}": (imgs, live) for f, (imgs, live, _) in frames.items()} if config.eval.gif else {}
-    tt.write_outputs(workdir, text, data, history, labels, gifs=gifs,
-                     title="RT-1 TAMP: EMAC+ training (in-distribution scenes)")
+    harness.write_outputs(workdir, text, data, history, labels, gifs=gifs,
+                          title="RT-1 TAMP: EMAC+ training (in-distribution scenes)")
     return data
 
 

@@ -58,7 +58,7 @@ def parse_grid(text: str, config) -> dict[str, list]:
 
     Raises a ValueError naming the part that is malformed, the key that does not exist, or the value that does
     not parse."""
-    from emac_jax.experiments._tabletop import ROWS
+    from emac_jax.experiments.members import ROWS
 
     grid: dict[str, list] = {}
     parts = [p.strip() for p in text.split(";") if p.strip()]
@@ -195,20 +195,19 @@ def plot(path, table: dict, metric: str, title: str = "") -> None:
 def check(config) -> None:
     """The grid and every group's config, checked before anything is built or deleted (a ValueError names the bad
     key or value)."""
-    from emac_jax.experiments import _tabletop as tt
+    from emac_jax.experiments import harness
 
     groups = plan(parse_grid(config.grid, config), config, config.seeds)
-    tt.check_config(config, [group_config(config, g["static"]) for g in groups])
+    harness.check_config(config, [group_config(config, g["static"]) for g in groups])
 
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
-    from emac_jax.experiments import _tabletop as tt
-    from emac_jax.experiments import report
+    from emac_jax.experiments import evaluation, harness, members, pipeline, report
 
     grid = parse_grid(config.grid, config)
     groups = plan(grid, config, config.seeds)
     # every group's config is checked before anything compiles; --resume into another sweep's directory is refused
-    tt.start_run("sweep", config, workdir, resume, check=[group_config(config, g["static"]) for g in groups])
+    harness.start_run("sweep", config, workdir, resume, check=[group_config(config, g["static"]) for g in groups])
     t0 = time.perf_counter()
     n_members = sum(len(g["members"]) for g in groups)
     print(f"sweep: {len(groups)} group(s), {n_members} EMAC+ runs, grid {grid}", flush=True)
@@ -216,13 +215,14 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     for i, g in enumerate(groups):
         gc = group_config(config, g["static"])
         print(f"group {i + 1}/{len(groups)}: {setting_label(g['static'])} ({len(g['members'])} runs)", flush=True)
-        envs = tt.make_envs(gc)
-        models = tt.build_models(gc, envs)
-        lm_params, vlm_lm, _ = tt.build_lms(gc, envs, models, workdir)
-        pi_ref, _ = tt.build_vision(gc, envs, models, vlm_lm, workdir)
-        state, _ = tt.run_members(gc, envs, models, lm_params, pi_ref, workdir, g["members"], resume=resume,
-                                  subdir=f"group-{i}")
-        evals.append(tt.evaluate(gc, envs, models, [tt.params_of(state, j) for j in range(len(g["members"]))]))
+        envs = pipeline.make_envs(gc)
+        models = pipeline.build_models(gc, envs)
+        lm_params, vlm_lm, _ = pipeline.build_lms(gc, envs, models, workdir)
+        pi_ref, _ = pipeline.build_vision(gc, envs, models, vlm_lm, workdir)
+        state, _ = members.run_members(gc, envs, models, lm_params, pi_ref, workdir, g["members"], resume=resume,
+                                       subdir=f"group-{i}")
+        params = [members.params_of(state, j) for j in range(len(g["members"]))]
+        evals.append(evaluation.evaluate(gc, envs, models, params))
     table, settings = summarize(groups, evals)
     wall = (time.perf_counter() - t0) / 60
     text = markdown(table, config.seeds, wall, len(groups), n_members)

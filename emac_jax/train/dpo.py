@@ -21,42 +21,13 @@ import optax
 from flax import struct
 
 from emac_jax import checks
-from emac_jax.losses import dpo_loss, sequence_logprobs
+from emac_jax.batches import PreferenceBatch
+from emac_jax.envs.core import select
+from emac_jax.losses import dpo_loss, sequence_logprobs, token_cross_entropy
 from emac_jax.nn.vlm import PROJECTION, VLM
 from emac_jax.optim import combine, partition
 
-__all__ = ["PreferenceBatch", "DPOState", "make_dpo_step"]
-
-
-@struct.dataclass
-class PreferenceBatch:
-    """B preference pairs sharing an image and a prompt. Text is right-padded `[prompt, response, pad...]`.
-
-    Attributes:
-      image: uint8 or float[B, S, S, 3].
-      chosen_tokens, rejected_tokens: int32[B, T] (prompt + response). x_a* (expert) is chosen, x_a (agent) rejected.
-      chosen_attention, rejected_attention: bool[B, T], False on padding.
-      chosen_response, rejected_response: bool[B, T], True on the response tokens (the scored ones).
-    """
-
-    image: jax.Array
-    chosen_tokens: jax.Array
-    chosen_attention: jax.Array
-    chosen_response: jax.Array
-    rejected_tokens: jax.Array
-    rejected_attention: jax.Array
-    rejected_response: jax.Array
-
-    def validate(self) -> None:
-        fn = "PreferenceBatch"
-        b, t = checks.check_rank(fn, "chosen_tokens", self.chosen_tokens, 2, "int32[B, T]")
-        checks.check_integer(fn, "chosen_tokens", self.chosen_tokens, "int32[B, T]")
-        checks.check_integer(fn, "rejected_tokens", self.rejected_tokens, "int32[B, T]")
-        for name in ("chosen_attention", "chosen_response", "rejected_tokens", "rejected_attention",
-                     "rejected_response"):
-            checks.check_shape(fn, name, getattr(self, name), (b, t), "[B, T]", "the shape of `chosen_tokens`")
-        if jnp.shape(self.image)[:1] != (b,):
-            raise ValueError(f"{fn}: `image` has shape {jnp.shape(self.image)}; expected [B={b}, S, S, 3].")
+__all__ = ["PreferenceBatch", "DPOState", "make_dpo_step", "make_ce_step"]
 
 
 @struct.dataclass
@@ -220,3 +191,35 @@ def make_dpo_step(
                              opt_state=opt_state), metrics
 
     return init, step
+
+
+def make_ce_step(model: VLM, *, optimizer: optax.GradientTransformation) -> Callable[..., tuple[DPOState, dict]]:
+    """`step(state, batch, valid, *, update_scale=1, anchor=None, anchor_valid=None, anchor_weight=0) -> (state,
+    metrics)`: token cross-entropy on the chosen side of the pairs (the paper's CE ablation of the DPO step), on
+    the same `DPOState` as `make_dpo_step`'s (its `init`), plus `anchor_weight` x the CE of `anchor`'s chosen side.
+    The optimizer's update is scaled by `update_scale`; a batch without valid rows leaves the state unchanged.
+    Metrics: `loss`, `loss/anchor`, `pairs/valid`."""
+    def ce(train, frozen, b: PreferenceBatch, ok):
+        logits = model.apply({"params": combine(train, frozen)}, b.image, b.chosen_tokens, b.chosen_attention)
+        mask = b.chosen_response & b.chosen_attention & ok[:, None]
+        return token_cross_entropy(logits, b.chosen_tokens, mask, shift=True)
+
+    def step(state: DPOState, batch: PreferenceBatch, valid, *, update_scale=1.0, anchor=None, anchor_valid=None,
+             anchor_weight=0.0):
+        def loss_fn(train):
+            main = ce(train, state.frozen, batch, valid)
+            if anchor is None:
+                return main, jnp.zeros((), jnp.float32)
+            a_loss = ce(train, state.frozen, anchor, anchor_valid)
+            return main + anchor_weight * a_loss, a_loss
+
+        (loss, a_loss), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
+        updates, opt = optimizer.update(grads, state.opt_state, state.trainable)
+        updates = jax.tree.map(lambda u: u * update_scale, updates)
+        train = optax.apply_updates(state.trainable, updates)
+        anyv = jnp.any(valid)
+        new = state.replace(step=state.step + anyv.astype(jnp.int32), trainable=select(anyv, train, state.trainable),
+                            opt_state=select(anyv, opt, state.opt_state))
+        return new, {"loss": loss, "loss/anchor": a_loss, "pairs/valid": jnp.sum(valid).astype(jnp.float32)}
+
+    return step

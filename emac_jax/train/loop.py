@@ -92,7 +92,8 @@ class _Writer:
 def run(step: Callable, state: Any, *, key: jax.Array, iterations: int, workdir=None, config: Any = None,
         checkpoint_every: int = 1, keep: int = 3, resume: bool = False, progress: bool = True,
         desc: str = "EMAC+", summary: Callable[[int, dict], str] | None = None, tensorboard: bool = True,
-        jit: bool = True) -> tuple[Any, list[dict]]:
+        jit: bool = True, log_every: int = 1, postfix: Callable[[dict], dict] | None = None
+        ) -> tuple[Any, list[dict]]:
     """Runs `iterations` iterations of `step(state, key) -> (state, metrics)`.
 
     Args:
@@ -105,15 +106,20 @@ def run(step: Callable, state: Any, *, key: jax.Array, iterations: int, workdir=
       config: saved beside every checkpoint; a resume with another config raises `CheckpointMismatchError`.
       checkpoint_every: save every k iterations (and after the last). keep: how many checkpoints to keep.
       resume: continue from the latest complete checkpoint in `workdir` (a fresh start when there is none).
-      summary: `summary(iteration, metrics) -> str`, printed once per iteration (a one-line report).
+      summary: `summary(iteration, metrics) -> str`, printed once per logged iteration (a one-line report).
+      log_every: fetch, check, record and report the metrics every k iterations (and after the last one); the
+        other iterations' metrics stay on the device, unread (a step of a few milliseconds need not wait for
+        the host). postfix: `postfix(metrics) -> dict`, shown on the progress bar at each logged iteration.
 
     Returns:
-      (final state, the metrics of the iterations run in this call, as host dicts).
+      (final state, the metrics of the logged iterations run in this call, as host dicts).
     """
     if iterations < 0:
         raise ValueError(f"run: iterations={iterations} must be >= 0.")
     if checkpoint_every < 1:
         raise ValueError(f"run: checkpoint_every={checkpoint_every} must be >= 1.")
+    if log_every < 1:
+        raise ValueError(f"run: log_every={log_every} must be >= 1.")
     fn = jax.jit(step, donate_argnums=0) if jit else step
     start, ckpt, writer = 0, None, None
     if workdir is not None:
@@ -136,6 +142,12 @@ def run(step: Callable, state: Any, *, key: jax.Array, iterations: int, workdir=
         for it in range(start, iterations):
             t0 = time.perf_counter()
             state, metrics = fn(state, jax.random.fold_in(key, it))
+            if (it + 1) % log_every and it + 1 != iterations:
+                if ckpt is not None and (it + 1) % checkpoint_every == 0:
+                    ckpt.save(it + 1, state)
+                if bar is not None:
+                    bar.update(1)
+                continue
             host = _to_host(metrics)
             host["time_s"] = round(time.perf_counter() - t0, 4)
             bad = _finite(host)
@@ -152,6 +164,8 @@ def run(step: Callable, state: Any, *, key: jax.Array, iterations: int, workdir=
                 ckpt.save(it + 1, state)
             if bar is not None:
                 bar.update(1)
+                if postfix is not None:
+                    bar.set_postfix(postfix(host))
                 if summary is not None:
                     bar.write(summary(it, host))
             elif summary is not None:

@@ -1,6 +1,6 @@
 """Stage A: the expert's prior. The DecoderLM trained as a causal LM on a text-world `Corpus` (token CE on the
-plan tokens), with a jitted step on donated state, a tqdm bar, orbax checkpoints with the config beside them, resume,
-and a build-once cache keyed by the config and the corpus.
+plan tokens), a jitted step on donated state driven by the host loop `train.loop.run` (progress bar, checkpoints
+with the config beside them, resume, metrics.jsonl), and a build-once cache keyed by the config and the corpus.
 
     cfg = PretrainConfig(lm=expert_lm_config(world.space, "expert"), steps=400)
     params = pretrain_lm(cfg, corpus, workdir="runs")      # trains, or loads when runs/lm-<key> is complete
@@ -12,6 +12,7 @@ and a build-once cache keyed by the config and the corpus.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import pathlib
 from typing import Callable
@@ -30,7 +31,8 @@ from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.config import DecoderConfig
 from emac_jax.nn.decoder import DecoderLM
 from emac_jax.nn.presets import get_preset
-from emac_jax.train.checkpoint import Checkpointer, cache_key, config_to_dict, params_fingerprint
+from emac_jax.train.checkpoint import cache_key, config_to_dict, params_fingerprint
+from emac_jax.train.loop import run
 
 __all__ = ["PretrainConfig", "LMState", "expert_lm_config", "make_lm_step", "pretrain_lm", "corpus_digest",
            "run_dir", "bucketed_batches"]
@@ -113,6 +115,13 @@ def make_lm_step(model: DecoderLM, optimizer: optax.GradientTransformation) -> C
     return step
 
 
+@functools.partial(jax.jit, static_argnames="config", donate_argnums=0)
+def lm_step(state: LMState, batch: PlanBatch, *, config: PretrainConfig):
+    """`make_lm_step` of `config`'s LM and optimizer, jitted with the state donated: one compiled program per
+    config (equal configs, e.g. a second stage-A LM of the same shape, share it through jit's own cache)."""
+    return make_lm_step(DecoderLM(config.lm), make_optimizer(config))(state, batch)
+
+
 def bucketed_batches(lengths, batch_size: int, bucket: int, seed, max_width: int | None = None
                      ) -> list[tuple[np.ndarray, int]]:
     """One epoch of length-bucketed batches over rows of `lengths` (int[N], tokens per row): [(row ids int[B],
@@ -180,61 +189,55 @@ def pretrain_lm(config: PretrainConfig, corpus: Corpus, *, workdir, progress: bo
     model = DecoderLM(config.lm)
     optimizer = make_optimizer(config)
     directory = run_dir(config, corpus, workdir, init_params)
-    ckpt = Checkpointer(directory / "checkpoints", config=_full_config(config, corpus, init_params), max_to_keep=2)
     abstract = jax.eval_shape(lambda: _init_state(model, config, optimizer, corpus.tokens.shape[1]))
     if init_params is not None and jax.tree.structure(init_params) != jax.tree.structure(abstract.params):
         raise ValueError("pretrain_lm: init_params is not a parameter tree of config.lm's DecoderLM; pass the params "
                          "of an LM built with the same DecoderConfig.")
-    state = ckpt.restore(abstract)
-    if state is not None and int(state.step) >= config.steps:
-        ckpt.close()
-        return state.params
-    if state is None and init_params is None:
+    if init_params is None:
         state = _init_state(model, config, optimizer, corpus.tokens.shape[1])
-    elif state is None:
+    else:
         # a copy: the step donates its state, and the caller's weights must outlive it
         params = jax.tree.map(lambda x, a: jnp.array(x, a.dtype, copy=True), init_params, abstract.params)
         state = LMState(params=params, opt_state=optimizer.init(params), step=jnp.int32(0))
-    step_fn = _STEPS.get((config.lm, config))
-    if step_fn is None:
-        step_fn = _STEPS[(config.lm, config)] = jax.jit(make_lm_step(model, optimizer), donate_argnums=0)
-    n = len(corpus)
-    data = jax.tree.map(jnp.asarray, corpus)
-    bs = config.batch_size
-    per_epoch = max(n // bs, 1)
-    start = int(state.step)
-    lengths = np.asarray(corpus.attention).sum(1) if config.length_bucket else None
-    schedule = (-1, None)  # (epoch, its batches) under length bucketing
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=config.steps, initial=start, desc=desc, dynamic_ncols=True)
-    metrics = {}
-    for i in range(start, config.steps):
-        epoch, j = divmod(i, per_epoch)
-        if lengths is not None:
-            if schedule[0] != epoch:
-                schedule = (epoch, bucketed_batches(lengths, bs, config.length_bucket, (config.seed, epoch),
-                                                    max_width=corpus.tokens.shape[1]))
-            idx, width = schedule[1][j]
-            batch = jax.tree.map(lambda x: x[:, :width] if x.ndim == 2 else x, data.batch(idx))
-        else:
-            perm = np.random.default_rng((config.seed, epoch)).permutation(n)
-            idx = perm[(j * bs) % n: (j * bs) % n + bs]
-            if len(idx) < bs:
-                idx = np.concatenate([idx, perm[: bs - len(idx)]])
-            batch = data.batch(idx)
-        state, metrics = step_fn(state, batch)
-        if bar is not None:
-            bar.update(1)
-            if (i + 1) % log_every == 0 or i + 1 == config.steps:
-                bar.set_postfix({k.split("/")[-1]: f"{float(v):.3f}" for k, v in metrics.items()})
-        if (i + 1) % config.checkpoint_every == 0 or i + 1 == config.steps:
-            ckpt.save(i + 1, state)
-    if bar is not None:
-        bar.close()
-    ckpt.close()
+    batches = _Batches(config, corpus)
+
+    def step(st: LMState, _key):
+        return lm_step(st, batches(st), config=config)
+
+    state, _ = run(step, state, key=jax.random.key(config.seed), iterations=config.steps, workdir=directory,
+                   config=_full_config(config, corpus, init_params), checkpoint_every=config.checkpoint_every,
+                   keep=2, resume=True, progress=progress, desc=desc, tensorboard=False, jit=False,
+                   log_every=log_every, postfix=lambda m: {k.split("/")[-1]: f"{v:.3f}" for k, v in m.items()
+                                                           if k != "time_s"})
     return state.params
 
 
-_STEPS: dict = {}
+class _Batches:
+    """The host side of stage A's steps: batch i of the corpus (epochs of a seeded permutation, or of length
+    buckets with `config.length_bucket`), i counted from the state's own step (read once, then in step)."""
+
+    def __init__(self, config: PretrainConfig, corpus: Corpus):
+        self.config, self.corpus = config, corpus
+        self.data = jax.tree.map(jnp.asarray, corpus)
+        self.per_epoch = max(len(corpus) // config.batch_size, 1)
+        self.lengths = np.asarray(corpus.attention).sum(1) if config.length_bucket else None
+        self.schedule = (-1, None)  # (epoch, its batches) under length bucketing
+        self.i = None
+
+    def __call__(self, state: LMState) -> PlanBatch:
+        if self.i is None:
+            self.i = int(state.step)
+        i, self.i = self.i, self.i + 1
+        cfg, n, bs = self.config, len(self.corpus), self.config.batch_size
+        epoch, j = divmod(i, self.per_epoch)
+        if self.lengths is not None:
+            if self.schedule[0] != epoch:
+                self.schedule = (epoch, bucketed_batches(self.lengths, bs, cfg.length_bucket, (cfg.seed, epoch),
+                                                         max_width=self.corpus.tokens.shape[1]))
+            idx, width = self.schedule[1][j]
+            return jax.tree.map(lambda x: x[:, :width] if x.ndim == 2 else x, self.data.batch(idx))
+        perm = np.random.default_rng((cfg.seed, epoch)).permutation(n)
+        idx = perm[(j * bs) % n: (j * bs) % n + bs]
+        if len(idx) < bs:
+            idx = np.concatenate([idx, perm[: bs - len(idx)]])
+        return self.data.batch(idx)

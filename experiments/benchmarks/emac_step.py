@@ -6,7 +6,7 @@
     python experiments/benchmarks/emac_step.py --quick --domain alfworld   # the ALFWorld twin (ALFWORLD_DATA)
     python experiments/benchmarks/emac_step.py --quick --pieces 2          # also: where the host loop's time goes
 
-The host-driven loop (`train.emac.make_emac_host_loop`) calls the very functions the fused step is built from,
+The host-driven loop (`host_loop.make_emac_host_loop`, beside this script) calls the very functions the fused step is built from,
 each jitted on its own, one environment and one skill at a time, the way agent loops that talk to their
 environments one by one run (EMMA's public code drives its ALFWorld environments from an HTTP server). Both start
 from the same state with the same key, and the script checks that they reach the same run (success, buffer size,
@@ -17,7 +17,7 @@ skills/s (environment steps of the skill-level world) and physics steps/s, for b
 twin's commands/s, and no physics: it plays the first valid_seen game of each task type at 64 px, which needs
 `ALFWORLD_DATA`); the last line is `fused_vs_host_loop: <host seconds per iteration / fused seconds per iteration>`.
 `--pieces N` then runs N more host iterations that wait on every call and prints the host loop's milliseconds per
-iteration by part (rollout, retrospection, lora, dpo, finish: `train.emac.HOST_LOOP_PARTS`; and the host's own work
+iteration by part (rollout, retrospection, lora, dpo, finish: `host_loop.HOST_LOOP_PARTS`; and the host's own work
 between the calls) and the bound they set: the LoRA and DPO updates are one call in both drivers, so no fused step
 can beat the host loop by more than host / (lora + dpo). Models are randomly initialised: this measures speed, not
 learning. Prints figures; not a test.
@@ -34,7 +34,8 @@ import numpy as np
 
 from emac_jax.envs.alfworld.data import data_root
 from emac_jax.testing import ALFWORLD_IMAGE_SIZE, DISCRETE_METRICS, SETTINGS, tiny_emac
-from emac_jax.train.emac import HOST_LOOP_PARTS, make_emac, make_emac_host_loop
+from emac_jax.train.emac import make_emac
+from host_loop import HOST_LOOP_PARTS, make_emac_host_loop  # beside this script
 
 
 TABLETOP_ONLY = ("blocks", "image_size", "skill", "max_skill_steps")  # setting keys the twin does not use

@@ -11,6 +11,7 @@ the engine answers `Nothing happens.`).
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import jax.numpy as jnp
 import numpy as np
@@ -136,3 +137,71 @@ def admissible_commands(info, layout: Layout, mask, loc: int, held: int) -> dict
         if s is not None:
             out.setdefault(s, int(a))
     return out
+
+
+def command_templates(games) -> tuple:
+    """The command phrasing of a `GameSet` as token templates: `((kind, parts), ...)`, `parts` env token ids and
+    the slot letters "r" (receptacle), "o" (object), "k" (the held tool) (static, hashable)."""
+    v = games.vocab
+    templates = []
+    for kind, fmt in games.infos[0].phrases.commands:
+        parts: list = []
+        for piece in re.split(r"(\{[rok]\})", fmt):
+            if re.fullmatch(r"\{[rok]\}", piece):
+                parts.append(piece[1])
+            elif piece:
+                parts.extend(int(t) for t in v.encode(piece))
+        templates.append((kind, tuple(parts)))
+    return tuple(templates)
+
+
+def command_tokens(templates, width: int, scene, gs, layout: Layout):
+    """Jittable: (int32[A, K], int32[A]) env tokens of every ALFWorld command id in state `gs` of `scene`
+    (one game; vmap for batches), in the layout of `envs.alfworld.commands` and the texts of `command_text`.
+
+    Ids that name nothing (padding receptacles or objects, `put`/`heat`/... or `slice` with empty hands, `take`
+    from an empty rank, `noop`) get length 0, so no plan step matches them. K = `width`; `templates` from
+    `command_templates`."""
+    k = width
+    lim = layout.limits
+    R, O, P = lim.max_receptacles, lim.max_objects, lim.max_per_location
+    tmpl = dict(templates)
+    h = jnp.maximum(gs.held, 0)
+    have = gs.held >= 0
+    held_nm = (scene.obj_name[h], scene.obj_num[h])
+    rec = (scene.recep_name, scene.recep_num)
+
+    def build(kind, n, slots, valid):
+        cols = []
+        for p in tmpl[kind]:
+            if isinstance(p, str):
+                nm, nu = slots[p]
+                cols += [jnp.broadcast_to(nm, (n,)), jnp.broadcast_to(nu, (n,))]
+            else:
+                cols.append(jnp.full((n,), p, jnp.int32))
+        toks = jnp.stack(cols, -1).astype(jnp.int32) if cols else jnp.zeros((n, 0), jnp.int32)
+        nz = toks != 0  # an entity without a number has the empty piece (id 0 after squeezing)
+        order = jnp.argsort(~nz, axis=-1, stable=True)
+        toks = jnp.take_along_axis(jnp.where(nz, toks, 0), order, -1)
+        lens = jnp.sum(nz, -1).astype(jnp.int32)
+        toks = jnp.pad(toks, ((0, 0), (0, max(k - toks.shape[-1], 0))))[:, :k]
+        return toks, jnp.where(valid & (lens <= k), lens, 0)
+
+    one = jnp.ones((1,), bool)
+    rows = [build("look", 1, {}, one), build("inventory", 1, {}, one)]
+    for kind in ("goto", "open", "close", "examine_r"):
+        rows.append(build(kind, R, {"r": rec}, scene.recep_valid))
+    for kind in ("put", "heat", "cool", "clean"):
+        rows.append(build(kind, R, {"r": rec, "o": held_nm}, scene.recep_valid & have))
+    o_idx, j_idx = layout.take_split(jnp.arange(O * P))  # the take block's ids, in order
+    r_here = scene.loc_slots[gs.loc][j_idx]
+    rh = jnp.maximum(r_here, 0)
+    rows.append(build("take", O * P, {"o": (scene.obj_name[o_idx], scene.obj_num[o_idx]),
+                                      "r": (scene.recep_name[rh], scene.recep_num[rh])},
+                      scene.obj_valid[o_idx] & (r_here >= 0)))
+    obj = (scene.obj_name, scene.obj_num)
+    rows.append(build("use", O, {"o": obj}, scene.obj_valid))
+    rows.append(build("slice", O, {"o": obj, "k": held_nm}, scene.obj_valid & have))
+    rows.append(build("examine_o", O, {"o": obj}, scene.obj_valid))
+    rows.append((jnp.zeros((1, k), jnp.int32), jnp.zeros((1,), jnp.int32)))  # noop
+    return jnp.concatenate([r[0] for r in rows]), jnp.concatenate([r[1] for r in rows])

@@ -18,7 +18,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from ..core import Observation, State
-from .commands import Layout
+from ..protocol import Env
+from .commands import Layout, command_templates, command_tokens
 from .engine import GameState, game_step, init_game, intro_text
 from .render import render_image
 from .scene import GameSet, Scene
@@ -35,35 +36,85 @@ class AlfState:
     steps: jax.Array  # int32[]
 
 
-class AlfworldEnv:
-    """The ALFWorld twin over a `GameSet` (from `load_games`).
+class AlfworldEnv(Env):
+    """The ALFWorld twin over a `GameSet` (from `load_games`), an `envs.protocol.Env`.
 
     Attributes:
       num_actions: A, size of the command-id space (`Limits.num_actions`).
       layout: the `Layout` of command ids; vocab: the `Vocab` of text tokens.
     Args:
       render: draw the egocentric image inside the step (else `obs.image` is a zero uint8[S, S, 3]).
+      horizon: the commands an episode is given by default.
+      command_width: K, the token width of `command_table` (longer command texts get length 0).
     """
 
-    def __init__(self, games: GameSet, *, render: bool = True):
+    def __init__(self, games: GameSet, *, render: bool = True, horizon: int = 30, command_width: int = 16):
         self.games = games
         self.limits = games.limits
         self.layout = Layout(games.limits)
         self.vocab = games.vocab
         self.text_spec = games.text
         self.render = render
+        self._horizon = int(horizon)
+        self._width = int(command_width)
+        self.templates = command_templates(games)
 
-    # Two envs over the same GameSet object with the same `render` are interchangeable: equal, one hash, so a jit
+    # Two envs over the same GameSet object with the same settings are interchangeable: equal, one hash, so a jit
     # with the env static compiles once for both (e.g. a text-only env built per call over a run's games).
+    def _key(self):
+        return (id(self.games), self.render, self._horizon, self._width)
+
     def __eq__(self, other):
-        return type(other) is type(self) and other.games is self.games and other.render == self.render
+        return type(other) is type(self) and other.games is self.games and other._key() == self._key()
 
     def __hash__(self):
-        return hash((type(self), id(self.games), self.render))
+        return hash((type(self), *self._key()))
 
     @property
     def num_actions(self) -> int:
         return self.layout.num_actions
+
+    @property
+    def num_tasks(self) -> int:
+        """The games of the set (`task_id` is the game's index)."""
+        return len(self.games)
+
+    @property
+    def horizon(self) -> int:
+        return self._horizon
+
+    @property
+    def command_width(self) -> int:
+        return self._width
+
+    def task_id(self, state: State) -> jax.Array:
+        return jnp.maximum(state.info["game"], 0).astype(jnp.int32)
+
+    def won(self, state: State) -> jax.Array:
+        return state.pipeline_state.game.won
+
+    def expert_action(self, state: State) -> jax.Array:
+        """The privileged expert (`expert.privileged_policy`: it knows every object's receptacle)."""
+        from .expert import privileged_policy
+
+        return privileged_policy(state.pipeline_state.scene, state.pipeline_state.game, self.layout)
+
+    def command_table(self, state: State | None = None) -> tuple[jax.Array, jax.Array]:
+        """The commands of `state` (receptacle and object names, the held object, the receptacles at the agent's
+        location; `commands.command_tokens`), jittable; ids that name nothing have length 0."""
+        if state is None:
+            raise ValueError("AlfworldEnv.command_table: the twin's commands depend on the state; pass `state`.")
+        ps = state.pipeline_state
+        return command_tokens(self.templates, self._width, ps.scene, ps.game, self.layout)
+
+    def fingerprint(self) -> dict:
+        """The games' canonical paths (the same games under another spelling of $ALFWORLD_DATA -- relative, a
+        symlink -- fingerprint alike), the limits, rendering and the command layout's version."""
+        import os
+
+        from .commands import LAYOUT_VERSION
+        return {"alfworld": [os.path.realpath(str(i.path)) for i in self.games.infos], "limits": repr(self.limits),
+                "render": self.render, "command_layout": LAYOUT_VERSION}
 
     def scene(self, i) -> Scene:
         """The Scene of game i (int or int32[])."""

@@ -73,7 +73,7 @@ class GameInfo:
         if item == "receptacle_object":
             return statics["isreceptacleobject"]
         if item == "init_cool":
-            return self.__dict__["init_state"]["iscool"]
+            return self.__dict__.get("init_state", {})["iscool"]
         raise AttributeError(item)
 
     @property

@@ -1,4 +1,4 @@
-"""The skill-level tabletop environment (the level EMAC+ acts at), following `emac_jax.envs.core`.
+"""The skill-level tabletop environment (the level EMAC+ acts at), an `emac_jax.envs.protocol.Env`.
 
     reset(rng) -> State;  step(state, action int32[]) -> State
 
@@ -22,6 +22,7 @@ import numpy as np
 from brax.envs.base import State
 
 from emac_jax.envs.core import Observation, select
+from emac_jax.envs.protocol import Env
 from emac_jax.envs.tabletop import camera, physics, skills, tasks, text
 from emac_jax.envs.tabletop.env import TabletopEnv
 
@@ -35,7 +36,7 @@ LAYOUT_KEYS = ("min_objects", "max_objects", "stack_prob", "max_stack", "upright
                "drawer_open_prob")
 
 
-class SkillEnv:
+class SkillEnv(Env):
     """Skill-level environment over a `TabletopEnv`.
 
     Attributes:
@@ -59,10 +60,50 @@ class SkillEnv:
         width = max(self._fb_len.max(), FEEDBACK_LEN)
         self._fb = np.stack([np.pad(f, (0, width - len(f))) for f in fb])
         self._fb_width = int(width)
+        cmds = [text.encode(t) for t in self.dictionary.texts]  # the command table: the dictionary's texts
+        self._cmd_len = np.array([len(t) for t in cmds], np.int32)
+        self._cmd = np.stack([np.pad(t, (0, self._cmd_len.max() - len(t))) for t in cmds]).astype(np.int32)
 
     @property
     def num_actions(self) -> int:
         return self.dictionary.size
+
+    @property
+    def num_tasks(self) -> int:
+        """The rows of the task table (`task_id` is the row)."""
+        return int(self.tasks.rows.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.config.max_skill_steps)
+
+    @property
+    def command_width(self) -> int:
+        return int(self._cmd.shape[1])
+
+    def task_id(self, state: State) -> jax.Array:
+        return state.info["task"].astype(jnp.int32)
+
+    def won(self, state: State) -> jax.Array:
+        return state.info["task_success"]
+
+    def expert_action(self, state: State) -> jax.Array:
+        """The scripted expert of the domain (`experts.expert_action`: it reads the physics state)."""
+        from emac_jax.envs.tabletop.experts import expert_action
+
+        return expert_action(self, state)
+
+    def command_table(self, state: State | None = None) -> tuple[jax.Array, jax.Array]:
+        """The action dictionary's texts, `text.encode`d (constant; `state` unused)."""
+        return jnp.asarray(self._cmd), jnp.asarray(self._cmd_len)
+
+    def command_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """`command_table` as host arrays (int32[A, K], int32[A])."""
+        return self._cmd.copy(), self._cmd_len.copy()
+
+    def fingerprint(self) -> dict:
+        """The env's config (every key: the domain, scene layout, skills, rendering)."""
+        return {"tabletop": self.config.to_dict()}
 
     def same_dynamics(self, other) -> bool:
         """Whether `other` steps exactly as this environment does: the same domain, scene, camera, skills and

@@ -44,14 +44,14 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                               memory_plan_len=32, max_candidates=8, replan_steps=16, history_len=8,
                                               fail_on_cycle=True, replan_closed=True, replan_samples=4,
                                               replan_temperature=1.0))
-    # Stage A: the expert's prior from the searching expert's plans (agents.corpus.alfworld_corpus): num_envs
+    # Stage A: the expert's prior from the searching expert's plans (agents.alfworld_corpus.alfworld_corpus): num_envs
     # episodes of num_steps commands (epsilon: random detours), each row's target the searching expert's next
     # plan_steps commands. The plan's later commands name places the prompt cannot know (where the objects turn
     # out to be), so short plans put the loss on the next command, which the prompt does decide. length_bucket:
     # batches of rows of similar length, cut to a multiple of 32 tokens (rows are 80 to 300 tokens long).
     # agent_rows: also the VLM agent's format (task + own history, `<act>` -> the privileged expert's command), so
     # the frozen LM inside the VLM answers its prompt with a command. expert_rows: "all", the expert is that LM;
-    # "plan", the expert is a second LM trained on the plan rows only (twice stage A's time; _tabletop.build_lms).
+    # "plan", the expert is a second LM trained on the plan rows only (twice stage A's time; pipeline.build_lms).
     c.stage_a = ml_collections.ConfigDict(dict(num_envs=2048 if big else 1024, num_steps=30, epsilon=0.2,
                                                plan_steps=4, steps=4000 if big else 2000,
                                                batch_size=64 if big else 16, learning_rate=2e-3, warmup_steps=20,

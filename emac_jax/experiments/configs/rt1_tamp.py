@@ -46,7 +46,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # also holds the VLM agent's format (task + own history, `<act>` -> the expert's skill), so the frozen LM inside
     # the VLM answers its prompt with a skill; without them pi_ref said no skill on 48 of 48 steps (results, Run 8).
     # expert_rows: "all", the expert is that LM; "plan", the expert is a second LM trained on the plan rows only
-    # (twice stage A's time; _tabletop.build_lms).
+    # (twice stage A's time; pipeline.build_lms).
     c.stage_a = ml_collections.ConfigDict(dict(num_envs=256 if big else 32, num_steps=6, epsilon=0.3,
                                                steps=2000 if big else 200, batch_size=64 if big else 16,
                                                learning_rate=2e-3, warmup_steps=20, agent_rows=True,
@@ -69,7 +69,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
         **DPO_OPTIONS, **UPDATE_OPTIONS,
     ))
     # Evaluation: rounds x num_envs fresh scenes per distribution, the planning families (p1, p2) in turn (as many
-    # episodes of each: _tabletop.eval_families); VQA questions per family.
+    # episodes of each: evaluation.eval_families); VQA questions per family.
     # (vqa_scenes: as stage B's, or both >= 256, so that both share one compiled question sampler: vqa_dataset
     # samples in chunks of min(256, scenes))
     c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 8, rounds=4 if big else 2,

@@ -9,7 +9,7 @@
 XLA compiles a program on one core; on a 2-core machine the other core is idle while the main thread compiles, and
 the MJX programs (a rollout, the EMAC+ step) take 1-3 minutes each. A job here lowers a program from abstract
 arguments (`jax.ShapeDtypeStruct`s) and compiles it, which writes it to JAX's persistent compilation cache
-(`compilation_cache()` in `_tabletop`); the main thread's later call of the same program, traced from real arrays,
+(`pipeline.compilation_cache()`); the main thread's later call of the same program, traced from real arrays,
 finds it there instead of compiling (it still traces the program: for the EMAC+ step, ~50 s of Python here, so
 that job's `jax.stages.Compiled` is kept in `results` and called directly). So the cache must be on (it is by
 default; `EMAC_JAX_CACHE=0` turns both off), and a job is only an optimisation: when it fails, or compiles a program

@@ -1,0 +1,106 @@
+"""The evaluation every tabletop experiment reports: task success per family and embodied-VQA accuracy, in and out
+of distribution, every agent on the same scenes and tasks (paired), and the per-row views of the results."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from emac_jax.agents import vqa
+from emac_jax.experiments.pipeline import FAMILY_NAMES, Envs, Models, domain_of, rollout_job, vqa_families, vqa_job
+from emac_jax.train import rollout as ro
+
+def task_families(senv, obs_task: jax.Array) -> np.ndarray:
+    """int[...]: the task family (`FAMILY_NAMES` order: tamp 0 p1, 1 p2; push 0-2 tasks 1-3) of each task token row
+    `int32[..., TASK_LEN]`."""
+    table = np.asarray(senv.tasks.tokens)
+    flat = np.asarray(obs_task).reshape(-1, table.shape[1])
+    ids = np.array([int(np.flatnonzero((table == row).all(1))[0]) for row in flat])
+    return np.asarray(senv.tasks.rows)[ids, 0].reshape(np.asarray(obs_task).shape[:-1])
+
+
+def eval_families(config, round_: int) -> jax.Array | None:
+    """int32[eval.num_envs]: the task family of each episode of evaluation round `round_`, in turn across the
+    rounds (tamp p1, p2, p1, ...; push tasks 1-3), so that every family gets as many episodes (within one) and
+    each agent is scored on the same scenes and tasks; None for a domain with one family (manipulation), whose
+    resets then draw as in the other stages."""
+    n = len(FAMILY_NAMES[domain_of(config)])
+    if n < 2:
+        return None
+    e = config.eval.num_envs
+    return jnp.asarray((np.arange(e) + round_ * e) % n, jnp.int32)
+
+
+def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bool = False) -> list[dict]:
+    """Per params: task success (%) per family (tamp: p1, p2; push: task1-task3; manipulation: skill) and VQA
+    accuracy (%) per question family of the domain (tamp: q1-q4; manipulation: affordance, failure_detection; push:
+    none), as `{split}/{name}` on in-distribution scenes ("id") and, when the config has them, out-of-distribution
+    ones ("ood"). The episodes' task families take turns (`eval_families`): each family gets as many episodes, in
+    the same scenes and tasks for every agent."""
+    from tqdm.auto import tqdm
+
+    ev = config.eval
+    out = [dict() for _ in params_list]
+    frames = {}
+    domain = domain_of(config)
+    fams = vqa_families(config)
+    acc_fn = jax.jit(lambda p, b: vqa.batch_accuracy(models.vlm, p, envs.world.space, b, fams))
+    splits = (("id", envs.train),) + ((("ood", envs.ood),) if envs.ood is not None else ())
+    bar = tqdm(total=len(splits) * len(params_list) * ev.rounds, desc="evaluation", unit="rollout",
+               dynamic_ncols=True)
+    for split, senv in splits:
+        bar.set_postfix(split=split)
+        vbatch = None
+        if fams:
+            models.ahead.wait(vqa_job(split, ev.vqa_scenes, ev.vqa_per_scene))
+            vbatch = vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
+        models.ahead.wait(rollout_job(ev.num_envs, config.env.max_skill_steps))
+        models.ahead.wait(f"reset {split}")
+        for i, p in enumerate(params_list):
+            fam, won = [], []
+            # several fresh batches through envs.train's compiled rollout (the one stages B, C use); the ood
+            # scenes differ only in layout, so they start from senv's resets (init_env) in that same rollout
+            for r in range(ev.rounds):
+                t = ro.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41 + r),
+                               jnp.int32(ro.MODES["policy"]), num_envs=ev.num_envs,
+                               num_steps=config.env.max_skill_steps, init_env=senv,
+                               families=eval_families(config, r))
+                bar.update(1)
+                fam.append(task_families(senv, np.asarray(t.obs.task[:, 0])))
+                won.append(np.asarray(t.won))
+                if r == 0:
+                    first, fam0, won0 = t, fam[0], won[0]
+            fam, won = np.concatenate(fam), np.concatenate(won)
+            for f, name in enumerate(FAMILY_NAMES[domain]):
+                m = fam == f
+                out[i][f"{split}/{name}"] = float(100 * won[m].mean()) if m.any() else float("nan")
+                # the episodes' outcomes in scene order (the same scenes for every agent: paired comparisons)
+                out[i][f"{split}/{name}/won"] = won[m].astype(int).tolist()
+            acc = acc_fn(p, vbatch) if fams else {}
+            for k, v in acc.items():
+                out[i][f"{split}/{k}"] = float(100 * v)
+            if keep_frames and i == 0 and split == "id":
+                for f in range(len(FAMILY_NAMES[domain])):
+                    idx = np.flatnonzero(fam0 == f)
+                    if idx.size:
+                        j = int(idx[0])
+                        frames[f] = (np.asarray(first.obs.image[j]), np.asarray(first.live[j]), bool(won0[j]))
+    bar.close()
+    return (out, frames) if keep_frames else out
+
+
+def results_by_row(labels, evals, row_names: dict) -> dict:
+    """`{table label: [one evaluation per seed]}` of `evaluate`'s list (the rows' members in `labels` order, then
+    pi_ref), the rows in order, pi_ref last."""
+    results = {}
+    for (row, _), e in zip(list(labels) + [("pi_ref", 0)], evals):
+        results.setdefault(row_names[row], []).append(e)
+    return results
+
+
+def outcomes_by_row(results: dict, columns) -> dict:
+    """`{row: [{column: 0/1 per episode} per seed]}` of `results_by_row`'s result (`evaluate`'s `<column>/won`
+    lists), for `report.difference_rows`."""
+    return {row: [{c: r[f"{c}/won"] for c in columns if f"{c}/won" in r} for r in runs]
+            for row, runs in results.items()}

@@ -1,0 +1,185 @@
+"""What every experiment does around the pipeline: check the config, start the run directory, build the pipeline
+(compiling ahead on a background thread), write the outputs; and the one-table experiments' whole driver.
+
+    cfg_dict = start_run("rt1_tamp", config, workdir, resume)
+    envs, models, lm_params, pi_ref = build_pipeline(config, workdir)
+    ...                                                         # members.run_rows, evaluation.evaluate
+    close_ahead(models)
+    write_outputs(workdir, text, data, history, labels, title=..., gifs=...)
+"""
+
+from __future__ import annotations
+
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+
+from emac_jax.agents import vqa
+from emac_jax.experiments.ahead import CompileAhead
+from emac_jax.experiments.evaluation import eval_families, evaluate, results_by_row
+from emac_jax.experiments.members import emac_cfg, loss_of, members_program, params_of, row_loss, row_members, run_rows
+from emac_jax.experiments.pipeline import (Envs, Models, build_lms, build_models, build_vision, compilation_cache,
+                                           domain_of, expert_kwargs, expert_rows, make_envs, rollout_job,
+                                           vqa_families, vqa_job)
+from emac_jax.nn import init_vlm
+from emac_jax.train import rollout as ro
+from emac_jax.train import stages
+from emac_jax.train.checkpoint import config_to_dict
+from emac_jax.train.emac import validate_config
+
+def check_config(config, check=None) -> None:
+    """Raises a ValueError naming the bad key for `config` (and every config in `check`, e.g. a sweep's groups).
+    Cheap: builds nothing. The command line calls it before `--overwrite` deletes anything."""
+    if config.seeds < 1:
+        raise ValueError(f"config.seeds={config.seeds} must be >= 1.")
+    for c in (config,) if check is None else tuple(check):
+        validate_config(emac_cfg(c))
+        expert_kwargs(c)
+        expert_rows(c)
+
+
+def check_domain(name: str, config, domain: str) -> None:
+    """A tabletop experiment run with another domain's config: a ValueError naming the experiment to use."""
+    if domain_of(config) != domain:
+        words = {"tamp": "TAMP", "push": "pushing", "manipulation": "manipulation"}
+        runs = {"tamp": "rt1_tamp", "push": "rt1_planning", "manipulation": "rt1_manipulation"}
+        hint = " or ".join(f"{runs[d]} for {words[d]}" for d in runs if d != domain)
+        raise ValueError(f"{name}: config.env.domain={domain_of(config)!r}; this experiment is the {words[domain]} "
+                         f"domain's (use {hint}).")
+
+
+def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
+    """Validates `config` (and every config in `check`, e.g. a sweep's groups: all before anything compiles), turns
+    on the compilation cache and writes `workdir/config.json` (refusing `--resume` into a run made with another
+    config). Returns the config as a dict."""
+    import json
+
+    check_config(config, check)
+    compilation_cache()
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    saved = workdir / "config.json"
+    cfg_dict = config_to_dict(config)
+    if saved.exists() and resume and json.loads(saved.read_text()) != json.loads(json.dumps(cfg_dict)):
+        raise ValueError(f"{workdir} was run with another config ({saved}); drop --resume or pick a new --workdir.")
+    saved.write_text(json.dumps(cfg_dict, indent=1) + "\n")
+    print(f"{name}: preset {config.preset}, devices {jax.devices()}, run directory {workdir}", flush=True)
+    return cfg_dict
+
+
+def build_pipeline(config, workdir):
+    """Scenes, models, stage A (the expert's prior) and stages B, C (pi_ref), each built once and cached:
+    `(envs, models, lm_params, pi_ref)`."""
+    envs = make_envs(config)
+    models = build_models(config, envs)
+    compile_ahead(config, envs, models)
+    lm_params, vlm_lm, a_metrics = build_lms(config, envs, models, workdir)
+    print(f"stage A done: {a_metrics}", flush=True)
+    pi_ref, v_metrics = build_vision(config, envs, models, vlm_lm, workdir)
+    print(f"stages B, C done: {v_metrics}", flush=True)
+    return envs, models, lm_params, pi_ref
+
+
+def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
+    """Queues the compilation of the programs stages B, C, EMAC+ and the evaluation will run, in the order they are
+    needed, on a background thread (`ahead.CompileAhead`): they compile while stage A runs. The stages wait for
+    their program's job before its first call, which then loads it from the persistent compilation cache (the
+    EMAC+ step: calls the job's executable). Only with `config.compile_ahead` (the configs' default: more than 2
+    cores) and the cache on (`EMAC_JAX_CACHE=0` turns both off)."""
+    models.ahead.close()
+    models.ahead = ahead = CompileAhead.start(bool(config.get("compile_ahead", False)))
+    if not ahead.enabled:
+        return ahead
+    key = jax.random.key(0)
+    lm = jax.eval_shape(lambda k: models.lm.init(k, jnp.ones((1, 8), jnp.int32))["params"], key)
+    vlm = jax.eval_shape(lambda k, p: stages.with_lm_params(init_vlm(models.vlm_config, k)[1], p), key, lm)
+    b, c, ev = config.stage_b, config.stage_c, config.eval
+    shapes = dict.fromkeys([(b.num_envs, b.num_steps), (c.num_envs, c.num_steps),
+                            (ev.num_envs, config.env.max_skill_steps)])
+    for n, t in shapes:
+        ahead.submit(rollout_job(n, t), lambda n=n, t=t: ro.compile_rollout(
+            envs.train, models.vlm, envs.spec, vlm, num_envs=n, num_steps=t))
+    questions = bool(vqa_families(config))
+    if questions:
+        ahead.submit(vqa_job("id", b.vqa_scenes, b.vqa_per_scene),
+                     lambda: vqa.compile_vqa_dataset(envs.train, b.vqa_scenes, b.vqa_per_scene))
+
+    # the EMAC+ program run_rows runs first: its first loss group's (all rows, unless one is trained with CE)
+    members = row_members(config)
+    loss = row_loss(config, members[0]["row"]) if members else loss_of(config)
+    members = [m for m in members if row_loss(config, m["row"]) == loss]
+
+    def emac_job():
+        jstep, make_state = members_program(config, envs, models, lm, vlm, members, loss=loss)
+        return jstep.lower(jax.eval_shape(make_state, lm, vlm), key).compile()
+
+    ahead.submit("emac", emac_job, key=(config_to_dict(config), members, loss))
+    if questions and vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene) not in ahead:
+        ahead.submit(vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene),
+                     lambda: vqa.compile_vqa_dataset(envs.train, ev.vqa_scenes, ev.vqa_per_scene))
+    balanced = eval_families(config, 0) is not None
+    if balanced:  # the evaluation's resets set the task families (the other stages' resets draw them)
+        ahead.submit("reset id", lambda: ro.compile_reset(envs.train, num_envs=ev.num_envs, families=True))
+    if envs.ood is not None:
+        ahead.submit("reset ood", lambda: ro.compile_reset(envs.ood, num_envs=ev.num_envs, families=balanced))
+        if questions:
+            ahead.submit(vqa_job("ood", ev.vqa_scenes, ev.vqa_per_scene),
+                         lambda: vqa.compile_vqa_dataset(envs.ood, ev.vqa_scenes, ev.vqa_per_scene))
+    return ahead
+
+
+def close_ahead(models: Models) -> None:
+    """Ends the compile-ahead worker of `models` (`compile_ahead`) (its jobs not started are dropped) and prints
+    how long its jobs compiled."""
+    if models.ahead.seconds:
+        done = ", ".join(f"{k} {v:.0f} s" for k, v in models.ahead.seconds.items())
+        print(f"compiled ahead on a background thread: {done}", flush=True)
+    models.ahead.close()
+
+
+def write_outputs(workdir, text: str, data: dict, history, labels, *, title: str, gifs: dict) -> None:
+    """What every tabletop experiment writes and prints at the end: `table.md` / `table.json`, `curves.png` (the
+    EMAC+ training curves of every row x seed), one GIF per `gifs` entry (`{name: (frames, live)}`: an evaluation
+    episode, cut after its last live step), then the table on the terminal."""
+    from emac_jax.experiments import report
+
+    workdir = pathlib.Path(workdir)
+    report.write_table(workdir / "table", text, data)
+    report.plot_curves(workdir / "curves.png", history, labels,
+                       ["success", "expert_agreement", "dpo/accuracies", "replans/verified"], title=title)
+    for name, (imgs, live) in gifs.items():
+        report.write_gif(workdir / f"{name}.gif", imgs[: min(int(live.sum()) + 1, imgs.shape[0])])
+    print("\n" + text, flush=True)
+    written = ["table.md", "table.json", "curves.png"] + [f"{n}.gif" for n in gifs]
+    print(f"\nwrote {workdir}/" + ", ".join(written), flush=True)
+
+
+def run_one_table(name: str, config, workdir, resume: bool, *, domain: str, row_names: dict, columns, headers,
+                  paper: dict, title: str, note, gifs, curves_title: str) -> dict:
+    """An experiment with one table over in-distribution scenes (rt1_planning, rt1_manipulation): checks the domain,
+    builds the pipeline, runs the rows, evaluates them and pi_ref, writes the outputs; returns the table's data.
+
+    `row_names` maps the rows (and "pi_ref") to table labels; `columns` are `evaluate`'s names (without "id/");
+    `note(wall_s) -> str` is the text under the table; `gifs(frames) -> {name: (frames, live)}`."""
+    from emac_jax.experiments import report
+
+    check_domain(name, config, domain)
+    cfg_dict = start_run(name, config, workdir, resume)
+    t_start = time.perf_counter()
+    envs, models, lm_params, pi_ref = build_pipeline(config, workdir)
+    state, history, labels = run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
+    params = [params_of(state, i) for i in range(len(labels))] + [pi_ref]
+    evals, frames = evaluate(config, envs, models, params, keep_frames=True)
+    close_ahead(models)
+    results = results_by_row(labels, evals, row_names)
+    cols = [f"id/{c}" for c in columns]
+    ours = report.table_rows(results, cols)
+    data = {"config": cfg_dict, "labels": labels, "results": results,
+            "id": {r: {c.split("/")[1]: v for c, v in vals.items()} for r, vals in ours.items()}}
+    md = report.markdown_table(ours, cols, headers, paper=paper, title=title)
+    text = md + "\n" + note(time.perf_counter() - t_start)
+    write_outputs(workdir, text, data, history, labels, gifs=gifs(frames) if config.eval.gif else {},
+                  title=curves_title)
+    return data

@@ -1,0 +1,266 @@
+"""The pipeline every experiment builds before EMAC+: scenes, models and stages A-C, each built once and cached.
+
+    envs = make_envs(config)                                   # in-distribution and out-of-distribution SkillEnvs
+    models = build_models(config, envs)
+    lm_params, vlm_lm, _ = build_lms(config, envs, models, workdir)  # stage A: the expert's prior, the VLM's LM
+    pi_ref, _ = build_vision(config, envs, models, vlm_lm, workdir)  # stages B (+ VQA) and C (cached)
+
+Stage A is one LM for the expert and the VLM unless `config.stage_a.expert_rows="plan"` (`build_lms`). The tabletop
+experiments use `make_envs`; the ALFWorld experiment builds its own `Envs` over the twin and shares the rest.
+`Models.ahead` holds the programs compiling in the background for these models (`harness.compile_ahead`); the
+stages wait for theirs before their first call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from emac_jax import optim
+from emac_jax.agents import expert as ex
+from emac_jax.agents import policy as pol
+from emac_jax.agents import vqa
+from emac_jax.agents.corpus import AGENT_KIND, Corpus, skill_corpus
+from emac_jax.agents.textworld import TextWorld
+from emac_jax.envs.tabletop import make_skill_env
+from emac_jax.experiments.ahead import CompileAhead
+from emac_jax.nn import DecoderLM, get_preset, init_vlm
+from emac_jax.nn.config import VLMConfig
+from emac_jax.nn.vlm import VLM
+from emac_jax.train import rollout as ro
+from emac_jax.train import stages
+from emac_jax.train.checkpoint import cache_key, config_to_dict
+from emac_jax.train.emac import demo_pairs
+from emac_jax.train.pretrain_lm import PretrainConfig, expert_lm_config, pretrain_lm
+
+# task families (tasks.make_tasks), as columns
+FAMILY_NAMES = {"tamp": ("p1", "p2"), "push": ("task1", "task2", "task3"), "manipulation": ("skill",)}
+
+
+def vqa_families(config) -> tuple[str, ...]:
+    """The embodied-VQA question families of the config's domain (`vqa.DOMAIN_FAMILIES`); () for pushing, which the
+    paper evaluates on task success only (Table 3): no VQA stage, no questions in the evaluation."""
+    return vqa.DOMAIN_FAMILIES.get(domain_of(config), ())
+
+
+def domain_of(config) -> str:
+    """The tabletop domain of an experiment config (`config.env.domain`, default "tamp")."""
+    return config.env.get("domain", "tamp")
+
+
+@dataclasses.dataclass
+class Envs:
+    train: Any  # SkillEnv, in-distribution scenes (EMAC+ trains here)
+    ood: Any  # SkillEnv, out-of-distribution scenes (evaluation only), or None (config.env.ood_objects None)
+    world: TextWorld
+    spec: pol.PolicySpec
+    espec: ex.ExpertSpec
+
+
+@dataclasses.dataclass
+class Models:
+    vlm: VLM
+    vlm_config: VLMConfig
+    lm: DecoderLM
+    # the programs compiling in the background for these models (harness.compile_ahead); none by default
+    ahead: CompileAhead = dataclasses.field(default_factory=lambda: CompileAhead(enabled=False))
+
+
+def make_env(config, objects, render: bool = True):
+    """The tabletop `SkillEnv` of `config.env` with `objects = (min, max)` objects per scene."""
+    e = config.env
+    return make_skill_env(
+        domain_of(config), num_objects=e.num_objects, min_objects=objects[0], max_objects=objects[1],
+        stack_prob=e.stack_prob, image_size=e.image_size, max_skill_steps=e.max_skill_steps, render=render,
+        skill=dict(travel=e.travel, descend=e.descend, grip=e.grip, lift=e.lift, settle=e.settle))
+
+
+def make_envs(config) -> Envs:
+    ood_objects = config.env.get("ood_objects")
+    train = make_env(config, tuple(config.env.id_objects))
+    ood = make_env(config, tuple(ood_objects)) if ood_objects else None
+    world = TextWorld.for_tabletop(train)
+    spec = pol.PolicySpec.for_env(train, world.space, history_len=config.emac.history_len)
+    return Envs(train=train, ood=ood, world=world, spec=spec, espec=expert_spec(config, world.space))
+
+
+def expert_kwargs(config) -> dict:
+    """`config.expert` as `ExpertSpec` keyword arguments (absent: {}, the defaults); an unknown key raises a
+    ValueError naming it and the known fields."""
+    kw = dict(config.get("expert", None) or {})
+    known = [f.name for f in dataclasses.fields(ex.ExpertSpec) if f.name != "space"]
+    bad = sorted(set(kw) - set(known))
+    if bad:
+        raise ValueError(f"config.expert has unknown key(s) {bad}: ExpertSpec's fields are {known}.")
+    return kw
+
+
+def expert_spec(config, space) -> ex.ExpertSpec:
+    """The expert's `ExpertSpec` over `space` from `config.expert` (`expert_kwargs`)."""
+    return ex.ExpertSpec(space, **expert_kwargs(config))
+
+
+def build_models(config, envs: Envs) -> Models:
+    lm_cfg = expert_lm_config(envs.world.space, config.model.lm)
+    base = get_preset(config.model.vision, vit={"image_size": config.env.image_size})
+    vlm_cfg = dataclasses.replace(base, lm=lm_cfg)
+    return Models(vlm=VLM(vlm_cfg), vlm_config=vlm_cfg, lm=DecoderLM(lm_cfg))
+
+
+def compilation_cache() -> None:
+    """JAX's persistent compilation cache (`$EMAC_JAX_CACHE`, default ~/.cache/emac_jax/xla): a second run, a
+    `--resume` or another experiment over the same scenes reuses the compiled programs instead of compiling again."""
+    import os
+
+    path = os.environ.get("EMAC_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "emac_jax", "xla"))
+    if path and path != "0":
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
+def agent_rows_spec(config, envs: Envs):
+    """The VLM agent's `PolicySpec` when stage A's corpus holds agent rows (`config.stage_a.agent_rows`, default
+    True: the frozen LM inside the VLM then knows the agent's prompt, `<act>` -> a command, before stage C), else
+    None. Without them the LM has only seen the expert's plan format and answers `<act>` with no command."""
+    return envs.spec if config.stage_a.get("agent_rows", True) else None
+
+
+EXPERT_ROWS = ("all", "plan")
+
+
+def expert_rows(config) -> str:
+    """`config.stage_a.expert_rows` (default "all"): "all", the expert is stage A's LM, the one inside the VLM;
+    "plan", the expert is a second stage-A LM trained on the corpus's plan rows only (no agent rows), the VLM keeping
+    the LM trained on every row (two LMs, as the paper's expert and VLM are two models)."""
+    rows = config.stage_a.get("expert_rows", "all")
+    if rows not in EXPERT_ROWS:
+        raise ValueError(f"config.stage_a.expert_rows={rows!r}; valid: {', '.join(map(repr, EXPERT_ROWS))}.")
+    return rows
+
+
+def build_lms(config, envs: Envs, models: Models, workdir, **kw) -> tuple[Any, Any, dict]:
+    """Stage A's LMs: `(expert params, params of the LM inside the VLM, metrics)`, one LM for both unless
+    `config.stage_a.expert_rows == "plan"` (`expert_rows`); `kw` as `build_stage_a`'s (a domain's corpus)."""
+    lm, metrics = build_stage_a(config, envs, models, workdir, **kw)
+    if expert_rows(config) == "all":
+        return lm, lm, metrics
+    expert, m = build_stage_a(config, envs, models, workdir, rows="plan", **kw)
+    return expert, lm, {**metrics, "expert_corpus_rows": m["corpus_rows"], "expert_stage_a_s": m["stage_a_s"]}
+
+
+def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None, data_key=None,
+                  rows: str = "all") -> tuple[Any, dict]:
+    """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training.
+
+    corpus_fn(key) -> Corpus builds another domain's corpus (default: the tabletop `skill_corpus` of config.env);
+    data_key: what else the corpus depends on (e.g. the game files), for its cache key. rows: "all" the corpus's
+    rows, "plan" all but its agent rows (`Corpus.kind == AGENT_KIND`; the same cached corpus)."""
+    if rows not in EXPERT_ROWS:
+        raise ValueError(f"build_stage_a: rows={rows!r}; valid: {', '.join(map(repr, EXPERT_ROWS))}.")
+    a = config.stage_a
+    t0 = time.perf_counter()
+    agent = agent_rows_spec(config, envs)
+    # the corpus does not depend on which of its rows the expert trains on (expert_rows): one corpus for both LMs
+    a_key = {k: v for k, v in config_to_dict(a).items() if k != "expert_rows"}
+    key = cache_key({"env": config_to_dict(config.env), "stage_a": a_key, "seed": config.seed,
+                     "espec": config_to_dict(envs.espec.prompt_shapes()),
+                     **({} if agent is None else {"agent": config_to_dict(agent)}),
+                     **({} if data_key is None else {"data": data_key})})
+    path = pathlib.Path(workdir) / "stages" / f"corpus-{key}.npz"
+    if path.exists():  # the corpus is a function of the config: built once
+        corpus = Corpus.load(path)
+    else:
+        if corpus_fn is None:
+            text_only = make_env(config, tuple(config.env.id_objects), render=False)  # the corpus needs no camera
+            corpus_fn = lambda k: skill_corpus(text_only, envs.world, envs.espec, k, num_envs=a.num_envs,  # noqa
+                                               num_steps=a.num_steps, epsilon=a.epsilon, agent_spec=agent)
+        corpus = corpus_fn(jax.random.key(config.seed + 11))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        corpus.save(path)
+    if rows == "plan":
+        corpus = corpus.select(np.asarray(corpus.kind) != AGENT_KIND)
+    pcfg = PretrainConfig(lm=models.lm.config, steps=a.steps, batch_size=a.batch_size,
+                          learning_rate=a.learning_rate, warmup_steps=a.warmup_steps, seed=config.seed,
+                          length_bucket=a.get("length_bucket", 0))
+    params = pretrain_lm(pcfg, corpus, workdir=pathlib.Path(workdir) / "stages",
+                         desc="stage A (LM)" if rows == "all" else "stage A (expert LM, plan rows)")
+    return params, {"corpus_rows": len(corpus), "stage_a_s": round(time.perf_counter() - t0, 1)}
+
+
+def vqa_tuning(config, envs: Envs, models: Models, params, workdir):
+    """Embodied-VQA question-answer pairs (labels from physics) through the frozen LM, vision side trainable (none
+    for a domain without questions: `params` unchanged)."""
+    b = config.stage_b
+    if not vqa_families(config):
+        return params, {}
+    models.ahead.wait(vqa_job("id", b.vqa_scenes, b.vqa_per_scene))
+    data = vqa.vqa_dataset(envs.train, jax.random.key(config.seed + 21), b.vqa_scenes, b.vqa_per_scene)
+    examples, valid = vqa.vqa_examples(envs.world.space, data)
+    n = examples.tokens.shape[0]
+    tx = optim.adamw(b.learning_rate, b.vqa_steps, b.vqa_steps // 10, weight_decay=0.0, clip_norm=1.0)
+    model = models.vlm
+
+    def example_fn(d, key):
+        ex_, ok = d
+        w = ok.astype(jnp.float32)
+        idx = jax.random.choice(key, n, (b.batch_size,), p=w / jnp.maximum(w.sum(), 1.0))
+        return jax.tree.map(lambda x: x[idx], ex_), ok[idx]
+
+    init_fn, step_fn = stages.make_step(model, tx, example_fn)
+    cfg = stages.stage_b_config(steps=b.vqa_steps, batch_size=b.batch_size, learning_rate=b.learning_rate,
+                                warmup_steps=b.vqa_steps // 10, seed=config.seed)
+    parts = {"model": config_to_dict(models.vlm_config), "vqa": [b.vqa_scenes, b.vqa_per_scene],
+             "params": stages.params_fingerprint(params)}
+    out, metrics, loaded, _ = stages.run_stage("stage_b_vqa", cfg, parts, init_fn, step_fn, params, (examples, valid),
+                                          pathlib.Path(workdir) / "stages", True)
+    return out, metrics
+
+
+def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tuple[Any, dict]:
+    """Stage B (captions, then VQA pairs) and stage C (behaviour cloning): pi_ref, with the stage-A LM inside."""
+    _, params = init_vlm(models.vlm_config, jax.random.key(config.seed + 3))
+    params = stages.with_lm_params(params, lm_params)
+    b, c = config.stage_b, config.stage_c
+    root = pathlib.Path(workdir) / "stages"
+    models.ahead.wait(rollout_job(b.num_envs, b.num_steps))
+    sb = stages.build_stage_b(envs.train, models.vlm, params, envs.spec,
+                              stages.stage_b_config(steps=b.steps, batch_size=b.batch_size, num_envs=b.num_envs,
+                                                    num_steps=b.num_steps, learning_rate=b.learning_rate,
+                                                    warmup_steps=b.steps // 10, seed=config.seed), root)
+    params, vqa_metrics = vqa_tuning(config, envs, models, sb.params, workdir)
+    models.ahead.wait(rollout_job(c.num_envs, c.num_steps))
+    sc = stages.build_stage_c(envs.train, models.vlm, params, envs.spec,
+                              stages.stage_c_config(steps=c.steps, batch_size=c.batch_size, num_envs=c.num_envs,
+                                                    num_steps=c.num_steps, learning_rate=c.learning_rate,
+                                                    trainable=c.trainable, warmup_steps=c.steps // 10,
+                                                    seed=config.seed), root)
+    metrics = {"caption_loss": sb.metrics.get("caption_loss"), "vqa_loss": vqa_metrics.get("loss"),
+               "demo_logprob_start": sc.metrics.get("demo_logprob_start"),
+               "demo_logprob": sc.metrics.get("demo_logprob")}
+    return sc.params, metrics
+
+
+def stage_c_demos(config, envs: Envs, models: Models, params):
+    """The demonstrations stage C cloned pi_ref from (the privileged expert acting, `ro.collect_demos` with
+    stage C's key and sizes; `params` only fill the policy's unused branch), as EMAC+'s replayed identical pairs
+    (`train.emac.demo_pairs`)."""
+    c = config.stage_c
+    traj = ro.collect_demos(envs.train, models.vlm, envs.spec, params, jax.random.key(config.seed),
+                            num_envs=c.num_envs, num_steps=c.num_steps)
+    return demo_pairs(envs.spec, traj)
+
+
+def rollout_job(num_envs: int, num_steps: int) -> str:
+    """The name of the compile-ahead job of a rollout of this size."""
+    return f"rollout {num_envs}x{num_steps}"
+
+
+def vqa_job(split: str, scenes: int, per_scene: int) -> str:
+    """The name of the compile-ahead job of a VQA data set of this size."""
+    return f"vqa {split} {min(256, scenes)}x{per_scene}"

@@ -1,0 +1,80 @@
+"""Step 5 of EMAC+ on its own: the update of pi_theta's projection on one minibatch of preference pairs (DPO or
+the token-CE ablation, optionally anchored on demonstrations and bounded by a trust region), and the
+demonstration pairs it replays."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from emac_jax import optim
+from emac_jax.agents import policy as pol
+from emac_jax.nn.vlm import PROJECTION, VLM
+from emac_jax.train.dpo import DPOState, PreferenceBatch, make_ce_step, make_dpo_step
+from emac_jax.train.emac_state import Hyper, validate_config
+
+__all__ = ["make_policy_update", "demo_pairs"]
+
+DPO_METRICS = {"rewards/accuracies": "dpo/accuracies", "rewards/margins": "dpo/margins",
+                "rewards/chosen": "dpo/chosen", "rewards/rejected": "dpo/rejected",
+                "logps/chosen": "dpo/logps_chosen", "logps/rejected": "dpo/logps_rejected",
+                "loss/nll": "policy/nll", "loss/anchor": "policy/anchor_nll"}
+
+
+def make_policy_update(config, vlm_model: VLM, *, trainable: str = PROJECTION):
+    """`(init(params) -> DPOState, update(vstate, batch, valid, hyper) -> (vstate, metrics))`: step 5's update of
+    pi_theta's projection on one minibatch, as the EMAC+ step runs it (usable on its own: a fixed batch of pairs).
+
+    `batch = (pairs PreferenceBatch [B], demos PreferenceBatch [N] or None)`, `valid = (bool[B], bool[N] or None)`:
+    DPO (`config.loss="dpo"`, with `hyper.nll_weight` x the chosen command's NLL) or token CE on the chosen
+    command (`"ce"`, the paper's ablation), plus `hyper.demo_weight` x the demonstrations' NLL; then the trust region
+    (`hyper.trust_region`). The optimizer is AdamW over `iterations * epochs * num_batches` updates (linear warm-up
+    of `warmup_steps`, linear decay to 0), its rate scaled by `hyper.lr_scale`. `trainable`: the regex of the
+    parameters that train (the method's: the projection; a wider one is a diagnostic, e.g. whether the frozen
+    vision features can express a teacher's labels at all)."""
+    validate_config(config)
+    cfg = config
+    n_updates = cfg.iterations * cfg.epochs * cfg.num_batches
+    vlm_tx = optim.adamw(cfg.learning_rate, n_updates, cfg.warmup_steps, weight_decay=cfg.weight_decay)
+    dpo_init, dpo_step = make_dpo_step(vlm_model, optimizer=vlm_tx, beta=cfg.beta, loss_type=cfg.dpo_loss_type,
+                                       label_smoothing=cfg.label_smoothing, nll_weight=cfg.nll_weight,
+                                       average=cfg.average, trainable=trainable)
+
+    ce_step = make_ce_step(vlm_model, optimizer=vlm_tx)
+
+    def bound(vs: DPOState, radius) -> tuple[DPOState, jax.Array]:
+        """The trust region: the projection scaled back onto ||theta - theta_ref|| = radius ||theta_ref|| when an
+        update took it further (radius 0: unbounded); returns the state and its relative movement."""
+        delta = jax.tree.map(jnp.subtract, vs.trainable, vs.ref_trainable)
+        move = optax.tree.norm(delta) / jnp.maximum(optax.tree.norm(vs.ref_trainable), 1e-12)
+        scale = jnp.where((radius > 0) & (move > radius), radius / jnp.maximum(move, 1e-12), 1.0)
+        train = jax.tree.map(lambda t, r, d: jnp.where(scale < 1.0, r + scale * d, t), vs.trainable, vs.ref_trainable,
+                             delta)
+        return vs.replace(trainable=train), move * scale
+
+    def minibatch_update(vs: DPOState, batch, valid, hp: Hyper):
+        (pairs, anchor), (ok, anchor_ok) = batch, valid
+        if cfg.loss == "dpo":
+            vs, m = dpo_step(vs, pairs, ok, beta=hp.beta, update_scale=hp.lr_scale, nll_weight=hp.nll_weight,
+                             anchor=anchor, anchor_valid=anchor_ok, anchor_weight=hp.demo_weight)
+        else:
+            vs, m = ce_step(vs, pairs, ok, update_scale=hp.lr_scale, anchor=anchor, anchor_valid=anchor_ok,
+                            anchor_weight=hp.demo_weight)
+        vs, move = bound(vs, hp.trust_region)
+        zero = jnp.zeros((), jnp.float32)
+        return vs, {"loss": m["loss"], **{kk: m.get(kk, zero) for kk in DPO_METRICS}, "pairs/valid": m["pairs/valid"],
+                    "movement": move}
+
+    return dpo_init, minibatch_update
+
+
+def demo_pairs(spec: pol.PolicySpec, demos) -> tuple[PreferenceBatch, jax.Array]:
+    """`(PreferenceBatch [N], valid bool[N])` of a flat demonstration `rollout.Trajectory` (`collect_demos(...)`,
+    stage C's data): each step's prompt with the expert's command on both sides (an identical pair, which DPO
+    masks out of the preference term: only its NLL counts), valid where the step was live."""
+    pairs = jax.vmap(lambda o, h, hl, t, n: pol.preference_example(spec, o, h, hl, t, n, t, n))(
+        demos.obs, demos.history, demos.history_len, demos.expert_tokens, demos.expert_len)
+    return pairs, demos.live.astype(bool)
+
+
