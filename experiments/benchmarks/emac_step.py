@@ -6,11 +6,11 @@
     python experiments/benchmarks/emac_step.py --quick --domain alfworld   # the ALFWorld twin (ALFWORLD_DATA)
     python experiments/benchmarks/emac_step.py --quick --pieces 2          # also: where the host loop's time goes
 
-The host-driven loop (`host_loop.make_emac_host_loop`, beside this script) calls the very functions the fused step is built from,
-each jitted on its own, one environment and one skill at a time, the way agent loops that talk to their
-environments one by one run (EMMA's public code drives its ALFWorld environments from an HTTP server). Both start
-from the same state with the same key, and the script checks that they reach the same run (success, buffer size,
-replans, the projection) before timing them.
+The host-driven loop (`host_loop.make_emac_host_loop`, beside this script) calls the very functions the fused step
+is built from, each jitted on its own, one environment and one skill at a time, the way agent loops that talk to
+their environments one by one run (EMMA's public code drives its ALFWorld environments from an HTTP server). Both
+start from the same state with the same key, and the script checks that they reach the same run (success, buffer
+size, replans, the projection) before timing them.
 
 Prints compile times, seconds per iteration (median of `--iters` after one warm-up iteration), iterations/s,
 skills/s (environment steps of the skill-level world) and physics steps/s, for both (`--domain alfworld`: the
