@@ -145,7 +145,7 @@ def test_bad_config_fails_before_compiling():
         validate_config(emac_config(dpo_loss_type="kto"))
     with pytest.raises(ValueError, match=r"label_smoothing=0.5 must be in \[0, 0.5\)"):
         validate_config(emac_config(label_smoothing=0.5))
-    with pytest.raises(ValueError, match=r"nll_weight=-1.0 must be a number >= 0"):
+    with pytest.raises(ValueError, match=r"nll_weight=-1.0 must be a finite number >= 0"):
         validate_config(emac_config(nll_weight=-1.0))
     with pytest.raises(ValueError, match=r"warmup_steps=99 must be an int in \[0, iterations"):
         validate_config(emac_config(warmup_steps=99))

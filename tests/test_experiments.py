@@ -76,7 +76,7 @@ def test_a_second_run_into_a_run_directory_needs_resume_or_overwrite(tmp_path, m
     assert calls == [] and (tmp_path / "emac" / "checkpoints" / "3").is_dir()
     rt1_tamp.cli(argv + ["--resume"])  # continues: nothing deleted
     assert calls == [(tmp_path, True)] and (tmp_path / "emac" / "metrics.jsonl").exists()
-    with pytest.raises(SystemExit, match=r"config.seeds=0 must be >= 1"):  # a bad value costs no run
+    with pytest.raises(SystemExit, match=r"config.seeds=0: must be an int >= 1"):  # a bad value costs no run
         rt1_tamp.cli(argv + ["--overwrite", "--config.seeds=0"])
     assert (tmp_path / "emac" / "checkpoints" / "3").is_dir() and len(calls) == 1
     rt1_tamp.cli(argv + ["--overwrite"])  # the EMAC+ run goes, the cached stages stay
@@ -439,7 +439,7 @@ def test_dpo_options_reach_the_emac_step_and_bad_ones_fail_first(tmp_path):
         assert (e.nll_weight, e.dpo_loss_type, e.label_smoothing) == (0.5, "ipo", 0.1)
     with pytest.raises(SystemExit, match=r"rt1_tamp: emac config: dpo_loss_type='kto' must be one of"):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.dpo_loss_type=kto", f"--workdir={tmp_path}"])
-    with pytest.raises(SystemExit, match=r"rt1_tamp: emac config: nll_weight=-1.0 must be a number >= 0"):
+    with pytest.raises(SystemExit, match=r"rt1_tamp: emac config: nll_weight=-1.0 must be a finite number >= 0"):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.nll_weight=-1.0", f"--workdir={tmp_path}"])
 
 

@@ -421,8 +421,8 @@ def check(config) -> None:
         raise ValueError(f"alfworld: config.eval.fallback={e.fallback!r}; valid: {', '.join(FALLBACKS)}.")
     from emac_jax.envs.alfworld import data_root
 
-    data_root()  # a clear error when ALFWORLD_DATA is unset or wrong
     harness.check_config(config)
+    data_root()  # a clear error when ALFWORLD_DATA is unset or wrong
 
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:

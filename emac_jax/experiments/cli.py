@@ -103,6 +103,8 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
     from absl import flags
     from ml_collections import config_flags
 
+    from emac_jax.experiments.validate import check_workdir
+
     argv = list(sys.argv if argv is None else argv)
     flags_ = flags.FlagValues()
     try:
@@ -131,6 +133,10 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
             check(flags_.config)
         except ValueError as e:
             raise SystemExit(f"{name}: {e}") from None
+    try:
+        check_workdir(flags_.workdir)
+    except ValueError as e:
+        raise SystemExit(f"{name}: {e}") from None
     if runs:
         _fresh_start(name, pathlib.Path(flags_.workdir), flags_.resume, flags_.overwrite)
     return main(flags_.config, pathlib.Path(flags_.workdir), flags_.resume,

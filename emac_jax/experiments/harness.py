@@ -23,6 +23,7 @@ from emac_jax.experiments.members import emac_cfg, loss_of, members_program, par
 from emac_jax.experiments.pipeline import (Envs, Models, build_lms, build_models, build_vision, compilation_cache,
                                            domain_of, expert_kwargs, expert_rows, make_envs, rollout_job,
                                            vqa_families, vqa_job)
+from emac_jax.experiments.validate import check_experiment, check_workdir
 from emac_jax.nn import init_vlm
 from emac_jax.train import rollout as ro
 from emac_jax.train import stages
@@ -32,9 +33,8 @@ from emac_jax.train.emac import validate_config
 def check_config(config, check=None) -> None:
     """Raises a ValueError naming the bad key for `config` (and every config in `check`, e.g. a sweep's groups).
     Cheap: builds nothing. The command line calls it before `--overwrite` deletes anything."""
-    if config.seeds < 1:
-        raise ValueError(f"config.seeds={config.seeds} must be >= 1.")
     for c in (config,) if check is None else tuple(check):
+        check_experiment(c)
         validate_config(emac_cfg(c))
         expert_kwargs(c)
         expert_rows(c)
@@ -57,6 +57,7 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
     import json
 
     check_config(config, check)
+    check_workdir(workdir)
     compilation_cache()
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)

@@ -97,15 +97,15 @@ def validate_config(cfg) -> None:
     need("history_len", isinstance(cfg.history_len, int) and cfg.history_len >= 0, "must be an int >= 0")
     need("loss", cfg.loss in LOSSES, f"must be one of {LOSSES}")
     for k in ("beta", "learning_rate", "lora_lr", "lora_alpha", "temperature"):
-        need(k, isinstance(cfg[k], (int, float)) and not isinstance(cfg[k], bool) and cfg[k] > 0,
-             "must be a positive number")
+        need(k, isinstance(cfg[k], (int, float)) and not isinstance(cfg[k], bool) and math.isfinite(cfg[k])
+             and cfg[k] > 0, "must be a finite number > 0")
     for k in ("visual_noise", "text_noise"):
         need(k, isinstance(cfg[k], (int, float)) and 0.0 <= cfg[k] <= 1.0, "must be a rate in [0, 1]")
     need("dpo_loss_type", cfg.dpo_loss_type in LOSS_TYPES, f"must be one of {LOSS_TYPES}")
     need("label_smoothing", isinstance(cfg.label_smoothing, (int, float)) and 0.0 <= cfg.label_smoothing < 0.5,
          "must be in [0, 0.5)")
     need("nll_weight", isinstance(cfg.nll_weight, (int, float)) and not isinstance(cfg.nll_weight, bool)
-         and cfg.nll_weight >= 0, "must be a number >= 0")
+         and math.isfinite(cfg.nll_weight) and cfg.nll_weight >= 0, "must be a finite number >= 0")
     for k in ("replan", "expert_finetune", "greedy", "average", "track_ref"):
         need(k, isinstance(cfg[k], bool), "must be True or False")
     total = cfg.iterations * cfg.epochs * cfg.num_batches
