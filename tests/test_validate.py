@@ -60,3 +60,21 @@ def test_a_workdir_that_is_a_file_or_under_one_is_refused(tmp_path, monkeypatch)
     with pytest.raises(SystemExit, match=r"notes.txt is a file, so no directory can be made under it"):
         rt1_tamp.cli(["rt1_tamp", f"--workdir={f / 'run'}"])
     check_workdir(tmp_path / "new" / "deeper")  # a new directory is fine
+
+
+def test_resume_continues_with_the_runs_own_config(tmp_path, monkeypatch):
+    """`--workdir W --resume` after a run started with overrides takes W/config.json; a flag given with --resume may
+    repeat it, and one that differs is named with both values (no circle between --resume and a fresh start)."""
+    import json
+
+    calls = []
+    monkeypatch.setattr(rt1_tamp, "main", lambda config, workdir, resume: calls.append((config.to_dict(), resume)))
+    argv = ["rt1_tamp", f"--workdir={tmp_path}"]
+    rt1_tamp.cli(argv + ["--config.seeds=3", "--config.env.id_objects=(3,4)"])
+    (tmp_path / "config.json").write_text(json.dumps(calls[0][0]))  # what start_run writes
+    rt1_tamp.cli(argv + ["--resume"])
+    assert calls[1][0] == calls[0][0] and calls[1][1] is True
+    rt1_tamp.cli(argv + ["--resume", "--config.seeds=3"])  # repeating the run's value is fine
+    with pytest.raises(SystemExit, match=r"seeds: 2 on the command line, 3 in the run\. Drop those flags"):
+        rt1_tamp.cli(argv + ["--resume", "--config.seeds=2"])
+    assert len(calls) == 3

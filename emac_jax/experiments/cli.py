@@ -57,6 +57,63 @@ def help_text(config, main, command_flags) -> str:
     return "\n".join(lines)
 
 
+def _json_value(v):
+    import json
+
+    return json.loads(json.dumps(v))  # tuples -> lists, as config.json holds them
+
+
+def differing_keys(config, saved: dict) -> list[tuple[str, object, object]]:
+    """`(key, value in config, value in saved)` of every leaf where a ConfigDict and a saved config dict (a run's
+    `config.json`) differ, in the config's key order (keys only one side has included, the other side None)."""
+    ours = {k: _json_value(v) for k, v in _flat(config)}
+    theirs = {k: _json_value(v) for k, v in _flat_dict(saved)}
+    return [(k, ours.get(k), theirs.get(k)) for k in list(ours) + [k for k in theirs if k not in ours]
+            if ours.get(k) != theirs.get(k)]
+
+
+def _flat_dict(d: dict, prefix: str = ""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flat_dict(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def resumed_config(name: str, get_config, given, workdir):
+    """The config a `--resume` continues: the run's own `workdir/config.json`, loaded into its preset's ConfigDict.
+    Keys set on the command line (`given` differs from its preset's default) may only repeat the saved values;
+    otherwise a SystemExit names each such key with both values. `given` itself when the run has no config.json."""
+    import json
+
+    path = pathlib.Path(workdir) / "config.json"
+    if not path.is_file():
+        return given
+    try:
+        saved = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SystemExit(f"{name}: {path} is not a readable config ({e}); drop --resume to start the run again.")
+    default = get_config(given.preset)
+    overridden = {k for k, _, _ in differing_keys(given, default.to_dict())}
+    clash = [(k, a, b) for k, a, b in differing_keys(given, saved) if k in overridden]
+    if clash:
+        said = "; ".join(f"{k}: {a!r} on the command line, {b!r} in the run" for k, a, b in clash)
+        raise SystemExit(f"{name}: --resume continues the run in {workdir} with its own config ({path}), but the "
+                         f"command line sets other values: {said}. Drop those flags to continue the run as it was, "
+                         "or pick a new --workdir for the new values.")
+    config = get_config(saved.get("preset", given.preset))
+    for key, value in _flat_dict(saved):
+        *parents, leaf = key.split(".")
+        node = config
+        for part in parents:
+            node = node[part]
+        if leaf in node and isinstance(node[leaf], tuple) and isinstance(value, list):
+            value = tuple(tuple(x) if isinstance(x, list) else x for x in value)
+        with node.unlocked():
+            node[leaf] = value
+    return config
+
+
 def held_runs(workdir) -> list[pathlib.Path]:
     """The EMAC+ runs a run directory holds: every folder outside `stages/` (whose cached pretraining stages any
     later run may reuse) with a finished checkpoint, a `checkpoints/<step>` folder (orbax renames a save's
@@ -128,16 +185,19 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
         flags_(argv)
     except flags.Error as e:
         raise SystemExit(f"{name}: {e}") from None
-    if check is not None:
-        try:
-            check(flags_.config)
-        except ValueError as e:
-            raise SystemExit(f"{name}: {e}") from None
     try:
         check_workdir(flags_.workdir)
     except ValueError as e:
         raise SystemExit(f"{name}: {e}") from None
+    config = flags_.config
+    if flags_.resume:  # the run's own config; the command line may only repeat it
+        config = resumed_config(name, get_config, config, flags_.workdir)
+    if check is not None:
+        try:
+            check(config)
+        except ValueError as e:
+            raise SystemExit(f"{name}: {e}") from None
     if runs:
         _fresh_start(name, pathlib.Path(flags_.workdir), flags_.resume, flags_.overwrite)
-    return main(flags_.config, pathlib.Path(flags_.workdir), flags_.resume,
+    return main(config, pathlib.Path(flags_.workdir), flags_.resume,
                 **{flag: flags_[flag].value for flag in (extra or {})})

@@ -64,7 +64,12 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
     saved = workdir / "config.json"
     cfg_dict = config_to_dict(config)
     if saved.exists() and resume and json.loads(saved.read_text()) != json.loads(json.dumps(cfg_dict)):
-        raise ValueError(f"{workdir} was run with another config ({saved}); drop --resume or pick a new --workdir.")
+        from emac_jax.experiments.cli import differing_keys
+
+        diff = "; ".join(f"{k}: {a!r} here, {b!r} in the run" for k, a, b in
+                         differing_keys(config, json.loads(saved.read_text())))
+        raise ValueError(f"{workdir} was run with another config ({saved}: {diff}); resume with the run's own config "
+                         "(the command line's --resume loads it) or pick a new --workdir.")
     saved.write_text(json.dumps(cfg_dict, indent=1) + "\n")
     print(f"{name}: preset {config.preset}, devices {jax.devices()}, run directory {workdir}", flush=True)
     return cfg_dict
