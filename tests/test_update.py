@@ -94,8 +94,8 @@ def test_the_oracle_teacher_labels_the_chosen_side(tiny):
     teacher = "oracle"
     config, env, kw = tiny
     cfg = _with(config, teacher=teacher)
-    init, _, p = emac._build(cfg, env, vlm=kw["vlm"], expert=kw["expert"], world=kw["world"],
-                             expert_spec=kw.get("expert_spec"))
+    init, _, p = emac.build_emac(cfg, env, vlm=kw["vlm"], expert=kw["expert"], world=kw["world"],
+                                 expert_spec=kw.get("expert_spec"))
     state = init(jax.random.key(0))
     s0, _, entries = jax.jit(p.start)(state, jax.random.key(1))
     carry = p.first_carry(s0)
@@ -105,7 +105,7 @@ def test_the_oracle_teacher_labels_the_chosen_side(tiny):
     eos = kw["world"].space.id("<eos>")
     for i in range(cfg.num_envs):
         s = row(s0, i)
-        *_, rec = one(state, *row(carry, i), row(entries, i), jax.random.key(2 + i))
+        _, rec = one(state, row(carry, i), row(entries, i), jax.random.key(2 + i))
         pair = rec["pair"]
         said = np.asarray(pair.chosen_tokens)[np.asarray(pair.chosen_response & pair.chosen_attention)]
         a = int(env.expert_action(s))

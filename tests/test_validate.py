@@ -78,3 +78,29 @@ def test_resume_continues_with_the_runs_own_config(tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match=r"seeds: 2 on the command line, 3 in the run\. Drop those flags"):
         rt1_tamp.cli(argv + ["--resume", "--config.seeds=2"])
     assert len(calls) == 3
+
+
+def test_broken_alfworld_data_is_named(tmp_path, monkeypatch):
+    """An empty json_2.1.1/, an empty split, a truncated or a binary game file: a message naming the folder or the
+    file, through the command line without a traceback."""
+    from emac_jax.envs.alfworld import filtered_games, parse_game_file
+    from emac_jax.envs.alfworld.pddl import GameFormatError
+
+    root = tmp_path / "data"
+    (root / "json_2.1.1").mkdir(parents=True)
+    monkeypatch.setenv("ALFWORLD_DATA", str(root))
+    monkeypatch.setattr(alfworld, "main", lambda *a: pytest.fail("the run started"))
+    with pytest.raises(SystemExit, match=r"alfworld: .*valid_train' does not exist; the splits here are \[\]"):
+        alfworld.cli(["alfworld", f"--workdir={tmp_path / 'run'}"])
+    (root / "json_2.1.1" / "valid_train").mkdir()
+    with pytest.raises(ValueError, match=r"valid_train' holds no games"):
+        filtered_games(str(root), "valid_train")
+    game = root / "json_2.1.1" / "valid_train" / "pick_and_place_simple-A-B-C-1" / "trial_1"
+    game.mkdir(parents=True)
+    (game / "game.tw-pddl").write_text('{"solvable": true, "pddl_domain": "(defin')
+    with pytest.raises(GameFormatError, match=r"trial_1/game.tw-pddl: not valid JSON .* truncated or corrupt"):
+        filtered_games(str(root), "valid_train")
+    (game / "game.tw-pddl").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(GameFormatError, match=r"trial_1/game.tw-pddl: not a text file"):
+        parse_game_file(str(game / "game.tw-pddl"))
+    assert not (tmp_path / "run").exists()

@@ -419,10 +419,14 @@ def check(config) -> None:
 
     if e.get("fallback", "invalid") not in FALLBACKS:
         raise ValueError(f"alfworld: config.eval.fallback={e.fallback!r}; valid: {', '.join(FALLBACKS)}.")
-    from emac_jax.envs.alfworld import data_root
+    from emac_jax.envs.alfworld import data_root, filtered_games
 
     harness.check_config(config)
     data_root()  # a clear error when ALFWORLD_DATA is unset or wrong
+    from emac_jax.experiments.configs.alfworld import eval_split
+
+    for split in dict.fromkeys((config.data.train_split, eval_split(config))):  # empty splits, unreadable files
+        filtered_games(None, split)
 
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:

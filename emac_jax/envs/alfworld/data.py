@@ -6,7 +6,7 @@ import glob
 import json
 import os
 
-__all__ = ["SPLITS", "TASK_TYPES", "data_root", "filtered_games", "task_type_of", "balanced_games"]
+__all__ = ["SPLITS", "TASK_TYPES", "data_root", "filtered_games", "read_game_json", "task_type_of", "balanced_games"]
 
 SPLITS = ("train", "valid_seen", "valid_unseen", "valid_train")
 
@@ -33,13 +33,34 @@ def filtered_games(root: str | None = None, splits=("valid_seen",)) -> list[str]
         if not os.path.isdir(folder):
             raise ValueError(f"{folder!r} does not exist; the splits here are "
                              f"{sorted(os.listdir(os.path.join(root, 'json_2.1.1')))}")
-        for p in sorted(glob.glob(os.path.join(folder, "*", "*", "game.tw-pddl"))):
+        found = sorted(glob.glob(os.path.join(folder, "*", "*", "game.tw-pddl")))
+        if not found:
+            raise ValueError(f"{folder!r} holds no games (no <task>/<trial>/game.tw-pddl under it); point "
+                             "ALFWORLD_DATA at a complete copy of ALFWorld's json_2.1.1/.")
+        for p in found:
             if "movable" in p or "Sliced" in p:
                 continue
-            with open(p) as f:
-                if json.load(f).get("solvable"):
-                    out.append(p)
+            if read_game_json(p).get("solvable"):
+                out.append(p)
     return out
+
+
+def read_game_json(path: str) -> dict:
+    """The JSON object of a `game.tw-pddl` file; a `pddl.GameFormatError` naming the file when it is truncated, not
+    text, or not a JSON object."""
+    from .pddl import GameFormatError
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except json.JSONDecodeError as e:
+        raise GameFormatError(f"{path}: not valid JSON ({e}); the file is truncated or corrupt, re-download it.") \
+            from None
+    except UnicodeDecodeError as e:
+        raise GameFormatError(f"{path}: not a text file ({e}); is this a game.tw-pddl file?") from None
+    if not isinstance(data, dict):
+        raise GameFormatError(f"{path}: top-level JSON is not an object; is this a game.tw-pddl file?")
+    return data
 
 
 TASK_TYPES = ("pick_and_place_simple", "look_at_obj_in_light", "pick_clean_then_place_in_recep",

@@ -200,12 +200,6 @@ def parse_game_json(data: dict, *, where: str) -> ParsedGame:
 
 def parse_game_file(path: str) -> ParsedGame:
     """Reads and parses one `game.tw-pddl` file. Raises `GameFormatError` naming the file on any problem."""
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except json.JSONDecodeError as e:
-        raise GameFormatError(f"{path}: not valid JSON ({e}); the file is truncated or corrupt, re-download it.") \
-            from None
-    if not isinstance(data, dict):
-        raise GameFormatError(f"{path}: top-level JSON is not an object; is this a game.tw-pddl file?")
-    return parse_game_json(data, where=str(path))
+    from .data import read_game_json
+
+    return parse_game_json(read_game_json(path), where=str(path))
