@@ -445,7 +445,7 @@ def test_dpo_options_reach_the_emac_step_and_bad_ones_fail_first(tmp_path):
 
 def test_a_resumed_run_reports_every_iteration(tmp_path, monkeypatch):
     """run_members with --resume returns the whole run's metrics, not only the iterations after the restart: the
-    curves of a resumed run that had finished EMAC+ came out empty (the gpu preset's run on an H100, session 32)."""
+    curves of a resumed run that had finished EMAC+ would come out empty."""
     from emac_jax.experiments import members as ms
     from emac_jax.experiments.ahead import CompileAhead
 

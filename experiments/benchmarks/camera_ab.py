@@ -71,7 +71,7 @@ def timed(mod, env, size: int, args, precision: str):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--rev", required=True, help="the other commit (e.g. 33db38e, the camera before session 25)")
+    ap.add_argument("--rev", required=True, help="the other commit (e.g. 33db38e, the camera before its rewrite)")
     ap.add_argument("--sizes", default="64:64,224:4", help="comma list of size:batch")
     ap.add_argument("--steps", type=int, default=5, help="random actions after reset (so the blocks move)")
     ap.add_argument("--ref-precision", default="default", choices=("default", "high", "highest"),
