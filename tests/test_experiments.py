@@ -380,7 +380,8 @@ def test_sweep_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
     data = __import__("json").loads((tmp_path / "sweep.json").read_text())
     assert data["table"]["epochs=2, beta=0.5"]["id/p1"][0] == 2.5  # members 2, 3 of its group: mean of 2 and 3
     assert (tmp_path / "sweep.png").exists() and "| setting |" in (tmp_path / "sweep.md").read_text()
-    with pytest.raises(ValueError, match="run with another config"):  # --resume into another sweep's directory
+    # --resume into a sweep's directory with other values: the run's own config is kept and the clash named
+    with pytest.raises(SystemExit, match=r"seeds: 3 on the command line, 2 in the run"):
         sweep.cli(["sweep", "--config.grid=emac.beta=0.1,0.5;emac.epochs=1,2", "--config.seeds=3",
                    f"--workdir={tmp_path}", "--resume"])
     assert len(calls) == 2  # refused before anything ran

@@ -80,10 +80,16 @@ def _flat_dict(d: dict, prefix: str = ""):
             yield f"{prefix}{k}", v
 
 
-def resumed_config(name: str, get_config, given, workdir):
+def config_keys_in(argv) -> set[str]:
+    """The config keys a command line sets (`--config.<key>=<value>` or `--config.<key> <value>`)."""
+    return {a[len("--config."):].split("=", 1)[0] for a in argv if a.startswith("--config.")}
+
+
+def resumed_config(name: str, get_config, given, workdir, keys=None):
     """The config a `--resume` continues: the run's own `workdir/config.json`, loaded into its preset's ConfigDict.
-    Keys set on the command line (`given` differs from its preset's default) may only repeat the saved values;
-    otherwise a SystemExit names each such key with both values. `given` itself when the run has no config.json."""
+    Keys set on the command line (`keys`, from `config_keys_in(argv)`; default: where `given` differs from its
+    preset's defaults) may only repeat the saved values; otherwise a SystemExit names each such key with both
+    values. `given` itself when the run has no config.json."""
     import json
 
     path = pathlib.Path(workdir) / "config.json"
@@ -93,9 +99,11 @@ def resumed_config(name: str, get_config, given, workdir):
         saved = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise SystemExit(f"{name}: {path} is not a readable config ({e}); drop --resume to start the run again.")
-    default = get_config(given.preset)
-    overridden = {k for k, _, _ in differing_keys(given, default.to_dict())}
-    clash = [(k, a, b) for k, a, b in differing_keys(given, saved) if k in overridden]
+    if keys is None:
+        keys = {k for k, _, _ in differing_keys(given, get_config(given.preset).to_dict())}
+    keys = set(keys)
+    clash = [(k, a, b) for k, a, b in differing_keys(given, saved)
+             if any(k == g or k.startswith(g + ".") for g in keys)]
     if clash:
         said = "; ".join(f"{k}: {a!r} on the command line, {b!r} in the run" for k, a, b in clash)
         raise SystemExit(f"{name}: --resume continues the run in {workdir} with its own config ({path}), but the "
@@ -191,7 +199,7 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
         raise SystemExit(f"{name}: {e}") from None
     config = flags_.config
     if flags_.resume:  # the run's own config; the command line may only repeat it
-        config = resumed_config(name, get_config, config, flags_.workdir)
+        config = resumed_config(name, get_config, config, flags_.workdir, config_keys_in(argv[1:]))
     if check is not None:
         try:
             check(config)
