@@ -108,7 +108,7 @@ def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
         ahead.submit(rollout_job(n, t), lambda n=n, t=t: ro.compile_rollout(
             envs.train, models.vlm, envs.spec, vlm, num_envs=n, num_steps=t))
     questions = bool(vqa_families(config))
-    if questions:
+    if questions and not b.get("vqa_fresh", False):  # a fixed pool of stage B's questions (fresh: in its step)
         ahead.submit(vqa_job("id", b.vqa_scenes, b.vqa_per_scene),
                      lambda: vqa.compile_vqa_dataset(envs.train, b.vqa_scenes, b.vqa_per_scene))
 

@@ -195,30 +195,48 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
 
 def vqa_tuning(config, envs: Envs, models: Models, params, workdir):
     """Embodied-VQA question-answer pairs (labels from physics) through the frozen LM, vision side trainable (none
-    for a domain without questions: `params` unchanged)."""
+    for a domain without questions: `params` unchanged).
+
+    `stage_b.vqa_fresh` (the default): every step draws `vqa_batch_size // vqa_per_scene` new scenes and their questions
+    inside the jitted step, so there is no fixed pool to memorise (the evaluation's scenes come from other keys:
+    held out). Else the steps sample a fixed pool of `vqa_scenes` scenes (on the gpu preset's 512 scenes the VQA loss
+    fell to 0.17 while held-out answers stayed at chance; `experiments/results/vqa.md`)."""
     b = config.stage_b
     if not vqa_families(config):
         return params, {}
-    models.ahead.wait(vqa_job("id", b.vqa_scenes, b.vqa_per_scene))
-    data = vqa.vqa_dataset(envs.train, jax.random.key(config.seed + 21), b.vqa_scenes, b.vqa_per_scene)
-    examples, valid = vqa.vqa_examples(envs.world.space, data)
-    n = examples.tokens.shape[0]
+    fresh = bool(b.get("vqa_fresh", False))
+    space, senv = envs.world.space, envs.train
+    if fresh:
+        scenes = max(1, b.get("vqa_batch_size", b.batch_size) // b.vqa_per_scene)
+        data = None
+
+        def example_fn(_, key):
+            return vqa.vqa_examples(space, vqa.vqa_batch(senv, key, scenes, b.vqa_per_scene))
+
+        pool = ["fresh", scenes, b.vqa_per_scene]
+    else:
+        models.ahead.wait(vqa_job("id", b.vqa_scenes, b.vqa_per_scene))
+        data = vqa.vqa_examples(space, vqa.vqa_dataset(senv, jax.random.key(config.seed + 21), b.vqa_scenes,
+                                                       b.vqa_per_scene))
+        n = data[0].tokens.shape[0]
+
+        def example_fn(d, key):
+            ex_, ok = d
+            w = ok.astype(jnp.float32)
+            idx = jax.random.choice(key, n, (b.batch_size,), p=w / jnp.maximum(w.sum(), 1.0))
+            return jax.tree.map(lambda x: x[idx], ex_), ok[idx]
+
+        pool = [b.vqa_scenes, b.vqa_per_scene]
     tx = optim.adamw(b.learning_rate, b.vqa_steps, b.vqa_steps // 10, weight_decay=0.0, clip_norm=1.0)
-    model = models.vlm
-
-    def example_fn(d, key):
-        ex_, ok = d
-        w = ok.astype(jnp.float32)
-        idx = jax.random.choice(key, n, (b.batch_size,), p=w / jnp.maximum(w.sum(), 1.0))
-        return jax.tree.map(lambda x: x[idx], ex_), ok[idx]
-
-    init_fn, step_fn = stages.make_step(model, tx, example_fn)
-    cfg = stages.stage_b_config(steps=b.vqa_steps, batch_size=b.batch_size, learning_rate=b.learning_rate,
-                                warmup_steps=b.vqa_steps // 10, seed=config.seed)
-    parts = {"model": config_to_dict(models.vlm_config), "vqa": [b.vqa_scenes, b.vqa_per_scene],
-             "params": stages.params_fingerprint(params)}
-    out, metrics, loaded, _ = stages.run_stage("stage_b_vqa", cfg, parts, init_fn, step_fn, params, (examples, valid),
-                                          pathlib.Path(workdir) / "stages", True)
+    init_fn, step_fn = stages.make_step(models.vlm, tx, example_fn)
+    cfg = stages.stage_b_config(steps=b.vqa_steps, batch_size=scenes * b.vqa_per_scene if fresh else b.batch_size,
+                                learning_rate=b.learning_rate, warmup_steps=b.vqa_steps // 10, seed=config.seed,
+                                ckpt_every=max(100, b.vqa_steps // 10), log_every=max(10, b.vqa_steps // 100))
+    parts = {"model": config_to_dict(models.vlm_config), "vqa": pool, "params": stages.params_fingerprint(params)}
+    if fresh:  # the scenes come from the env inside the step: its fingerprint is part of the stage's identity
+        parts["env"] = config_to_dict(senv.fingerprint())
+    out, metrics, loaded, _ = stages.run_stage("stage_b_vqa", cfg, parts, init_fn, step_fn, params, data,
+                                               pathlib.Path(workdir) / "stages", True)
     return out, metrics
 
 

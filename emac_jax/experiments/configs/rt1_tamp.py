@@ -53,10 +53,15 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                expert_rows="all"))
     # Stage B: alignment (captions) + embodied-VQA question-answer pairs, the vision side trains.
     # (stages B, C and the in-distribution evaluation share one compiled rollout: keep num_envs and num_steps equal)
+    # vqa_fresh: every VQA step draws vqa_batch_size / vqa_per_scene new scenes inside the step (no pool to
+    # memorise); False: the steps sample a fixed pool of vqa_scenes scenes. Measured on an H100 (results/vqa.md):
+    # the small vision side at 64 px, 20,000 fresh steps of 256 questions, answers q1-q4 of held-out scenes 97.9 /
+    # 85.6 / 88.2 / 97.6% in 270 s; on the fixed pool of 512 scenes (the old gpu preset) it stayed at chance.
     c.stage_b = ml_collections.ConfigDict(dict(steps=1000 if big else 60, batch_size=64 if big else 16,
                                                num_envs=64 if big else 8, num_steps=6, learning_rate=1e-3,
+                                               vqa_fresh=True, vqa_batch_size=256 if big else 16,
                                                vqa_scenes=512 if big else 32, vqa_per_scene=4,
-                                               vqa_steps=1000 if big else 60))
+                                               vqa_steps=20000 if big else 60))
     # Stage C: behaviour cloning on expert demonstrations (pi_ref).
     c.stage_c = ml_collections.ConfigDict(dict(steps=1000 if big else 100, batch_size=64 if big else 16,
                                                num_envs=64 if big else 8, num_steps=6, learning_rate=1e-3,
