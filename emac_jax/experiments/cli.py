@@ -6,6 +6,8 @@ from __future__ import annotations
 import pathlib
 import sys
 
+from emac_jax.experiments.validate import flat_items
+
 
 def preset_from_argv(argv) -> str:
     for i, a in enumerate(argv):
@@ -17,17 +19,6 @@ def preset_from_argv(argv) -> str:
 
 
 HELP_FLAGS = ("-h", "--help", "--helpshort", "--helpfull")
-
-
-def _flat(config, prefix: str = ""):
-    """(dotted key, value) of every leaf of a ConfigDict, in its order."""
-    import ml_collections
-
-    for k, v in config.items():
-        if isinstance(v, ml_collections.ConfigDict):
-            yield from _flat(v, f"{prefix}{k}.")
-        else:
-            yield f"{prefix}{k}", v
 
 
 def _command_flags(workdir: str, extra: dict | None, runs: bool) -> list[tuple[str, str, object, str]]:
@@ -51,7 +42,7 @@ def help_text(config, main, command_flags) -> str:
     lines += ["  --config.preset=<name>   the scale, picked first: cpu (default), gpu, paper",
               "  --config.<key>=<value>   any key below",
               "", f"Config keys (preset {config.preset}):"]
-    keys = list(_flat(config))
+    keys = list(flat_items(config))
     width = max(len(k) for k, _ in keys)
     lines += [f"  {k.ljust(width)}  {v!r}" for k, v in keys]
     return "\n".join(lines)
@@ -66,18 +57,10 @@ def _json_value(v):
 def differing_keys(config, saved: dict) -> list[tuple[str, object, object]]:
     """`(key, value in config, value in saved)` of every leaf where a ConfigDict and a saved config dict (a run's
     `config.json`) differ, in the config's key order (keys only one side has included, the other side None)."""
-    ours = {k: _json_value(v) for k, v in _flat(config)}
-    theirs = {k: _json_value(v) for k, v in _flat_dict(saved)}
+    ours = {k: _json_value(v) for k, v in flat_items(config)}
+    theirs = {k: _json_value(v) for k, v in flat_items(saved)}
     return [(k, ours.get(k), theirs.get(k)) for k in list(ours) + [k for k in theirs if k not in ours]
             if ours.get(k) != theirs.get(k)]
-
-
-def _flat_dict(d: dict, prefix: str = ""):
-    for k, v in d.items():
-        if isinstance(v, dict):
-            yield from _flat_dict(v, f"{prefix}{k}.")
-        else:
-            yield f"{prefix}{k}", v
 
 
 def config_keys_in(argv) -> set[str]:
@@ -110,7 +93,7 @@ def resumed_config(name: str, get_config, given, workdir, keys=None):
                          f"command line sets other values: {said}. Drop those flags to continue the run as it was, "
                          "or pick a new --workdir for the new values.")
     config = get_config(saved.get("preset", given.preset))
-    for key, value in _flat_dict(saved):
+    for key, value in flat_items(saved):
         *parents, leaf = key.split(".")
         node = config
         for part in parents:

@@ -13,7 +13,7 @@ import math
 import os
 import pathlib
 
-__all__ = ["check_experiment", "check_workdir", "memory_estimate", "COUNTS", "LIMITS"]
+__all__ = ["check_experiment", "check_workdir", "memory_estimate", "flat_items", "COUNTS", "LIMITS"]
 
 # keys that count something (an int >= 1), wherever they appear
 COUNTS = ("steps", "batch_size", "num_envs", "num_steps", "rounds", "max_skill_steps", "max_steps", "num_objects",
@@ -59,13 +59,15 @@ def _check_value(key: str, name: str, v) -> None:
         raise _bad(key, v, "must be finite")
 
 
-def _walk(section, prefix: str):
+def flat_items(section, prefix: str = ""):
+    """(dotted key, value) of every leaf of a nested mapping (a ConfigDict or a dict, e.g. a run's config.json), in
+    its order: the one walk that validation, `--help` and `--resume`'s comparison share."""
     for name, v in section.items():
         key = f"{prefix}{name}"
         if hasattr(v, "items"):
-            yield from _walk(v, key + ".")
+            yield from flat_items(v, key + ".")
         else:
-            yield key, name, v
+            yield key, v
 
 
 def _check_objects(env) -> None:
@@ -87,8 +89,8 @@ def check_experiment(config) -> None:
     from emac_jax.nn.presets import PRESETS, get_preset
     from emac_jax.train.stages import TRAINABLE
 
-    for key, name, v in _walk({k: v for k, v in config.items() if k != "emac"}, ""):
-        _check_value(key, name, v)
+    for key, v in flat_items({k: v for k, v in config.items() if k != "emac"}):
+        _check_value(key, key.rsplit(".", 1)[-1], v)
     _check_objects(config.env)
     model = config.get("model", {})
     if model.get("vision") not in PRESETS:
