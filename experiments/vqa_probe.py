@@ -6,7 +6,8 @@
 Each setting `vision preset : image size : trained part [: steps]` ("vision": ViT + Q-Former + projection, as stage B trains
 today; "all": the VLM's LM too) starts from a fresh vision side over the stage-A LM of the CPU default (built, or
 read from `--workdir`'s cache), draws `--scenes` new scenes x 4 questions every step inside the jitted step (no
-fixed pool to memorise; `--pool N` trains on N fixed scenes instead), and is scored every `--every` steps on `--held`
+fixed pool to memorise; `--pool N` trains on N fixed scenes instead; `--save DIR` writes each trained VLM for
+`--config.stage_b.init_from`), and is scored every `--every` steps on `--held`
 held-out scenes x 4 questions in distribution (3-5 blocks) and out of it (6-8), and on the in-distribution
 questions with a blank image ("blind": what the question's text alone answers). Prints the curve; `--out` writes it
 as JSON.
@@ -94,13 +95,10 @@ def run_setting(name, c, envs, lm_params, a):
         if last:
             break
     if a.save:
-        from emac_jax.hub._io import write_safetensors_dir
+        from emac_jax.hub import save_params
 
-        full = optim.combine(train, frozen)
-        tensors = {k: np.asarray(jax.device_get(v), np.float32)
-                   for k, v in zip(optim.param_paths(full), jax.tree.leaves(full))}
-        write_safetensors_dir(os.path.join(a.save, name.replace(":", "_")), tensors,
-                              {"setting": name, "curve_last": curve[-1]})
+        save_params(os.path.join(a.save, name.replace(":", "_")), optim.combine(train, frozen),
+                    {"setting": name, "curve_last": curve[-1]})
     return curve
 
 

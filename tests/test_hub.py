@@ -257,3 +257,26 @@ def test_tokenizer_errors(tmp_path):
     (tmp_path / "tokenizer.json").write_text("{}")
     with pytest.raises(CheckpointError, match="not a tokenizers JSON file"):
         Tokenizer.from_pretrained(tmp_path)
+
+
+# ------------------------------------------------------------------------------------ our own trees: save/load_params
+def test_save_params_round_trip_and_the_errors_of_a_bad_file(tmp_path):
+    from emac_jax.hub import load_params, save_params
+
+    tree = {"a": {"kernel": np.arange(6, dtype=np.float32).reshape(2, 3)},
+            "b": np.ones(4, ml_dtypes.bfloat16)}
+    d = save_params(tmp_path / "ok", tree, {"note": "test"})
+    assert json.loads((d / "config.json").read_text()) == {"note": "test"}
+    back = load_params(d, tree)
+    np.testing.assert_array_equal(back["a"]["kernel"], tree["a"]["kernel"])
+    assert back["b"].dtype == ml_dtypes.bfloat16  # cast back to the template's dtype
+    # a template of another shape, a tensor the template lacks, one it has no place for, a NaN: each named
+    with pytest.raises(CheckpointError, match=r"tensor 'a/kernel' .* has shape \(2, 3\); .* implies \(3, 2\)"):
+        load_params(d, {**tree, "a": {"kernel": np.zeros((3, 2), np.float32)}})
+    with pytest.raises(CheckpointError, match=r"tensor 'c' is missing from the checkpoint"):
+        load_params(d, {**tree, "c": np.zeros(1, np.float32)})
+    with pytest.raises(CheckpointError, match=r"holds 1 tensor\(s\) the parameter tree has no place for, e.g. 'b'"):
+        load_params(d, {"a": tree["a"]})
+    bad = {"a": {"kernel": np.array([[0, np.nan, 1], [np.inf, 2, 3]], np.float32)}, "b": tree["b"]}
+    with pytest.raises(CheckpointError, match=r"tensor 'a/kernel' .* holds 2 non-finite value\(s\)"):
+        load_params(save_params(tmp_path / "nan", bad), tree)

@@ -24,6 +24,8 @@ BAD = [
     ("--config.model.vision=huge", r"config.model.vision='huge': must be one of tiny, small, paper"),
     ("--config.stage_c.trainable=everything", r"config.stage_c.trainable='everything': must be one of projection"),
     ("--config.emac.num_envs=100000000", r"the run needs about .* GiB .* more than this machine's"),
+    ("--config.stage_b.init_from=/no/such/vlm", r"config.stage_b.init_from='/no/such/vlm': must be a folder that "
+                                                r"hub.save_params wrote"),
 ]
 
 

@@ -241,24 +241,32 @@ def vqa_tuning(config, envs: Envs, models: Models, params, workdir):
 
 
 def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tuple[Any, dict]:
-    """Stage B (captions, then VQA pairs) and stage C (behaviour cloning): pi_ref, with the stage-A LM inside."""
+    """Stage B (captions, then VQA pairs) and stage C (behaviour cloning): pi_ref, with the stage-A LM inside.
+    `config.stage_b.init_from` (a folder of `hub.save_params`, e.g. `experiments/vqa_probe.py --save`): the whole
+    VLM, its LM included, read from there (checked leaf by leaf against this config's VLM) in place of stage B."""
     _, params = init_vlm(models.vlm_config, jax.random.key(config.seed + 3))
     params = stages.with_lm_params(params, lm_params)
     b, c = config.stage_b, config.stage_c
     root = pathlib.Path(workdir) / "stages"
-    models.ahead.wait(rollout_job(b.num_envs, b.num_steps))
-    sb = stages.build_stage_b(envs.train, models.vlm, params, envs.spec,
-                              stages.stage_b_config(steps=b.steps, batch_size=b.batch_size, num_envs=b.num_envs,
-                                                    num_steps=b.num_steps, learning_rate=b.learning_rate,
-                                                    warmup_steps=b.steps // 10, seed=config.seed), root)
-    params, vqa_metrics = vqa_tuning(config, envs, models, sb.params, workdir)
+    if b.get("init_from", ""):  # a trained VLM (vision side, projection and its LM) in place of stage B
+        from emac_jax.hub import load_params
+
+        params, sb_metrics, vqa_metrics = load_params(b.init_from, params), {}, {}
+    else:
+        models.ahead.wait(rollout_job(b.num_envs, b.num_steps))
+        sb = stages.build_stage_b(envs.train, models.vlm, params, envs.spec,
+                                  stages.stage_b_config(steps=b.steps, batch_size=b.batch_size, num_envs=b.num_envs,
+                                                        num_steps=b.num_steps, learning_rate=b.learning_rate,
+                                                        warmup_steps=b.steps // 10, seed=config.seed), root)
+        params, vqa_metrics = vqa_tuning(config, envs, models, sb.params, workdir)
+        sb_metrics = sb.metrics
     models.ahead.wait(rollout_job(c.num_envs, c.num_steps))
     sc = stages.build_stage_c(envs.train, models.vlm, params, envs.spec,
                               stages.stage_c_config(steps=c.steps, batch_size=c.batch_size, num_envs=c.num_envs,
                                                     num_steps=c.num_steps, learning_rate=c.learning_rate,
                                                     trainable=c.trainable, warmup_steps=c.steps // 10,
                                                     seed=config.seed), root)
-    metrics = {"caption_loss": sb.metrics.get("caption_loss"), "vqa_loss": vqa_metrics.get("loss"),
+    metrics = {"caption_loss": sb_metrics.get("caption_loss"), "vqa_loss": vqa_metrics.get("loss"),
                "demo_logprob_start": sc.metrics.get("demo_logprob_start"),
                "demo_logprob": sc.metrics.get("demo_logprob")}
     return sc.params, metrics

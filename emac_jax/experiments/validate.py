@@ -92,6 +92,10 @@ def check_experiment(config) -> None:
     for key, v in flat_items({k: v for k, v in config.items() if k != "emac"}):
         _check_value(key, key.rsplit(".", 1)[-1], v)
     _check_objects(config.env)
+    init_from = config.get("stage_b", {}).get("init_from", "")
+    if init_from and not (pathlib.Path(init_from) / "config.json").is_file():
+        raise _bad("stage_b.init_from", init_from, "must be a folder that hub.save_params wrote (config.json + "
+                                                   "model.safetensors), or \"\" to run stage B")
     model = config.get("model", {})
     if model.get("vision") not in PRESETS:
         raise _bad("model.vision", model.get("vision"), f"must be one of {', '.join(PRESETS)}")

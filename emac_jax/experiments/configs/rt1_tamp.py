@@ -61,7 +61,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                num_envs=64 if big else 8, num_steps=6, learning_rate=1e-3,
                                                vqa_fresh=True, vqa_batch_size=256 if big else 16,
                                                vqa_scenes=512 if big else 32, vqa_per_scene=4,
-                                               vqa_steps=20000 if big else 60))
+                                               vqa_steps=20000 if big else 60,
+                                               # a folder of hub.save_params: the whole VLM (its LM too) read from
+                                               # there in place of stage B ("": stage B runs)
+                                               init_from=""))
     # Stage C: behaviour cloning on expert demonstrations (pi_ref).
     c.stage_c = ml_collections.ConfigDict(dict(steps=1000 if big else 100, batch_size=64 if big else 16,
                                                num_envs=64 if big else 8, num_steps=6, learning_rate=1e-3,

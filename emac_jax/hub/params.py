@@ -1,0 +1,54 @@
+"""emac_jax's own parameter trees as safetensors directories (one tensor per leaf, named by its `/`-joined path).
+
+    save_params("runs/vlm", params, {"model": config_to_dict(vlm_config)})      # config.json + model.safetensors
+    params = load_params("runs/vlm", template)          # template: the tree to fill (e.g. init_vlm(cfg, key)[1])
+
+`load_params` checks the file against the template before anything runs: every leaf present with the template's
+shape, no tensor left over, every value finite; each failure raises `CheckpointError` naming the tensor (and the
+file). Values are cast to the template leaf's dtype.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import numpy as np
+
+from emac_jax.hub._io import CheckpointError, SafetensorsDir, write_safetensors_dir
+
+__all__ = ["save_params", "load_params"]
+
+
+def _leaves(tree) -> list[tuple[str, Any]]:
+    from emac_jax.optim import path_name
+
+    return [(path_name(p), x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+def save_params(path: str | os.PathLike, params, config: dict | None = None, *, dtype=np.float32):
+    """Writes `params` (any pytree of arrays) to `path` as config.json (`config`, default {}) + model.safetensors,
+    each leaf cast to `dtype` (default float32; None keeps each leaf's own). Returns the directory."""
+    tensors = {name: np.asarray(jax.device_get(x), dtype) if dtype is not None else np.asarray(jax.device_get(x))
+               for name, x in _leaves(params)}
+    return write_safetensors_dir(path, tensors, config or {})
+
+
+def load_params(path: str | os.PathLike, template):
+    """The tree of `template` filled from the safetensors directory `path` (see the module's checks)."""
+    ckpt = SafetensorsDir(path)
+    names = _leaves(template)
+    values = []
+    for name, leaf in names:
+        x = ckpt.get(name, np.shape(leaf), what="the parameter tree being loaded")
+        if np.issubdtype(x.dtype, np.floating) and not np.isfinite(x).all():
+            bad = int(np.size(x) - np.isfinite(x).sum())
+            raise CheckpointError(f"tensor {name!r} in {ckpt.path} holds {bad} non-finite value(s) (NaN or inf): the "
+                                  "weights are damaged or come from a diverged run; write them again.")
+        values.append(np.asarray(x, dtype=getattr(leaf, "dtype", x.dtype)))
+    extra = ckpt.unused()
+    if extra:
+        raise CheckpointError(f"{ckpt.path} holds {len(extra)} tensor(s) the parameter tree has no place for, e.g. "
+                              f"{extra[0]!r}: the weights are of another model config (compare its config.json).")
+    return jax.tree.unflatten(jax.tree.structure(template), values)
