@@ -183,3 +183,37 @@ def test_bc_step_donated_equals_undonated_and_does_not_retrace(setup, demos):
     assert jstep._cache_size() == 1 and int(s_jit.step) == 3
     with pytest.raises(ValueError, match="matches no parameter"):
         init(params, "^nothing/")
+
+
+def test_stage_c_with_extra_sequences_trains_on_both_and_keys_its_cache(setup, demos, tmp_path):
+    """`extra` sequences (here: the demonstrations' own prompts cut to 5 tokens, the last 3 scored) join
+    every minibatch, right-padded to one length; the stage's cache tells runs with and without them apart."""
+    env, model, params, spec = setup
+    short = jax.vmap(lambda o, h, hl, t, n: P.bc_example(spec, o, h, hl, t, n))(
+        demos.obs, demos.history, demos.history_len, demos.expert_tokens, demos.expert_len)
+    short = jax.tree.map(lambda x: x[:3], short)
+    scored = jnp.broadcast_to(jnp.arange(5) >= 2, (3, 5))  # 3 scored tokens each
+    short = P.SequenceExample(image=short.image, tokens=short.tokens[:, :5], attention=jnp.ones((3, 5), bool),
+                              response=scored)
+    both = S.concat_examples(short, short)
+    assert both.tokens.shape == (6, 5)
+    long = jax.tree.map(lambda x: x[:2], jax.vmap(lambda o, h, hl, t, n: P.bc_example(spec, o, h, hl, t, n))(
+        demos.obs, demos.history, demos.history_len, demos.expert_tokens, demos.expert_len))
+    mixed = S.concat_examples(long, short)
+    t = long.tokens.shape[1]
+    assert mixed.tokens.shape == (5, t) and not np.asarray(mixed.attention)[2:, 5:].any()
+    np.testing.assert_array_equal(np.asarray(mixed.tokens)[2:, :5], np.asarray(short.tokens))
+    seen = []
+
+    def extra(key):
+        seen.append(key)
+        return short, jnp.ones((3,), bool)
+
+    cfg = _cfg(S.stage_c_config, steps=3)
+    res = S.build_stage_c(env, model, params, spec, cfg, tmp_path, progress=False, demos=demos, extra=extra,
+                          extra_id="short")
+    plain = S.build_stage_c(env, model, params, spec, cfg, tmp_path, progress=False, demos=demos)
+    assert seen and not res.loaded and not plain.loaded and res.directory != plain.directory
+    assert res.metrics["tokens"] == plain.metrics["tokens"] + 9  # the extra sequences' tokens count in the loss
+    with pytest.raises(ValueError, match="pass `extra` and `extra_id`"):
+        S.build_stage_c(env, model, params, spec, cfg, tmp_path, progress=False, demos=demos, extra=extra)

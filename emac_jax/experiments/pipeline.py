@@ -261,11 +261,20 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tupl
         params, vqa_metrics = vqa_tuning(config, envs, models, sb.params, workdir)
         sb_metrics = sb.metrics
     models.ahead.wait(rollout_job(c.num_envs, c.num_steps))
+    extra, extra_id = None, None
+    if c.get("vqa_replay", 0) and vqa_families(config):  # VQA answers on fresh scenes beside the demonstrations
+        scenes = max(1, c.vqa_replay // b.vqa_per_scene)
+        space, senv = envs.world.space, envs.train
+
+        def extra(key):
+            return vqa.vqa_examples(space, vqa.vqa_batch(senv, key, scenes, b.vqa_per_scene))
+
+        extra_id = ["vqa fresh", scenes, b.vqa_per_scene]
     sc = stages.build_stage_c(envs.train, models.vlm, params, envs.spec,
                               stages.stage_c_config(steps=c.steps, batch_size=c.batch_size, num_envs=c.num_envs,
                                                     num_steps=c.num_steps, learning_rate=c.learning_rate,
                                                     trainable=c.trainable, warmup_steps=c.steps // 10,
-                                                    seed=config.seed), root)
+                                                    seed=config.seed), root, extra=extra, extra_id=extra_id)
     metrics = {"caption_loss": sb_metrics.get("caption_loss"), "vqa_loss": vqa_metrics.get("loss"),
                "demo_logprob_start": sc.metrics.get("demo_logprob_start"),
                "demo_logprob": sc.metrics.get("demo_logprob")}

@@ -177,16 +177,32 @@ def make_caption_step(model: VLM, space: TokenSpace, tx, *, batch_size: int, cap
     return make_step(model, tx, example_fn)
 
 
-def make_bc_step(model: VLM, spec: pol.PolicySpec, tx, *, batch_size: int):
-    """Stage C's `(init, step)`; `data` = a flat `Trajectory` of demos, minibatches drawn among its live steps."""
+def concat_examples(a: pol.SequenceExample, b: pol.SequenceExample) -> pol.SequenceExample:
+    """Two batches of sequences as one ([Ba + Bb]), the shorter right-padded to the longer's length (the images must
+    have one size)."""
+    t = max(a.tokens.shape[1], b.tokens.shape[1])
+    pad = lambda x: jnp.pad(x, ((0, 0), (0, t - x.shape[1])))  # noqa: E731
+    return pol.SequenceExample(image=jnp.concatenate([a.image, b.image]),
+                               **{f: jnp.concatenate([pad(getattr(a, f)), pad(getattr(b, f))])
+                                  for f in ("tokens", "attention", "response")})
+
+
+def make_bc_step(model: VLM, spec: pol.PolicySpec, tx, *, batch_size: int, extra=None):
+    """Stage C's `(init, step)`; `data` = a flat `Trajectory` of demos, minibatches drawn among its live steps.
+    `extra(key) -> (SequenceExample [E], valid bool[E])`: more sequences in every minibatch (e.g. VQA answers on fresh
+    scenes, so that cloning on the projection keeps what stage B taught it: `pipeline.build_vision`)."""
 
     def example_fn(data: Trajectory, key):
+        k_demo, k_extra = jax.random.split(key)
         p = data.live.astype(jnp.float32)
-        idx = jax.random.choice(key, p.shape[0], (batch_size,), p=p / jnp.maximum(p.sum(), 1.0))
+        idx = jax.random.choice(k_demo, p.shape[0], (batch_size,), p=p / jnp.maximum(p.sum(), 1.0))
         d = jax.tree.map(lambda x: x[idx], data)
         ex = jax.vmap(lambda o, h, hl, t, n: pol.bc_example(spec, o, h, hl, t, n))(
             d.obs, d.history, d.history_len, d.expert_tokens, d.expert_len)
-        return ex, d.live
+        if extra is None:
+            return ex, d.live
+        more, ok = extra(k_extra)
+        return concat_examples(ex, more), jnp.concatenate([d.live.astype(bool), ok.astype(bool)])
 
     return make_step(model, tx, example_fn)
 
@@ -273,22 +289,28 @@ def build_stage_b(env, model: VLM, params, spec: pol.PolicySpec, config=None, wo
 
 
 def build_stage_c(env, model: VLM, params, spec: pol.PolicySpec, config=None, workdir="runs/stages", *,
-                  progress: bool = True, evaluate: bool = False, demos: Trajectory | None = None) -> StageResult:
+                  progress: bool = True, evaluate: bool = False, demos: Trajectory | None = None,
+                  extra=None, extra_id=None) -> StageResult:
     """Stage C (behaviour cloning on expert demonstrations) from `params` (stage B's); the result is pi_ref.
 
     `metrics`: `demo_logprob_start` / `demo_logprob` (mean per-token log-likelihood of the expert's actions on the
     demos), with `evaluate=True` also `success_start` / `success` (`evaluate_policy`, greedy, `num_envs` fresh
     episodes of `num_steps`), and the last step's training metrics. `demos`: a flat `Trajectory` from
-    `collect_demos` to use instead of collecting them (as for stage B's `data`)."""
+    `collect_demos` to use instead of collecting them (as for stage B's `data`). `extra`: `make_bc_step`'s, with
+    `extra_id` (any JSON value) naming it in the stage's cache key."""
     cfg = config or stage_c_config()
     _check_config("stage_c_config", cfg)
     if demos is None:
         demos = collect_demos(env, model, spec, params, jax.random.key(cfg.seed), num_envs=cfg.num_envs,
                               num_steps=cfg.num_steps)
     tx = _optimizer(cfg)
-    init, step = make_bc_step(model, spec, tx, batch_size=cfg.batch_size)
+    if (extra is None) != (extra_id is None):
+        raise ValueError("build_stage_c: pass `extra` and `extra_id` (its name in the cache key) together.")
+    init, step = make_bc_step(model, spec, tx, batch_size=cfg.batch_size, extra=extra)
     parts = {"model": config_to_dict(model.config), "spec": config_to_dict(spec),
              "env": config_to_dict(env.fingerprint()), "params": params_fingerprint(params)}
+    if extra is not None:
+        parts["extra"] = extra_id
     lp = lambda p: demo_logprob(model, spec, p, demos)  # noqa: E731
     metrics0 = {"demo_logprob_start": float(lp(params))}
     ev = functools.partial(evaluate_policy, env, model, spec, key=jax.random.key(cfg.seed + 7),

@@ -68,7 +68,11 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # Stage C: behaviour cloning on expert demonstrations (pi_ref).
     c.stage_c = ml_collections.ConfigDict(dict(steps=1000 if big else 100, batch_size=64 if big else 16,
                                                num_envs=64 if big else 8, num_steps=6, learning_rate=1e-3,
-                                               trainable="projection"))
+                                               trainable="projection",
+                                               # VQA answers on fresh scenes in every minibatch beside the
+                                               # demonstrations (0: none), so that cloning on the projection keeps
+                                               # stage B's answers (results/vqa.md)
+                                               vqa_replay=0))
     # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys.
     c.emac = ml_collections.ConfigDict(dict(
         iterations=10 if big else 3, num_envs=64 if big else 4, epochs=2, batch_size=64 if big else 16,
