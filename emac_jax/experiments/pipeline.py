@@ -265,10 +265,7 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tupl
     if c.get("vqa_replay", 0) and vqa_families(config):  # VQA answers on fresh scenes beside the demonstrations
         scenes = max(1, c.vqa_replay // b.vqa_per_scene)
         space, senv = envs.world.space, envs.train
-
-        def extra(key):
-            return vqa.vqa_examples(space, vqa.vqa_batch(senv, key, scenes, b.vqa_per_scene))
-
+        extra = lambda key: vqa.vqa_examples(space, vqa.vqa_batch(senv, key, scenes, b.vqa_per_scene))  # noqa: E731
         extra_id = ["vqa fresh", scenes, b.vqa_per_scene]
     sc = stages.build_stage_c(envs.train, models.vlm, params, envs.spec,
                               stages.stage_c_config(steps=c.steps, batch_size=c.batch_size, num_envs=c.num_envs,
