@@ -280,3 +280,17 @@ def test_save_params_round_trip_and_the_errors_of_a_bad_file(tmp_path):
     bad = {"a": {"kernel": np.array([[0, np.nan, 1], [np.inf, 2, 3]], np.float32)}, "b": tree["b"]}
     with pytest.raises(CheckpointError, match=r"tensor 'a/kernel' .* holds 2 non-finite value\(s\)"):
         load_params(save_params(tmp_path / "nan", bad), tree)
+
+
+def test_llama_with_a_nan_or_values_its_dtype_cannot_hold_is_refused_naming_the_parameter(tmp_path, lm_params):
+    bad = jax.tree.map(np.array, lm_params)
+    bad["layers"]["mlp"]["down_proj"]["kernel"][1, 0, 0] = np.nan
+    save_llama(tmp_path / "nan", LM, bad)
+    with pytest.raises(CheckpointError, match=r"parameter 'layers/mlp/down_proj/kernel' holds NaN or inf"):
+        load_llama(tmp_path / "nan", device_put=False)
+    big = jax.tree.map(np.array, lm_params)
+    big["norm"]["weight"][0] = 1e6  # finite in float32, beyond float16's 65,504
+    save_llama(tmp_path / "big", LM, big)
+    with pytest.raises(CheckpointError, match=r"parameter 'norm/weight' overflows float16 .* 1e\+06"):
+        load_llama(tmp_path / "big", param_dtype="float16", device_put=False)
+    assert load_llama(tmp_path / "big", device_put=False)[1]["norm"]["weight"][0] == 1e6  # float32 holds it

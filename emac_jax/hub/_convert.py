@@ -69,9 +69,27 @@ def check_shape(x: np.ndarray, shape: tuple[int, ...], path: tuple[str, ...], wh
 
 
 def finish(tree: dict, dtype: str, device_put: bool):
-    """Cast every leaf to `dtype`; optionally move the tree to JAX's default device."""
+    """Cast every leaf to `dtype`, refusing non-finite values (a CheckpointError naming the parameter: NaN or inf
+    in the file, or values the cast overflows); optionally move the tree to JAX's default device."""
     import jax
 
+    from emac_jax.optim import path_name
+
     dt = np_dtype(dtype)
-    tree = jax.tree.map(lambda x: np.asarray(x).astype(dt, copy=False), tree)
+
+    def cast(path, x):
+        x = np.asarray(x)
+        y = x.astype(dt, copy=False)
+        if "float" in y.dtype.name:
+            if not np.isfinite(y).all():
+                name = path_name(path)
+                if not np.isfinite(x.astype(np.float32)).all():
+                    raise CheckpointError(f"parameter {name!r} holds NaN or inf in the checkpoint: the weights are "
+                                          "damaged or come from a diverged run.")
+                raise CheckpointError(f"parameter {name!r} overflows {dtype} (largest |value| "
+                                      f"{float(np.abs(x.astype(np.float32)).max()):.3g}); load with "
+                                      "dtype='float32' or 'bfloat16'.")
+        return y
+
+    tree = jax.tree_util.tree_map_with_path(cast, tree)
     return jax.device_put(tree) if device_put else tree
