@@ -193,6 +193,16 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
     return params, {"corpus_rows": len(corpus), "stage_a_s": round(time.perf_counter() - t0, 1)}
 
 
+def fresh_vqa(envs: Envs, answers: int, per_scene: int):
+    """`(draw(key) -> (SequenceExample [S * per_scene], valid), ["fresh", S, per_scene])`: VQA answers on S =
+    `answers // per_scene` (at least 1) new in-distribution scenes per call (jittable; the list names it in a
+    stage's cache key)."""
+    scenes = max(1, answers // per_scene)
+    space, senv = envs.world.space, envs.train
+    return (lambda key: vqa.vqa_examples(space, vqa.vqa_batch(senv, key, scenes, per_scene)),
+            ["fresh", scenes, per_scene])
+
+
 def vqa_tuning(config, envs: Envs, models: Models, params, workdir):
     """Embodied-VQA question-answer pairs (labels from physics) through the frozen LM, vision side trainable (none
     for a domain without questions: `params` unchanged).
@@ -207,13 +217,9 @@ def vqa_tuning(config, envs: Envs, models: Models, params, workdir):
     fresh = bool(b.get("vqa_fresh", False))
     space, senv = envs.world.space, envs.train
     if fresh:
-        scenes = max(1, b.get("vqa_batch_size", b.batch_size) // b.vqa_per_scene)
-        data = None
-
-        def example_fn(_, key):
-            return vqa.vqa_examples(space, vqa.vqa_batch(senv, key, scenes, b.vqa_per_scene))
-
-        pool = ["fresh", scenes, b.vqa_per_scene]
+        draw, pool = fresh_vqa(envs, b.get("vqa_batch_size", b.batch_size), b.vqa_per_scene)
+        scenes, data = pool[1], None
+        example_fn = lambda _, key: draw(key)  # noqa: E731
     else:
         models.ahead.wait(vqa_job("id", b.vqa_scenes, b.vqa_per_scene))
         data = vqa.vqa_examples(space, vqa.vqa_dataset(senv, jax.random.key(config.seed + 21), b.vqa_scenes,
@@ -263,10 +269,8 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tupl
     models.ahead.wait(rollout_job(c.num_envs, c.num_steps))
     extra, extra_id = None, None
     if c.get("vqa_replay", 0) and vqa_families(config):  # VQA answers on fresh scenes beside the demonstrations
-        scenes = max(1, c.vqa_replay // b.vqa_per_scene)
-        space, senv = envs.world.space, envs.train
-        extra = lambda key: vqa.vqa_examples(space, vqa.vqa_batch(senv, key, scenes, b.vqa_per_scene))  # noqa: E731
-        extra_id = ["vqa fresh", scenes, b.vqa_per_scene]
+        extra, (_, scenes, per_scene) = fresh_vqa(envs, c.vqa_replay, b.vqa_per_scene)
+        extra_id = ["vqa fresh", scenes, per_scene]
     sc = stages.build_stage_c(envs.train, models.vlm, params, envs.spec,
                               stages.stage_c_config(steps=c.steps, batch_size=c.batch_size, num_envs=c.num_envs,
                                                     num_steps=c.num_steps, learning_rate=c.learning_rate,

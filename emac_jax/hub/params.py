@@ -22,16 +22,15 @@ __all__ = ["save_params", "load_params"]
 
 
 def _leaves(tree) -> list[tuple[str, Any]]:
-    from emac_jax.optim import path_name
+    from emac_jax.optim import param_paths
 
-    return [(path_name(p), x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]]
+    return list(zip(param_paths(tree), jax.tree.leaves(tree)))
 
 
 def save_params(path: str | os.PathLike, params, config: dict | None = None, *, dtype=np.float32):
     """Writes `params` (any pytree of arrays) to `path` as config.json (`config`, default {}) + model.safetensors,
     each leaf cast to `dtype` (default float32; None keeps each leaf's own). Returns the directory."""
-    tensors = {name: np.asarray(jax.device_get(x), dtype) if dtype is not None else np.asarray(jax.device_get(x))
-               for name, x in _leaves(params)}
+    tensors = {name: np.asarray(jax.device_get(x), dtype) for name, x in _leaves(params)}  # dtype None: the leaf's
     return write_safetensors_dir(path, tensors, config or {})
 
 
