@@ -27,7 +27,7 @@ from emac_jax.experiments.validate import check_experiment, check_workdir
 from emac_jax.nn import init_vlm
 from emac_jax.train import rollout as ro
 from emac_jax.train import stages
-from emac_jax.train.checkpoint import config_to_dict
+from emac_jax.train.checkpoint import Checkpointer, CheckpointDamagedError, config_to_dict
 from emac_jax.train.emac import validate_config
 
 def check_config(config, check=None) -> None:
@@ -53,7 +53,8 @@ def check_domain(name: str, config, domain: str) -> None:
 def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
     """Validates `config` (and every config in `check`, e.g. a sweep's groups: all before anything compiles), turns
     on the compilation cache and writes `workdir/config.json` (refusing `--resume` into a run made with another
-    config). Returns the config as a dict."""
+    config; with `--resume`, checking the EMAC+ runs' checkpoints first: `check_checkpoints`). Returns the config as
+    a dict."""
     import json
 
     check_config(config, check)
@@ -70,9 +71,28 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
                          differing_keys(config, json.loads(saved.read_text())))
         raise ValueError(f"{workdir} was run with another config ({saved}: {diff}); resume with the run's own config "
                          "(the command line's --resume loads it) or pick a new --workdir.")
+    if resume:
+        check_checkpoints(name, workdir)
     saved.write_text(json.dumps(cfg_dict, indent=1) + "\n")
     print(f"{name}: preset {config.preset}, devices {jax.devices()}, run directory {workdir}", flush=True)
     return cfg_dict
+
+
+def check_checkpoints(name: str, workdir) -> None:
+    """On `--resume`, before any stage is built: every EMAC+ run in `workdir` (`cli.held_runs`) has an intact step to
+    continue from. A damaged newer step is skipped with a warning and moved aside (`Checkpointer.latest_step`), so
+    the run then resumes from the step before it; a run with no intact step raises `CheckpointDamagedError` naming
+    it and the fix. (Found only at its restore, after the stages, this cost minutes of rebuilding first.) The cached
+    stages' checkpoints are checked when each stage loads (`stages.run_stage`), which rebuilds a damaged one."""
+    from emac_jax.experiments.cli import held_runs
+
+    for run in held_runs(workdir):
+        try:
+            with Checkpointer(run / "checkpoints") as ckpt:
+                ckpt.latest_step()
+        except CheckpointDamagedError as e:
+            raise CheckpointDamagedError(f"{name}: {e} For this experiment: --overwrite in place of --resume starts "
+                                         "its EMAC+ runs again, keeping the cached stages.") from None
 
 
 def build_pipeline(config, workdir):

@@ -10,12 +10,19 @@ Saves are atomic (orbax writes a temporary directory and renames it when complet
 save resumes from the last complete step. `restore` checks that the saved config matches the running one and
 that the saved tree matches `abstract_state` (its leaves and their shapes, from orbax's metadata, before any array
 is read), and says what differs otherwise: the config key, or the first missing, extra or reshaped leaf.
+
+A step whose files were damaged after the save (truncated, deleted or overwritten: a full disk, a bad copy) is found
+before anything is read or built: `latest_step` checks the newest step's files (`Checkpointer.damage`: metadata
+only, kilobytes whatever the state's size) and, when they are damaged, skips to the newest intact step with a
+warning (`logging`, WARNING) naming the step skipped and its directory, and moves the damaged step aside to
+`<step>.damaged`, so the resumed run saves that step again. With no intact step it raises `CheckpointDamagedError`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import pathlib
 from typing import Any
 
@@ -25,11 +32,19 @@ import orbax.checkpoint as ocp
 
 from emac_jax import optim
 
-__all__ = ["Checkpointer", "CheckpointMismatchError", "cache_key", "config_to_dict", "params_fingerprint"]
+__all__ = ["Checkpointer", "CheckpointDamagedError", "CheckpointMismatchError", "cache_key", "config_to_dict",
+           "move_aside", "params_fingerprint"]
+
+log = logging.getLogger(__name__)
 
 
 class CheckpointMismatchError(ValueError):
     """A checkpoint that does not fit the running code or config."""
+
+
+class CheckpointDamagedError(ValueError):
+    """A checkpoint whose files cannot be read back (truncated, missing or overwritten), where no intact step is
+    left to fall back to, or whose array data fail to read though its metadata is intact."""
 
 
 def config_to_dict(config: Any) -> Any:
@@ -67,12 +82,64 @@ class Checkpointer:
                                                enable_async_checkpointing=False, cleanup_tmp_directories=True)
         handlers = {"state": ocp.StandardCheckpointHandler(), "config": ocp.JsonCheckpointHandler()}
         self._manager = ocp.CheckpointManager(self.directory, options=options, item_handlers=handlers)
+        self._intact: set[int] = set()  # steps found intact (or saved) by this Checkpointer: not checked again
 
     def latest_step(self) -> int | None:
-        return self._manager.latest_step()
+        """The newest step whose files are intact (`damage`), or None when no step is saved.
+
+        Newer damaged steps are skipped, each with a warning naming it and its directory, and moved aside to
+        `<step>.damaged` (orbax then no longer lists them, so the resumed run can save those steps again; the files
+        stay there for inspection). Raises `CheckpointDamagedError` when steps are saved and none is intact."""
+        steps = sorted(self._manager.all_steps(), reverse=True)
+        if not steps:
+            return None
+        damaged = []
+        for step in steps:
+            problem = self.damage(step)
+            if problem is None:
+                break
+            damaged.append((step, problem))
+        else:
+            found = "; ".join(f"step {s}: {why}" for s, why in damaged)
+            raise CheckpointDamagedError(
+                f"every checkpoint in {self.directory} is damaged ({found}). Delete {self.directory} to start this "
+                "run again, or start it without --resume in a new run directory.")
+        for bad, problem in damaged:
+            aside = move_aside(self.directory / str(bad))
+            log.warning("checkpoint step %d in %s is damaged (%s): skipped it, resuming from step %d; its files "
+                        "were moved to %s", bad, self.directory, problem, step, aside)
+        if damaged:
+            self._manager.reload()
+        return step
 
     def all_steps(self) -> list[int]:
+        """Every saved step, intact or not (`latest_step` skips damaged ones)."""
         return list(self._manager.all_steps())
+
+    def damage(self, step: int) -> str | None:
+        """What is wrong with the files of saved step `step` (naming the file), or None when they are intact.
+
+        Cheap, whatever the state's size: reads the step's metadata (orbax's `_CHECKPOINT_METADATA`, the state's
+        `_METADATA`, `_sharding` and `array_metadatas/`, the saved config when this Checkpointer compares one or the
+        step has one), the manifest and B+tree nodes of the state's OCDBT database (tensorstore checks their
+        checksums) and the first 4 bytes of each zstd-compressed array chunk, and checks that every chunk lies
+        within its file. Array data overwritten past a chunk's first bytes is not seen here: zarr chunks carry no
+        checksum, so such a chunk either fails to decode in `restore` (`CheckpointDamagedError`) or, where zstd
+        stored the bytes raw, restores changed."""
+        if step in self._intact:
+            return None
+        path = self.directory / str(step)
+        problem = _step_damage(path, with_config=self.config is not None)
+        if problem is None:
+            try:  # orbax's own reading of the metadata (what `restore` reads first)
+                _ = self._manager.item_metadata(step)["state"].tree
+                if (path / "config").exists():
+                    self._manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+            except Exception as e:  # noqa: BLE001 - orbax and tensorstore raise many kinds; any is damage here
+                problem = f"orbax cannot read its metadata: {_short(e)}"
+        if problem is None:
+            self._intact.add(step)
+        return problem
 
     def save(self, step: int, state: Any, *, force: bool = True) -> None:
         """Writes `state` (device arrays are fetched) and the config as step `step`, atomically."""
@@ -81,17 +148,27 @@ class Checkpointer:
             args["config"] = ocp.args.JsonSave(self.config)
         self._manager.save(step, args=ocp.args.Composite(**args), force=force)
         self._manager.wait_until_finished()
+        self._intact.add(step)
 
     def restore(self, abstract_state: Any, step: int | None = None) -> Any:
-        """The state at `step` (default: the latest complete one) shaped like `abstract_state`, or None if absent.
+        """The state at `step` (default: `latest_step()`, the newest intact one) shaped like `abstract_state`, or None
+        if no step is saved.
 
-        Raises `CheckpointMismatchError` when the saved config differs from this run's, or the saved tree does not
-        fit `abstract_state` (e.g. another preset, or a checkpoint of another stage).
-        """
-        step = self.latest_step() if step is None else step
+        Raises `CheckpointMismatchError` when the saved config differs from this run's (naming the key and both
+        values), or the saved tree does not fit `abstract_state` (e.g. another preset, or a checkpoint of another
+        stage); `CheckpointDamagedError` when no step is intact, `step` is given and damaged, or the step's array
+        data fail to read though its metadata is intact. That last case does not fall back to an earlier step: the
+        caller (the host loop) has already taken `latest_step()` as the iteration it continues from; the message says
+        which step to move away so that the next resume starts from the one before it."""
         if step is None:
-            return None
+            step = self.latest_step()
+            if step is None:
+                return None
         path = self.directory / str(step)
+        problem = self.damage(step)
+        if problem is not None:
+            raise CheckpointDamagedError(f"checkpoint {path} is damaged ({problem}); restore another step "
+                                         f"(saved: {self.all_steps()}), or delete {path}.")
         if self.config is not None:
             saved = self._manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
             if saved != self.config:
@@ -101,14 +178,17 @@ class Checkpointer:
                     "pass the config it was written with.")
         abstract = jax.tree.map(lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else jax.ShapeDtypeStruct(
             np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype), abstract_state)
-        misfit = f"checkpoint {path} does not fit the expected state"
         problem = _tree_mismatch(abstract, self._saved_tree(step))
         if problem:  # checked first: an orbax restore that fails part-way leaves its other reads dangling
-            raise CheckpointMismatchError(f"{misfit}: {problem}")
+            raise CheckpointMismatchError(f"checkpoint {path} does not fit the expected state: {problem}")
         try:
             restored = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-        except (ValueError, KeyError, TypeError) as e:
-            raise CheckpointMismatchError(f"{misfit}: {e}") from e
+        except Exception as e:  # noqa: BLE001 - the tree fits (checked above): what fails now is reading the data
+            earlier = [s for s in self.all_steps() if s < step]
+            then = f"the next resume starts from step {earlier[-1]}" if earlier else "no earlier step is saved"
+            raise CheckpointDamagedError(
+                f"checkpoint {path} fits the expected state but its array data do not read back ({_short(e)}). Move "
+                f"or delete {path} ({then}), or start without --resume in a new run directory.") from e
         return jax.tree.map(_placed_like, abstract_state, restored["state"])
 
     def _saved_tree(self, step: int) -> Any:
@@ -126,6 +206,121 @@ class Checkpointer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def move_aside(path) -> pathlib.Path:
+    """Renames the damaged file or directory `path` to `<path>.damaged` (`.damaged-<n>` when that is taken), out of
+    the way of orbax (which lists only steps named by their number) but kept for inspection; returns the new path."""
+    path = pathlib.Path(path)
+    aside, n = path.with_name(f"{path.name}.damaged"), 1
+    while aside.exists():
+        aside, n = path.with_name(f"{path.name}.damaged-{n}"), n + 1
+    path.rename(aside)
+    return aside
+
+
+# -------------------------------------------------------------------------------------------- damage checks
+_ZSTD_FRAME = b"\x28\xb5\x2f\xfd"  # the magic number every zstd frame starts with (RFC 8878, 3.1.1)
+
+
+def _short(e: BaseException, limit: int = 300) -> str:
+    """An exception as one line of at most `limit` characters (tensorstore's messages run to pages)."""
+    text = " ".join(f"{type(e).__name__}: {e}".split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _json_damage(path: pathlib.Path) -> str | None:
+    """Why the JSON file `path` does not read back (missing, empty, not UTF-8 or not JSON), or None."""
+    try:
+        json.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        return f"{path} is missing"
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        return f"{path} does not read as JSON ({_short(e)})"
+    return None
+
+
+def _step_damage(path: pathlib.Path, *, with_config: bool) -> str | None:
+    """What is wrong with the files of one orbax step directory `path` (items `state`, and `config` when
+    `with_config` or present), or None. See `Checkpointer.damage`."""
+    meta = path / "_CHECKPOINT_METADATA"  # orbax's step metadata; steps of older orbax versions lack it
+    if meta.exists() and (problem := _json_damage(meta)):
+        return problem
+    if with_config or (path / "config").exists():
+        if problem := _json_damage(path / "config" / "metadata"):
+            return problem
+    state = path / "state"
+    if not state.is_dir():
+        return f"{state} is missing"
+    # the tree's metadata, and (when orbax wrote them) the arrays' shardings and per-process array metadata
+    extra = [state / "_sharding"] if (state / "_sharding").exists() else []
+    if (state / "array_metadatas").is_dir():
+        extra += sorted((state / "array_metadatas").iterdir())
+    for file in [state / "_METADATA", *extra]:
+        if problem := _json_damage(file):
+            return problem
+    layout = json.loads((state / "_METADATA").read_text())
+    if isinstance(layout, dict) and layout.get("use_ocdbt", (state / "manifest.ocdbt").exists()):
+        return _ocdbt_damage(state, zarr2=not layout.get("use_zarr3", False))
+    return None
+
+
+def _ocdbt_damage(item: pathlib.Path, *, zarr2: bool) -> str | None:
+    """What is wrong with the OCDBT database in `item` (where orbax keeps the arrays), or None: its manifest or a
+    B+tree node that does not decode, a value whose file is missing or ends before the value does, or (`zarr2`) a
+    chunk of a zstd-compressed array that does not start with a zstd frame. Reads the manifest, the nodes and 4 bytes
+    per chunk, never the array data."""
+    import tensorstore as ts
+
+    kv = ts.KvStore.open({"driver": "file", "path": f"{item}/"}).result()
+    try:
+        manifest = ts.ocdbt.dump(kv).result()
+    except Exception as e:  # noqa: BLE001 - tensorstore raises ValueError and others
+        return f"{item / 'manifest.ocdbt'} does not decode ({_short(e)})"
+    versions = manifest.get("versions") or []
+    root = versions[-1].get("root", {}) if versions else {}
+    nodes = [(root["location"], b"")] if "location" in root else []  # (node location, its keys' common prefix)
+    compressors, chunks = {}, []  # array name -> its zarr compressor id; (chunk key, value location)
+    while nodes:
+        location, prefix = nodes.pop()
+        try:
+            node = ts.ocdbt.dump(kv, location).result()
+        except Exception as e:  # noqa: BLE001
+            return f"B+tree node {location} of {item} does not decode ({_short(e)})"
+        for entry in node.get("entries", []):
+            key = prefix + entry["key"]
+            if "location" in entry:  # an interior node's child; its keys are relative to the subtree's prefix
+                nodes.append((entry["location"], prefix + entry.get("subtree_common_prefix", b"")))
+                continue
+            value = entry.get("inline_value")
+            if "indirect_value" in entry:
+                chunks.append((key, entry["indirect_value"]))
+                if key.endswith(b"/.zarray"):
+                    value = ts.ocdbt.dump(kv, entry["indirect_value"]).result()
+            if key.endswith(b"/.zarray") and value is not None:
+                try:
+                    compressors[key[: -len(b"/.zarray")]] = (json.loads(value).get("compressor") or {}).get("id")
+                except ValueError as e:
+                    return f"array metadata {key.decode(errors='replace')!r} of {item} is not JSON ({_short(e)})"
+    for key, location in chunks:
+        # "value:<base path>:<file path>:<offset>:<length>", the file relative to the database's directory
+        where, offset, length = location.split(":", 1)[1].rsplit(":", 2)
+        file = item.joinpath(*where.split(":", 1))
+        offset, length = int(offset), int(length)
+        name = key.decode(errors="replace")
+        try:
+            size = file.stat().st_size
+        except FileNotFoundError:
+            return f"{file} (holding {name!r}) is missing"
+        if size < offset + length:
+            return f"{file} (holding {name!r}) is truncated: {size} bytes, the value ends at byte {offset + length}"
+        array = key.rsplit(b"/", 1)[0]
+        if zarr2 and not key.endswith(b"/.zarray") and compressors.get(array) == "zstd" and length >= 4:
+            with file.open("rb") as f:
+                f.seek(offset)
+                if f.read(4) != _ZSTD_FRAME:
+                    return f"{file} (holding {name!r}) is overwritten: the chunk is not zstd-compressed data"
+    return None
 
 
 def _tree_mismatch(abstract: Any, saved: Any) -> str | None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import pathlib
 from typing import Any
 
@@ -42,12 +43,15 @@ from emac_jax.agents.tokens import TokenSpace
 from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.vlm import PROJECTION, VLM, vlm_sequence_logprobs
 from emac_jax.train.rollout import Trajectory, collect_captions, collect_demos, evaluate_policy
-from emac_jax.train.checkpoint import cache_key, config_to_dict, params_fingerprint
+from emac_jax.train.checkpoint import (CheckpointDamagedError, cache_key, config_to_dict, move_aside,
+                                       params_fingerprint)
 from emac_jax.train.loop import run
 
 __all__ = ["TrainState", "StageResult", "with_lm_params", "stage_b_config", "stage_c_config", "make_step",
            "make_caption_step", "make_bc_step", "run_stage", "build_stage_b", "build_stage_c", "demo_logprob",
            "caption_loss", "params_fingerprint", "TRAINABLE"]
+
+log = logging.getLogger(__name__)
 
 TRAINABLE = {"projection": PROJECTION, "projection+qformer": r"^(projection|qformer)/",
              "vision": r"^(vit|qformer|projection)/"}
@@ -241,16 +245,25 @@ def run_stage(name, cfg, key_parts, init_fn, step_fn, params, data, workdir, pro
 
     Every step gets the same key (`cfg.seed + 1`; the step draws its minibatch by its own step count). `metrics`:
     the last logged step's training metrics, written to `<dir>/train_metrics.json` when training ends and read
-    back from it when the stage is loaded (a cached stage reports what its training reported)."""
+    back from it when the stage is loaded (a cached stage reports what its training reported). A damaged latest
+    checkpoint is skipped for the one before it (`Checkpointer.latest_step`); a stage with no intact checkpoint left
+    is trained again, its damaged `checkpoints` moved aside to `checkpoints.damaged`, with a warning."""
     full = {"stage": name, "config": config_to_dict(cfg), **key_parts}
     directory = pathlib.Path(workdir) / f"{name}-{cache_key(full)}"
     state, frozen = init_fn(params, _regex(cfg.trainable))
     jstep = jax.jit(step_fn, donate_argnums=0)
     key = jax.random.key(cfg.seed + 1)
-    state, history = run(lambda st, _: jstep(st, frozen, data, key), state, key=key, iterations=cfg.steps,
-                         workdir=directory, config=full, checkpoint_every=cfg.ckpt_every, keep=2, resume=True,
-                         progress=progress, desc=name, tensorboard=False, jit=False, log_every=cfg.log_every,
-                         postfix=lambda m: {"loss": f"{m['loss']:.4f}"})
+    train = functools.partial(
+        run, lambda st, _: jstep(st, frozen, data, key), key=key, iterations=cfg.steps, workdir=directory,
+        config=full, checkpoint_every=cfg.ckpt_every, keep=2, resume=True, progress=progress, desc=name,
+        tensorboard=False, jit=False, log_every=cfg.log_every, postfix=lambda m: {"loss": f"{m['loss']:.4f}"})
+    try:
+        state, history = train(state)
+    except CheckpointDamagedError as e:  # no intact step to resume from: the stage is a cache, so build it again
+        aside = move_aside(directory / "checkpoints")  # raised before any step ran: `state` was not donated
+        log.warning("%s: its cached checkpoints cannot be read (%s); training the stage again (the damaged files "
+                    "were moved to %s)", name, e, aside)
+        state, history = train(state)
     loaded = not history
     if not loaded:
         metrics = {k: v for k, v in history[-1].items() if k not in ("iteration", "time_s")}
