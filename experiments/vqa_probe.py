@@ -5,7 +5,7 @@
 
 Each setting `vision preset : image size : trained part [: steps]` ("vision": ViT + Q-Former + projection, as stage B trains
 today; "all": the VLM's LM too) starts from a fresh vision side over the stage-A LM of the CPU default (built, or
-read from `--workdir`'s cache), draws `--scenes` new scenes x 4 questions every step inside the jitted step (no
+read from `--workdir`'s cache; `--lm DIR`: a saved expert LM instead, e.g. a pretrain run's `base/expert`), draws `--scenes` new scenes x 4 questions every step inside the jitted step (no
 fixed pool to memorise; `--pool N` trains on N fixed scenes instead; `--save DIR` writes each trained VLM for
 `--config.stage_b.init_from`), and is scored every `--every` steps on `--held`
 held-out scenes x 4 questions in distribution (3-5 blocks) and out of it (6-8), and on the in-distribution
@@ -114,14 +114,24 @@ def main(argv=None):
     p.add_argument("--workdir", default="runs/rt1_tamp")
     p.add_argument("--held", type=int, default=128, help="held-out scenes per distribution (4 questions each)")
     p.add_argument("--save", default="", help="a folder: each setting's trained VLM params as safetensors")
+    p.add_argument("--lm", default="", help="the frozen LM: '' = the CPU default's stage A (built in --workdir), or "
+                   "a hub.save_params folder of the expert LM (e.g. a pretrain run's base/expert)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     from emac_jax.experiments import pipeline
     from emac_jax.experiments.configs import rt1_tamp
 
     c = rt1_tamp.get_config("cpu")
+    c.base = "scratch"
     envs = pipeline.make_envs(c)
-    _, lm_params, _ = pipeline.build_lms(c, envs, pipeline.build_models(c, envs), a.workdir)
+    models = pipeline.build_models(c, envs)
+    if a.lm:
+        from emac_jax.experiments.base_models import template
+        from emac_jax.hub import load_params
+
+        lm_params = load_params(a.lm, template(models, "expert"))
+    else:
+        _, lm_params, _ = pipeline.build_lms(c, envs, models, a.workdir)
     out = {"args": vars(a), "device": str(jax.devices()[0].device_kind), "settings": {}}
     for name in a.settings.split(","):
         out["settings"][name] = run_setting(name, c, envs, lm_params, a)

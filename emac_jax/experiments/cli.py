@@ -9,13 +9,19 @@ import sys
 from emac_jax.experiments.validate import flat_items
 
 
-def preset_from_argv(argv) -> str:
+def value_from_argv(argv, key: str, default: str) -> str:
+    """The value a command line gives `--config.<key>` (`--config.<key>=<v>` or `--config.<key> <v>`), else
+    `default`: for the keys that pick the config itself (the preset, a world) before it is parsed."""
     for i, a in enumerate(argv):
-        if a.startswith("--config.preset="):
+        if a.startswith(f"--config.{key}="):
             return a.split("=", 1)[1]
-        if a == "--config.preset" and i + 1 < len(argv):
+        if a == f"--config.{key}" and i + 1 < len(argv):
             return argv[i + 1]
-    return "cpu"
+    return default
+
+
+def preset_from_argv(argv) -> str:
+    return value_from_argv(argv, "preset", "cpu")
 
 
 HELP_FLAGS = ("-h", "--help", "--helpshort", "--helpfull")

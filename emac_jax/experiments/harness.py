@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from emac_jax.agents import vqa
+from emac_jax.experiments import base_models
 from emac_jax.experiments.ahead import CompileAhead
 from emac_jax.experiments.evaluation import eval_families, evaluate, results_by_row
 from emac_jax.experiments.members import emac_cfg, loss_of, members_program, params_of, row_loss, row_members, run_rows
@@ -38,6 +39,10 @@ def check_config(config, check=None) -> None:
         validate_config(emac_cfg(c))
         expert_kwargs(c)
         expert_rows(c)
+        if base_models.base_of(c) == "shipped" and base_models.read_card(base_models.world_of(c)) is None:
+            world = base_models.world_of(c)
+            raise ValueError(f"config.base='shipped' but the package ships no base models of {world} "
+                             f"({base_models.shipped_dir(world)}): pass --config.base=scratch.")
 
 
 def check_domain(name: str, config, domain: str) -> None:

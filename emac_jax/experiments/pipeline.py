@@ -29,6 +29,7 @@ from emac_jax.agents import vqa
 from emac_jax.agents.corpus import AGENT_KIND, Corpus, skill_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
+from emac_jax.experiments import base_models
 from emac_jax.experiments.ahead import CompileAhead
 from emac_jax.nn import DecoderLM, get_preset, init_vlm
 from emac_jax.nn.config import VLMConfig
@@ -146,7 +147,12 @@ def expert_rows(config) -> str:
 
 def build_lms(config, envs: Envs, models: Models, workdir, **kw) -> tuple[Any, Any, dict]:
     """Stage A's LMs: `(expert params, params of the LM inside the VLM, metrics)`, one LM for both unless
-    `config.stage_a.expert_rows == "plan"` (`expert_rows`); `kw` as `build_stage_a`'s (a domain's corpus)."""
+    `config.stage_a.expert_rows == "plan"` (`expert_rows`); `kw` as `build_stage_a`'s (a domain's corpus). `config.base="shipped"`: the world's shipped
+    expert (`base_models.load_shipped`, checked against its card) in place of stage A (no LM for the VLM: its
+    shipped pi_ref holds one, `build_vision`)."""
+    if base_models.base_of(config) == "shipped":
+        expert, _, card = base_models.load_shipped(config, envs, models)
+        return expert, None, {"base": "shipped", "base_commit": card.get("commit")}
     lm, metrics = build_stage_a(config, envs, models, workdir, **kw)
     if expert_rows(config) == "all":
         return lm, lm, metrics
@@ -249,7 +255,12 @@ def vqa_tuning(config, envs: Envs, models: Models, params, workdir):
 def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tuple[Any, dict]:
     """Stage B (captions, then VQA pairs) and stage C (behaviour cloning): pi_ref, with the stage-A LM inside.
     `config.stage_b.init_from` (a folder of `hub.save_params`, e.g. `experiments/vqa_probe.py --save`): the whole
-    VLM, its LM included, read from there (checked leaf by leaf against this config's VLM) in place of stage B."""
+    VLM, its LM included, read from there (checked leaf by leaf against this config's VLM) in place of stage B.
+    `config.base="shipped"`: the world's shipped pi_ref (`base_models.load_shipped`) in place of stages B and C."""
+    if base_models.base_of(config) == "shipped":
+        _, vlm, card = base_models.load_shipped(config, envs, models)
+        vqa_ = {k: v for k, v in card.get("metrics", {}).get("vlm", {}).items() if k.split("/")[-1] in vqa.FAMILIES}
+        return vlm, {"base": "shipped", **{f"shipped {k}": v for k, v in vqa_.items()}}
     _, params = init_vlm(models.vlm_config, jax.random.key(config.seed + 3))
     params = stages.with_lm_params(params, lm_params)
     b, c = config.stage_b, config.stage_c

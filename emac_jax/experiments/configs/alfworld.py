@@ -14,6 +14,7 @@ import os
 
 import ml_collections
 
+from emac_jax.experiments import base_models
 from emac_jax.experiments.configs import (  # noqa: F401 (PRESETS: re-exported)
     DPO_OPTIONS, PRESETS, UPDATE_OPTIONS, base_config)
 
@@ -31,6 +32,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                            max_steps=30))  # EMMA's 30-step episodes
     c.model = ml_collections.ConfigDict(dict(vision={"cpu": "tiny", "gpu": "small", "paper": "paper"}[preset],
                                              lm="small" if big else "expert"))
+    # the base models: shipped ones where emac_jax/pretrained/alfworld holds them (`experiments.base_models`), else
+    # "scratch" (stages A-C on valid_train and generated games)
+    base_models.set_default_base(c, "alfworld", preset, {"model.vision": c.model.vision, "model.lm": c.model.lm,
+                                                         "env.image_size": c.env.image_size})
     # The expert's prompt (agents.expert.ExpertSpec). Measured on 20 valid_seen games: the intro (it lists every
     # receptacle) 119 tokens, observations up to 177 (median 13), tasks up to 21, commands up to 15 (median 7); the
     # searching expert wins in 4-13 commands. ALFWorld is partially observable: the prompt shows the episode's last

@@ -11,6 +11,8 @@ open / close the drawer, place upright, knock over). There is one scene distribu
 
 from __future__ import annotations
 
+from emac_jax.experiments import base_models
+from emac_jax.experiments.configs import rt1_tamp
 from emac_jax.experiments.configs import PRESETS, from_rt1_tamp  # noqa: F401 (PRESETS: the presets, re-exported)
 
 
@@ -18,6 +20,8 @@ def get_config(preset: str = "cpu"):
     c, big = from_rt1_tamp("rt1_manipulation", preset)
     with c.unlocked():
         c.env.domain = "manipulation"
+        # its own base models where the package ships them (`experiments.base_models`), else stages A-C
+        base_models.set_default_base(c, "manipulation", preset, rt1_tamp.preset_arch(preset))
         c.env.num_objects = 5
         c.env.id_objects = (5, 5)
         c.env.ood_objects = None

@@ -16,6 +16,8 @@ There is one scene distribution (`env.ood_objects` is None).
 
 from __future__ import annotations
 
+from emac_jax.experiments import base_models
+from emac_jax.experiments.configs import rt1_tamp
 from emac_jax.experiments.configs import PRESETS, from_rt1_tamp  # noqa: F401 (PRESETS: the presets, re-exported)
 
 
@@ -25,6 +27,8 @@ def get_config(preset: str = "cpu"):
     skills = 16 if big else 8
     with c.unlocked():
         c.env.domain = "push"
+        # its own base models where the package ships them (`experiments.base_models`), else stages A-C
+        base_models.set_default_base(c, "push", preset, rt1_tamp.preset_arch(preset))
         c.env.num_objects = blocks
         c.env.id_objects = (blocks, blocks)
         c.env.ood_objects = None

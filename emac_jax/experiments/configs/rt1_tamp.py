@@ -13,8 +13,17 @@ import os
 
 import ml_collections
 
+from emac_jax.experiments import base_models
 from emac_jax.experiments.configs import (  # noqa: F401 (PRESETS: re-exported)
     DPO_OPTIONS, PRESETS, UPDATE_OPTIONS, base_config)
+
+
+def preset_arch(preset: str) -> dict:
+    """The models of a preset without shipped base models (`base_models.ARCH_KEYS`): the VLM's vision side, the LM
+    and the image size."""
+    big = preset != "cpu"
+    return {"model.vision": {"cpu": "tiny", "gpu": "small", "paper": "paper"}[preset],
+            "model.lm": "small" if big else "expert", "env.image_size": {"cpu": 32, "gpu": 64, "paper": 224}[preset]}
 
 
 def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
@@ -28,15 +37,19 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # The scenes: one MJX model of 8 blocks; an episode places 3-5 (in distribution) or 6-8 (out of distribution).
     c.env = ml_collections.ConfigDict(dict(
         num_objects=8, id_objects=(3, 5), ood_objects=(6, 8), stack_prob=0.4,
-        image_size={"cpu": 32, "gpu": 64, "paper": 224}[preset],
+        image_size=0,  # (set with the models below)
         max_skill_steps=6, travel=16 if not big else 24, descend=8 if not big else 12, grip=3 if not big else 4,
         lift=8 if not big else 12, settle=6 if not big else 10,
     ))
     # The models: the VLM's vision side by preset; the LM (the expert M_l and the VLM's frozen LM) from stage A.
     # ("paper": the paper's ViT-L/14 at 224 px and BERT-base Q-Former; the LM stays a small one trained here, since no
     # 7B weights can be downloaded: load real ones with emac_jax.hub for the paper's LLM.)
-    c.model = ml_collections.ConfigDict(dict(vision={"cpu": "tiny", "gpu": "small", "paper": "paper"}[preset],
-                                             lm="small" if big else "expert"))
+    c.model = ml_collections.ConfigDict(dict(vision="", lm=""))
+    # The base models (`experiments.base_models`): "shipped", the default where emac_jax/pretrained/tamp holds them
+    # (trained on a GPU by experiments.pretrain; no stage A-C runs, and their architecture -- model.vision,
+    # model.lm, env.image_size -- is the card's), or "scratch": stages A-C from nothing (at the shipped
+    # architecture unless those keys are set; the CPU-sized models: model.vision=tiny, env.image_size=32).
+    base_models.set_default_base(c, "tamp", preset, preset_arch(preset))
     # The expert M_l's retrospection (agents.expert.ExpertSpec fields; the prompts keep ExpertSpec's shapes): a failed
     # episode's replan is verified by executing its own skills open loop (the paper's reading), one try. Closed-loop,
     # sampled replans (ALFWorld's config): --config.expert.replan_closed=True --config.expert.replan_samples=4.

@@ -1,0 +1,126 @@
+"""The base models (`experiments.base_models`): written with a card, loaded with every file's hash and the config's
+fingerprint checked, a damaged or mismatched file refused with an error naming it; the pretraining command's
+checks."""
+
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from emac_jax.experiments import base_models, pipeline
+from emac_jax.experiments.configs import rt1_planning, rt1_tamp
+from emac_jax.hub import CheckpointError
+from emac_jax.nn import init_vlm
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """A CPU-sized TAMP config (tiny vision at 32 px, base "scratch"), its scenes and models, random weights."""
+    c = rt1_tamp.get_config("cpu")
+    c.base, c.model.vision, c.model.lm, c.env.image_size = "scratch", "tiny", "expert", 32
+    envs = pipeline.make_envs(c)
+    models = pipeline.build_models(c, envs)
+    expert = models.lm.init(jax.random.key(1), np.ones((1, 8), np.int32))["params"]
+    vlm = init_vlm(models.vlm_config, jax.random.key(2))[1]
+    return c, envs, models, expert, vlm
+
+
+@pytest.fixture()
+def written(tiny, tmp_path):
+    c, envs, models, expert, vlm = tiny
+    card = base_models.write_base(tmp_path / "tamp", c, envs, models, expert, vlm, card={"world": "tamp"})
+    return tmp_path, card
+
+
+def test_written_base_models_load_back_as_their_bf16_rounding(tiny, written):
+    c, envs, models, expert, vlm = tiny
+    root, card = written
+    assert set(card["files"]) == {"expert/config.json", "expert/model.safetensors", "vlm/config.json",
+                                  "vlm/model.safetensors"}
+    assert card["arch"] == {"model.vision": "tiny", "model.lm": "expert", "env.image_size": 32}
+    assert card["bytes"] == sum((root / "tamp" / f).stat().st_size for f in card["files"])
+    e, v, got = base_models.load_shipped(c, envs, models, root=root)
+    assert got["files"] == card["files"]
+    for want, have in ((expert, e), (vlm, v)):
+        want = base_models.bf16_round(want)
+        assert jax.tree.structure(want) == jax.tree.structure(have)
+        for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(have)):
+            assert a.shape == b.shape and b.dtype == np.float32
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # bfloat16 on disk: the files hold half the float32 bytes (plus their headers)
+    n = base_models.count_params(expert) + base_models.count_params(vlm)
+    assert 2 * n < card["bytes"] < 2.2 * n + 20_000
+
+
+def test_a_damaged_file_is_refused_naming_it(tiny, written):
+    c, envs, models, *_ = tiny
+    root, _ = written
+    path = root / "tamp" / "vlm" / "model.safetensors"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"vlm/model\.safetensors has sha256 .* damaged or was replaced"):
+        base_models.load_shipped(c, envs, models, root=root)
+
+
+def test_a_missing_file_is_refused_naming_it(tiny, written):
+    c, envs, models, *_ = tiny
+    root, _ = written
+    (root / "tamp" / "expert" / "model.safetensors").unlink()
+    with pytest.raises(CheckpointError, match=r"expert/model\.safetensors is missing .*--config\.base=scratch"):
+        base_models.load_shipped(c, envs, models, root=root)
+
+
+def test_another_config_is_refused_naming_each_key_and_both_values(tiny, written):
+    c, envs, models, *_ = tiny
+    root, _ = written
+    other = c.copy_and_resolve_references()
+    other.env.stack_prob = 0.9
+    with pytest.raises(CheckpointError, match=r"env\.stack_prob: 0\.9 here, 0\.4 shipped"):
+        base_models.verify("tamp", other, envs, models, root=root)
+
+
+def test_an_unreadable_card_and_a_missing_world_are_named(tiny, written):
+    c, envs, models, *_ = tiny
+    root, _ = written
+    (root / "tamp" / "card.json").write_text("{ not json")
+    with pytest.raises(CheckpointError, match=r"tamp/card\.json is not a readable model card"):
+        base_models.read_card("tamp", root)
+    with pytest.raises(CheckpointError, match=r"holds no shipped base models .*--config\.base=scratch"):
+        base_models.verify("push", c, envs, models, root=root)
+
+
+def test_the_default_base_follows_the_card(tiny, written, monkeypatch):
+    root, card = written
+    arch = rt1_tamp.preset_arch("cpu")
+    monkeypatch.setattr(base_models, "ROOT", root / "none")  # no card: stages A-C from nothing, the preset's models
+    c = rt1_tamp.get_config("cpu")
+    assert c.base == "scratch" and (c.model.vision, c.model.lm, c.env.image_size) == tuple(arch.values())
+    monkeypatch.setattr(base_models, "ROOT", root)  # a card: shipped, at the card's architecture
+    c = rt1_tamp.get_config("cpu")
+    assert c.base == "shipped" and (c.model.vision, c.env.image_size) == ("tiny", 32)
+    assert rt1_tamp.get_config("paper").base == "scratch"  # the paper's models are never the shipped ones
+
+
+def test_bad_base_values_are_named():
+    c = rt1_tamp.get_config("cpu")
+    c.base = "pretrained"
+    with pytest.raises(ValueError, match=r"config\.base='pretrained'; valid: 'shipped', 'scratch'"):
+        base_models.base_of(c)
+    from emac_jax.experiments.harness import check_config
+
+    p = rt1_planning.get_config("cpu")
+    if base_models.read_card("push") is None:
+        p.base = "shipped"
+        with pytest.raises(ValueError, match=r"ships no base models of push .*--config\.base=scratch"):
+            check_config(p)
+
+
+def test_pretrain_refuses_a_world_it_cannot_build():
+    r = subprocess.run([sys.executable, "-m", "emac_jax.experiments.pretrain", "--config.world=alfworld"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0
+    assert "config.world='alfworld'; valid: tamp, push, manipulation" in r.stderr
+    assert "Traceback" not in r.stderr
