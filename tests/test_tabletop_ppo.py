@@ -1,7 +1,6 @@
 """Brax's PPO trains on the low-level tabletop env (reach the target block): a smoke-plus-improvement test."""
 
 import functools
-import warnings
 
 import jax
 import numpy as np
@@ -10,27 +9,25 @@ import pytest
 pytest.importorskip("brax")
 from brax.training.agents.ppo import train as ppo  # noqa: E402
 
+from emac_jax import compat  # noqa: E402
 from emac_jax.envs import tabletop  # noqa: E402
 
 
-def _is_removed():
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            jax.device_put_replicated  # noqa: B018
-        return False
-    except AttributeError:
-        return True
+def test_the_compat_replacement_matches_what_jax_returned():
+    """`emac_jax.compat.device_put_replicated`: a leading axis of one copy per device, entry i on device i."""
+    devices = jax.local_devices()
+    x = {"a": np.arange(6.0).reshape(2, 3), "b": np.int32(7)}
+    y = compat.device_put_replicated(x, devices)
+    assert y["a"].shape == (len(devices), 2, 3) and y["b"].shape == (len(devices),)
+    np.testing.assert_array_equal(np.asarray(y["a"][0]), x["a"])
+    assert {s.device for s in y["a"].addressable_shards} == set(devices)
+    with pytest.raises(ValueError, match="`devices` is empty"):
+        compat.device_put_replicated(x, [])
+    assert hasattr(jax, "device_put_replicated")  # installed by importing emac_jax.envs.tabletop (or jax's own)
 
 
-def _device_put_replicated(x, devices):
-    """jax 0.10 removed `jax.device_put_replicated`, which brax 0.14.2's PPO still calls once."""
-    return jax.device_put(jax.tree.map(lambda a: np.stack([np.asarray(a)] * len(devices)), x), devices[0])
-
-
-def test_ppo_improves_reach_reward(monkeypatch):
-    if _is_removed():
-        monkeypatch.setattr(jax, "device_put_replicated", _device_put_replicated, raising=False)
+def test_ppo_improves_reach_reward():
+    """Brax's own PPO, imported and called as its docs do, nothing patched by the test."""
     env = tabletop.make(
         "push", num_objects=1, n_substeps=1, action_scale=0.03, reward=dict(reach=1.0, push=0.0, lift=0.0, success=0.0)
     )

@@ -8,11 +8,14 @@ Modules: `scene` (MJCF in code), `layout` (random scenes), `physics` (gripper, r
 (vocabulary, `describe`), `tasks` (tasks, VQA/affordance labels), `skill_env`, `experts` (scripted planners).
 """
 
+from emac_jax import compat
 from emac_jax.envs.tabletop.domains import DOMAINS, default_config
 from emac_jax.envs.tabletop.env import TabletopEnv, make_env
 from emac_jax.envs.tabletop.skill_env import SkillEnv
 
 __all__ = ["DOMAINS", "default_config", "make", "make_skill_env", "TabletopEnv", "SkillEnv"]
+
+compat.install()  # Brax's trainers on the jax pip resolves (`emac_jax.compat`)
 
 
 def make(name: str, **config) -> TabletopEnv:
