@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import pathlib
-from typing import Any
 
 import numpy as np
 
@@ -93,15 +92,6 @@ def fingerprint(config, envs, models) -> dict:
         "expert_prompts": config_to_dict(envs.espec.prompt_shapes()), "agent": config_to_dict(envs.spec)}))
 
 
-def _flat(d: Any, prefix: str = "") -> dict:
-    if not isinstance(d, dict):
-        return {prefix: d}
-    out = {}
-    for k, v in d.items():
-        out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
-    return out
-
-
 def sha256(path: pathlib.Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -129,8 +119,9 @@ def verify(world: str, config, envs, models, root: pathlib.Path | None = None) -
             raise CheckpointError(f"{path} has sha256 {got[:16]}... but {folder / CARD} says {want[:16]}...: the file "
                                   f"is damaged or was replaced; restore it (git checkout -- {path}) or pass "
                                   "--config.base=scratch.")
-    ours, theirs = _flat(fingerprint(config, envs, models)), _flat(card["fingerprint"])
-    diff = [(k, ours.get(k), theirs.get(k)) for k in sorted(set(ours) | set(theirs)) if ours.get(k) != theirs.get(k)]
+    from emac_jax.experiments.cli import differing_keys
+
+    diff = differing_keys(fingerprint(config, envs, models), card["fingerprint"])
     if diff:
         said = "; ".join(f"{k}: {a!r} here, {b!r} shipped" for k, a, b in diff[:6])
         arch = ", ".join(f"--config.{k}={v!r}" for k, v in card["arch"].items())
@@ -153,15 +144,15 @@ def template(models, part: str):
     return jax.eval_shape(lambda k: init_vlm(models.vlm_config, k)[1], key)
 
 
-def load_shipped(config, envs, models, root: pathlib.Path | None = None) -> tuple[Any, Any, dict]:
-    """`(expert params, pi_ref params, card)` of the config's world, verified (`verify`) and loaded in float32."""
+def load_shipped(config, envs, models, root: pathlib.Path | None = None, parts=PARTS) -> tuple:
+    """`(*params of each of parts, card)` of the config's world (default: expert, pi_ref), verified (`verify`) and
+    loaded in float32 (only the parts asked for are read)."""
     from emac_jax.hub import load_params
 
     world = world_of(config)
     card = verify(world, config, envs, models, root)
     folder = (ROOT if root is None else pathlib.Path(root)) / world
-    expert, vlm = (load_params(folder / part, template(models, part)) for part in PARTS)
-    return expert, vlm, card
+    return (*(load_params(folder / part, template(models, part)) for part in parts), card)
 
 
 def bf16_round(params):

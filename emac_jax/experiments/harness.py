@@ -39,8 +39,8 @@ def check_config(config, check=None) -> None:
         validate_config(emac_cfg(c))
         expert_kwargs(c)
         expert_rows(c)
-        if base_models.base_of(c) == "shipped" and base_models.read_card(base_models.world_of(c)) is None:
-            world = base_models.world_of(c)
+        world = base_models.world_of(c)
+        if base_models.base_of(c) == "shipped" and base_models.read_card(world) is None:
             raise ValueError(f"config.base='shipped' but the package ships no base models of {world} "
                              f"({base_models.shipped_dir(world)}): pass --config.base=scratch.")
 

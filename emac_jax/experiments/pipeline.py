@@ -147,11 +147,11 @@ def expert_rows(config) -> str:
 
 def build_lms(config, envs: Envs, models: Models, workdir, **kw) -> tuple[Any, Any, dict]:
     """Stage A's LMs: `(expert params, params of the LM inside the VLM, metrics)`, one LM for both unless
-    `config.stage_a.expert_rows == "plan"` (`expert_rows`); `kw` as `build_stage_a`'s (a domain's corpus). `config.base="shipped"`: the world's shipped
-    expert (`base_models.load_shipped`, checked against its card) in place of stage A (no LM for the VLM: its
-    shipped pi_ref holds one, `build_vision`)."""
+    `config.stage_a.expert_rows == "plan"` (`expert_rows`); `kw` as `build_stage_a`'s (a domain's corpus).
+    `config.base="shipped"`: the world's shipped expert (`base_models.load_shipped`, checked against its card) in
+    place of stage A (no LM for the VLM: its shipped pi_ref holds one, `build_vision`)."""
     if base_models.base_of(config) == "shipped":
-        expert, _, card = base_models.load_shipped(config, envs, models)
+        expert, card = base_models.load_shipped(config, envs, models, parts=("expert",))
         return expert, None, {"base": "shipped", "base_commit": card.get("commit")}
     lm, metrics = build_stage_a(config, envs, models, workdir, **kw)
     if expert_rows(config) == "all":
@@ -258,7 +258,7 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tupl
     VLM, its LM included, read from there (checked leaf by leaf against this config's VLM) in place of stage B.
     `config.base="shipped"`: the world's shipped pi_ref (`base_models.load_shipped`) in place of stages B and C."""
     if base_models.base_of(config) == "shipped":
-        _, vlm, card = base_models.load_shipped(config, envs, models)
+        vlm, card = base_models.load_shipped(config, envs, models, parts=("vlm",))
         vqa_ = {k: v for k, v in card.get("metrics", {}).get("vlm", {}).items() if k.split("/")[-1] in vqa.FAMILIES}
         return vlm, {"base": "shipped", **{f"shipped {k}": v for k, v in vqa_.items()}}
     _, params = init_vlm(models.vlm_config, jax.random.key(config.seed + 3))
