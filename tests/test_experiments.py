@@ -38,7 +38,8 @@ def test_bad_values_fail_before_compiling(tmp_path):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.num_envs=eight", f"--workdir={tmp_path}"])
     with pytest.raises(SystemExit, match=r"unknown preset 'huge'"):
         rt1_tamp.cli(["rt1_tamp", "--config.preset=huge"])
-    with pytest.raises(SystemExit, match=r"rt1_tamp: a --config override names no key of the config: 'num_envz'"):
+    with pytest.raises(SystemExit, match=r"rt1_tamp: --config.emac.num_envz names no key of the "
+                                           r"config; did you mean --config.emac.num_envs\?"):
         rt1_tamp.cli(["rt1_tamp", "--config.emac.num_envz=4", f"--workdir={tmp_path}"])
     assert not (tmp_path / "stages").exists()
 
@@ -417,7 +418,8 @@ def test_tamp_teacher_rejects_a_bad_override_before_compiling(tmp_path):
     spec = importlib.util.spec_from_file_location("tamp_teacher", ROOT / "experiments" / "tamp_teacher.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    with pytest.raises(SystemExit, match=r"tamp_teacher: a --config override names no key of the config: 'stepz'"):
+    with pytest.raises(SystemExit, match=r"tamp_teacher: --config.stage_a.stepz names no key of "
+                                           r"the config; did you mean --config.stage_a.steps"):
         mod.cli(["tamp_teacher", f"--workdir={tmp_path}", "--config.stage_a.stepz=600"])
     with pytest.raises(SystemExit, match=r"tamp_teacher: Unknown command line flag 'stage_a.steps'"):
         mod.cli(["tamp_teacher", f"--workdir={tmp_path}", "--stage_a.steps=600"])
@@ -474,3 +476,23 @@ def test_a_resumed_run_reports_every_iteration(tmp_path, monkeypatch):
     assert [h["iteration"] for h in cont] == [h["iteration"] for h in again] == [0, 1, 2]
     assert [h["success"] for h in cont] == [h["success"] for h in again] == [[0.1, 0.1], [0.2, 0.2], [0.3, 0.3]]
     assert again == cont
+
+
+def test_the_experiments_run_full_float32_matmuls_on_an_accelerator(monkeypatch):
+    """pipeline.matmul_precision: "highest" on a GPU/TPU unless JAX_DEFAULT_MATMUL_PRECISION says otherwise; the
+    CPU keeps JAX's default (its float32 matmuls are full precision)."""
+    import jax
+
+    from emac_jax.experiments import pipeline
+
+    monkeypatch.delenv("JAX_DEFAULT_MATMUL_PRECISION", raising=False)
+    old = jax.config.jax_default_matmul_precision
+    assert pipeline.matmul_precision() == "default" and jax.config.jax_default_matmul_precision == old
+    monkeypatch.setattr(pipeline.jax, "default_backend", lambda: "gpu")
+    try:
+        assert pipeline.matmul_precision() == "highest"
+        assert jax.config.jax_default_matmul_precision == "highest"
+    finally:
+        jax.config.update("jax_default_matmul_precision", old)
+    monkeypatch.setenv("JAX_DEFAULT_MATMUL_PRECISION", "tensorfloat32")
+    assert pipeline.matmul_precision() == "tensorfloat32"

@@ -406,19 +406,19 @@ def check(config) -> None:
     from emac_jax.experiments import harness, members, pipeline
 
     if pipeline.domain_of(config) != "alfworld":
-        raise ValueError(f"alfworld: config.env.domain={pipeline.domain_of(config)!r}; this experiment is ALFWorld's "
+        raise ValueError(f"config.env.domain={pipeline.domain_of(config)!r}; this experiment is ALFWorld's "
                          "(rt1_tamp, rt1_planning, rt1_manipulation are the tabletop ones).")
     for r in config.rows:
         if r not in members.ROWS:
-            raise ValueError(f"alfworld: unknown row {r!r} in config.rows; valid: {', '.join(members.ROWS)}.")
+            raise ValueError(f"unknown row {r!r} in config.rows; valid: {', '.join(members.ROWS)}.")
     e = config.eval
     if any(not 0.0 <= float(r) <= 1.0 for r in e.noise_rates) or e.noise_games < 0 or e.expert_trials < 0:
-        raise ValueError(f"alfworld: config.eval.noise_rates={tuple(e.noise_rates)} must be rates in [0, 1], "
+        raise ValueError(f"config.eval.noise_rates={tuple(e.noise_rates)} must be rates in [0, 1], "
                          f"noise_games={e.noise_games} and expert_trials={e.expert_trials} >= 0 (0 skips the curve).")
     from emac_jax.agents.policy import FALLBACKS
 
     if e.get("fallback", "invalid") not in FALLBACKS:
-        raise ValueError(f"alfworld: config.eval.fallback={e.fallback!r}; valid: {', '.join(FALLBACKS)}.")
+        raise ValueError(f"config.eval.fallback={e.fallback!r}; valid: {', '.join(FALLBACKS)}.")
     from emac_jax.envs.alfworld import data_root, filtered_games
 
     harness.check_config(config)

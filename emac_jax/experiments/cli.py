@@ -143,6 +143,30 @@ def _fresh_start(name: str, workdir, resume: bool, overwrite: bool) -> None:
     print(f"{name}: --overwrite: removed {', '.join(str(d) for d in held)} (cached stages kept)", flush=True)
 
 
+def unknown_key(name: str, config, argv) -> None:
+    """Exits naming the first `--config.<key>` of `argv` that is no key of `config`, its full dotted name and the
+    nearest keys (ml_collections' own error names only the last part)."""
+    import difflib
+
+    leaves = [k for k, _ in flat_items(config)]
+    sections = {k.rsplit(".", i)[0] for k in leaves for i in range(1, k.count(".") + 1)}
+    for key in sorted(config_keys_in(argv)):
+        if key in leaves or key in sections:
+            continue
+        section, _, last = key.rpartition(".")
+        if section and section not in sections:
+            near = difflib.get_close_matches(key, leaves, n=3, cutoff=0.6)
+            hint = (f"did you mean {', '.join(f'--config.{k}' for k in near)}?" if near else
+                    "`--help` lists every key.")
+        else:
+            dot = f"{section}." if section else ""
+            siblings = list(dict.fromkeys(k[len(dot):].split(".")[0] for k in leaves if k.startswith(dot)))
+            near = difflib.get_close_matches(last, siblings, n=3, cutoff=0.6)
+            hint = (f"did you mean {', '.join(f'--config.{dot}{k}' for k in near)}?" if near else
+                    f"the keys of {section or 'the config'}: {', '.join(siblings)}.")
+        raise SystemExit(f"{name}: --config.{key} names no key of the config; {hint}")
+
+
 def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict | None = None, runs: bool = True,
             check=None):
     """Parses `argv` (default `sys.argv`) and calls `main(config, pathlib.Path(workdir), resume, **extra values)`.
@@ -169,7 +193,8 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
     if any(a in HELP_FLAGS for a in argv[1:]):
         print(help_text(config, main, command_flags))
         raise SystemExit(0)
-    try:  # the config's overrides are applied here: a key the config lacks raises (with "did you mean")
+    unknown_key(name, config, argv[1:])
+    try:  # the config's overrides are applied here (a key the config lacks was refused just above)
         config_flags.DEFINE_config_dict("config", config, f"{name} config", flag_values=flags_, sys_argv=argv)
     except (AttributeError, KeyError) as e:
         msg = e

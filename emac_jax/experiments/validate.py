@@ -17,7 +17,7 @@ __all__ = ["check_experiment", "check_workdir", "memory_estimate", "flat_items",
 
 # keys that count something (an int >= 1), wherever they appear
 COUNTS = ("steps", "batch_size", "num_envs", "num_steps", "rounds", "max_skill_steps", "max_steps", "num_objects",
-          "image_size", "replan_samples", "replan_steps", "seeds")
+          "image_size", "replan_samples", "replan_steps", "seeds", "expert_episodes", "chunk")
 # ints >= 0 (the VQA sizes: 0 where a world has no questions)
 NON_NEGATIVE = ("warmup_steps", "seed", "travel", "descend", "grip", "lift", "settle", "vqa_scenes", "vqa_per_scene",
                 "vqa_steps", "vqa_batch_size", "vqa_replay")

@@ -4,8 +4,9 @@
     params = load_params("runs/vlm", template)          # template: the tree to fill (e.g. init_vlm(cfg, key)[1])
 
 `load_params` checks the file against the template before anything runs: every leaf present with the template's
-shape, no tensor left over, every value finite; each failure raises `CheckpointError` naming the tensor (and the
-file). Values are cast to the template leaf's dtype.
+shape and kind (a float tensor for a float leaf, an integer one for an integer leaf), no tensor left over, every value
+finite (bfloat16 included); each failure raises `CheckpointError` naming the tensor (and the file). Values are cast
+to the template leaf's dtype (e.g. shipped bfloat16 into float32).
 """
 
 from __future__ import annotations
@@ -34,6 +35,12 @@ def save_params(path: str | os.PathLike, params, config: dict | None = None, *, 
     return write_safetensors_dir(path, tensors, config or {})
 
 
+def _is_float(dtype) -> bool:
+    """float16/32/64 and ml_dtypes' bfloat16 / float8 (whose numpy kind is 'V', not 'f')."""
+    dtype = np.dtype(dtype)
+    return dtype.kind == "f" or dtype.name.startswith(("bfloat", "float"))
+
+
 def load_params(path: str | os.PathLike, template):
     """The tree of `template` filled from the safetensors directory `path` (see the module's checks)."""
     ckpt = SafetensorsDir(path)
@@ -41,8 +48,13 @@ def load_params(path: str | os.PathLike, template):
     values = []
     for name, leaf in names:
         x = ckpt.get(name, np.shape(leaf), what="the parameter tree being loaded")
-        if np.issubdtype(x.dtype, np.floating) and not np.isfinite(x).all():
-            bad = int(np.size(x) - np.isfinite(x).sum())
+        want = np.dtype(getattr(leaf, "dtype", x.dtype))
+        if _is_float(x.dtype) != _is_float(want) or (not _is_float(want) and x.dtype.kind != want.kind):
+            raise CheckpointError(f"tensor {name!r} in {ckpt.path} is {x.dtype.name}; the parameter tree being loaded "
+                                  f"holds {want.name} there (a float and an integer tensor are never cast into each "
+                                  "other): the weights are of another model.")
+        if _is_float(x.dtype) and not np.isfinite(np.asarray(x, np.float32)).all():
+            bad = int(np.size(x) - np.isfinite(np.asarray(x, np.float32)).sum())
             raise CheckpointError(f"tensor {name!r} in {ckpt.path} holds {bad} non-finite value(s) (NaN or inf): the "
                                   "weights are damaged or come from a diverged run; write them again.")
         values.append(np.asarray(x, dtype=getattr(leaf, "dtype", x.dtype)))

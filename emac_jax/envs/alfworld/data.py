@@ -45,6 +45,9 @@ def filtered_games(root: str | None = None, splits=("valid_seen",)) -> list[str]
     return out
 
 
+GAME_KEYS = ("pddl_domain", "pddl_problem", "solvable")  # what every game.tw-pddl holds (and `grammar`)
+
+
 def read_game_json(path: str) -> dict:
     """The JSON object of a `game.tw-pddl` file; a `pddl.GameFormatError` naming the file when it is truncated, not
     text, or not a JSON object."""
@@ -60,6 +63,10 @@ def read_game_json(path: str) -> dict:
         raise GameFormatError(f"{path}: not a text file ({e}); is this a game.tw-pddl file?") from None
     if not isinstance(data, dict):
         raise GameFormatError(f"{path}: top-level JSON is not an object; is this a game.tw-pddl file?")
+    missing = [k for k in GAME_KEYS if not isinstance(data.get(k), str if k != "solvable" else bool)]
+    if missing:
+        raise GameFormatError(f"{path}: no {', '.join(missing)} (a game.tw-pddl holds {', '.join(GAME_KEYS)}); the "
+                              "file is truncated or not a game, re-download it.")
     return data
 
 
