@@ -22,8 +22,8 @@ from emac_jax.experiments.ahead import CompileAhead
 from emac_jax.experiments.evaluation import eval_families, evaluate, results_by_row
 from emac_jax.experiments.members import emac_cfg, loss_of, members_program, params_of, row_loss, row_members, run_rows
 from emac_jax.experiments.pipeline import (Envs, Models, build_lms, build_models, build_vision, compilation_cache,
-                                           domain_of, expert_kwargs, expert_rows, make_envs, rollout_job,
-                                           vqa_families, vqa_job)
+                                           domain_of, expert_kwargs, expert_rows, make_envs, matmul_precision,
+                                           rollout_job, vqa_families, vqa_job)
 from emac_jax.experiments.validate import check_experiment, check_workdir
 from emac_jax.nn import init_vlm
 from emac_jax.train import rollout as ro
@@ -65,6 +65,7 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
     check_config(config, check)
     check_workdir(workdir)
     compilation_cache()
+    precision = matmul_precision()
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     saved = workdir / "config.json"
@@ -79,7 +80,8 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
     if resume:
         check_checkpoints(name, workdir)
     saved.write_text(json.dumps(cfg_dict, indent=1) + "\n")
-    print(f"{name}: preset {config.preset}, devices {jax.devices()}, run directory {workdir}", flush=True)
+    print(f"{name}: preset {config.preset}, devices {jax.devices()}, matmul precision {precision}, run directory "
+          f"{workdir}", flush=True)
     return cfg_dict
 
 

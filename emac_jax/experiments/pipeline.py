@@ -125,6 +125,28 @@ def compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
+PRECISION_ENV = "JAX_DEFAULT_MATMUL_PRECISION"
+
+
+def matmul_precision() -> str:
+    """The experiments' matmul precision: full float32 ("highest") on a GPU or TPU unless
+    `$JAX_DEFAULT_MATMUL_PRECISION` names another (JAX's own variable; e.g. "default" for the accelerator's faster TF32/bf16 passes); JAX's default
+    on the CPU, whose float32 matmuls are full precision anyway. Returns the precision in force.
+
+    At the GPU's default precision a one-iteration EMAC+ update of the projection differed between two drivers of the
+    same computation by more than the update itself (H200: 2.51e-2 against at most 1.94e-2; identical under
+    "highest", `experiments/results/emac_step.md`): the learning signal was rounding."""
+    import os
+
+    chosen = os.environ.get(PRECISION_ENV, "")
+    if chosen:  # JAX read it at import
+        return chosen
+    if jax.default_backend() == "cpu":
+        return "default"
+    jax.config.update("jax_default_matmul_precision", "highest")
+    return "highest"
+
+
 def agent_rows_spec(config, envs: Envs):
     """The VLM agent's `PolicySpec` when stage A's corpus holds agent rows (`config.stage_a.agent_rows`, default
     True: the frozen LM inside the VLM then knows the agent's prompt, `<act>` -> a command, before stage C), else

@@ -33,11 +33,14 @@ import jax
 import numpy as np
 
 from emac_jax.envs.alfworld.data import data_root
+from emac_jax.experiments.pipeline import matmul_precision
 from emac_jax.testing import ALFWORLD_IMAGE_SIZE, DISCRETE_METRICS, SETTINGS, tiny_emac
 from emac_jax.train.emac import make_emac
 from host_loop import HOST_LOOP_PARTS, make_emac_host_loop  # beside this script
 
 
+# the same-run check's tolerance: the two drivers' projections may differ by at most this share of the update
+SAME_RUN_TOLERANCE = 1e-2
 TABLETOP_ONLY = ("blocks", "image_size", "skill", "max_skill_steps")  # setting keys the twin does not use
 
 
@@ -69,10 +72,15 @@ def check_same_run(fused, host, state, key):
             raise SystemExit(f"the fused step and the host loop disagree on {k}: {mf[k]} vs {mh[k]}")
     gap = lambda x, y: max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))  # noqa: E731
                            for a, b in zip(jax.tree.leaves(x.vlm.trainable), jax.tree.leaves(y.vlm.trainable)))
-    moved = gap(sf, state)
+    moved, diff = gap(sf, state), gap(sf, sh)
     if moved == 0.0:
         raise SystemExit("the fused step did not move the projection: nothing to compare the host loop's update with")
-    return gap(sf, sh), moved
+    if diff > SAME_RUN_TOLERANCE * moved:
+        raise SystemExit(f"the fused step and the host loop reach projections {diff:.2e} apart, more than "
+                         f"{SAME_RUN_TOLERANCE:.0%} of the update ({moved:.2e}): rounding rivals the learning signal "
+                         f"(matmul precision {jax.config.jax_default_matmul_precision or 'default'}; "
+                         "JAX_DEFAULT_MATMUL_PRECISION=highest is the experiments' GPU default).")
+    return diff, moved
 
 
 def time_pieces(host, state, key, iters: int):
@@ -130,6 +138,7 @@ def main(argv=None):
             data_root()
         except ValueError as e:
             ap.error(f"--domain alfworld plays real valid_seen games: {e}")
+    precision = matmul_precision()  # the experiments' policy: full float32 on a GPU
     cfg, senv, kw = tiny_emac(name, domain=args.domain, iterations=8, buffer_capacity=256,
                               num_envs=setting["num_envs"])
     physics_per_skill = 0 if alf else sum(setting["skill"].values())
@@ -140,7 +149,8 @@ def main(argv=None):
     fused = jax.jit(fused)
     state0 = jax.jit(init)(jax.random.key(1))
     key = jax.random.key(2)
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), setting: {name} "
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}, matmul precision {precision}), "
+          f"setting: {name} "
           f"(VLM {setting['vision']}, {setting['num_envs']} envs x {setting['horizon']} skills, {scene})", flush=True)
 
     t = time.perf_counter()
@@ -153,7 +163,7 @@ def main(argv=None):
           flush=True)
     diff, moved = check_same_run(fused, host, state0, key)
     print(f"same run: discrete metrics equal; projection max |fused - host| after one iteration: {diff:.2e} "
-          f"(it moved by up to {moved:.2e})", flush=True)
+          f"(it moved by up to {moved:.2e}; tolerance {SAME_RUN_TOLERANCE:.0%} of that)", flush=True)
 
     rows = {}
     for label, step in (("fused", fused), ("host loop", host)):
@@ -166,9 +176,8 @@ def main(argv=None):
     ratio = rows["host loop"]["seconds_per_iteration"] / rows["fused"]["seconds_per_iteration"]
     out = dict(device=jax.devices()[0].device_kind, backend=jax.default_backend(), setting=name, domain=args.domain,
                scene=scene, **{k: v for k, v in setting.items() if not (alf and k in TABLETOP_ONLY)},
-               fused_compile_s=fused_compile, host_compile_s=host_compile, projection_max_diff=diff,
-               projection_max_move=moved, rows=rows,
-               fused_vs_host_loop=ratio)
+               matmul_precision=precision, fused_compile_s=fused_compile, host_compile_s=host_compile,
+               projection_max_diff=diff, projection_max_move=moved, rows=rows, fused_vs_host_loop=ratio)
     if args.pieces:
         parts = time_pieces(host, state0, key, args.pieces)
         out.update(host_pieces_s=parts, pieces_iterations=args.pieces,
