@@ -5,7 +5,7 @@
 
 The keys are the world's experiment config (`rt1_tamp`, `rt1_planning`, `rt1_manipulation`) at the preset, trained
 from nothing (`base="scratch"`), with the pretraining scale of the "gpu" preset: a larger stage-A corpus and more
-steps, 40,000 fresh-scene VQA steps, stage C on 1,536 demonstration steps with VQA answers replayed beside them
+steps, 20,000 fresh-scene VQA steps, stage C on 1,536 demonstration steps with VQA answers replayed beside them
 (results/vqa.md: without them stage C's cloning on the projection undoes the answers). `measure`: how many episodes
 and questions score the written models.
 """
@@ -43,8 +43,10 @@ def get_config(preset: str = "cpu", world: str = "tamp") -> ml_collections.Confi
             c.model.lm = "expert"
             # stage A: 12,288 scripted-expert episode steps (the CPU default: 192), 8,000 steps of 128 rows
             c.stage_a.update(dict(num_envs=2048, steps=8000, batch_size=128, warmup_steps=200))
-            # stage B: captions, then 40,000 steps of 256 fresh VQA answers (results/vqa.md: q2, q3 still rose at 20,000)
-            c.stage_b.update(dict(steps=1000, vqa_fresh=True, vqa_batch_size=256, vqa_steps=40000))
+            # stage B: captions, then 20,000 steps of 256 fresh VQA answers (results/vqa.md's recipe; the one schedule
+            # whose loss was measured to fall at this scale, to 0.27: results/pretrain.md; the first run's 40,000
+            # ended at 1.53)
+            c.stage_b.update(dict(steps=1000, vqa_fresh=True, vqa_batch_size=256, vqa_steps=20000))
             # stage C: 256 demonstration episodes of 6 skills, 64 VQA answers replayed in every minibatch
             c.stage_c.update(dict(num_envs=256, steps=2000, batch_size=64, vqa_replay=64))
         # the written models' scores: the expert alone in the text world (episodes per family and distribution),
