@@ -420,3 +420,10 @@ def test_generated_configs_are_accepted_or_refused_naming_the_key(key_value):
         assert math.isfinite(value) and value > 0, (key, value)
     elif isinstance(value, float):
         assert math.isfinite(value), (key, value)
+
+
+def test_a_bad_log_level_is_named(tmp_path, monkeypatch):
+    monkeypatch.setenv("EMAC_JAX_LOG", "loud")
+    monkeypatch.setattr(rt1_tamp, "main", lambda *a: pytest.fail("the run started"))
+    with pytest.raises(SystemExit, match=r"^rt1_tamp: EMAC_JAX_LOG='loud'; valid: DEBUG, INFO, WARNING, ERROR"):
+        rt1_tamp.cli(["rt1_tamp", f"--workdir={tmp_path / 'run'}"])

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import os
 import pathlib
 import time
@@ -37,6 +38,9 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+log = logging.getLogger("emac_jax.experiments")
+
 
 TYPES = {  # task folder prefix -> the paper's column
     "pick_and_place_simple": "Pick", "pick_clean_then_place_in_recep": "Clean",
@@ -438,14 +442,14 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     t_start = time.perf_counter()
     games = load_splits(config, workdir)
     split = eval_split(config)
-    print(f"games: {len(games.train)} to train on ({config.data.train_split}), "
-          + ", ".join(f"{len(g)} to evaluate on ({k})" for k, g in games.evals.items()), flush=True)
+    log.info("games: %d to train on (%s), %s", len(games.train), config.data.train_split,
+             ", ".join(f"{len(g)} to evaluate on ({k})" for k, g in games.evals.items()))
     envs = make_envs(config, games)
     models = pipeline.build_models(config, envs)
     lm_params, vlm_lm, a_metrics = stage_a_lms(config, envs, models, games, workdir)
-    print(f"stage A done: {a_metrics}", flush=True)
+    log.info("stage A done: %s", a_metrics)
     pi_ref, v_metrics = pipeline.build_vision(config, envs, models, vlm_lm, workdir)
-    print(f"stages B, C done: {v_metrics}", flush=True)
+    log.info("stages B, C done: %s", v_metrics)
     state, history, labels = members.run_rows(config, envs, models, lm_params, pi_ref, workdir, resume=resume)
     params = [members.params_of(state, i) for i in range(len(labels))] + [pi_ref]
     evals, frames = evaluate(config, envs, models, params, games, keep_frames=True)

@@ -3,10 +3,45 @@
 
 from __future__ import annotations
 
+import logging
+import os
 import pathlib
 import sys
 
 from emac_jax.experiments.validate import flat_items
+
+
+log = logging.getLogger("emac_jax.experiments")
+
+LOG_ENV = "EMAC_JAX_LOG"  # the experiments' log level: DEBUG, INFO (default), WARNING, ERROR
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+class _Stderr(logging.StreamHandler):
+    """A stream handler on whatever `sys.stderr` is when it writes (tests and notebooks swap it)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _):
+        pass
+
+
+def configure_logging(name: str) -> None:
+    """The experiments' status lines go through `logging` (the "emac_jax" loggers, at `$EMAC_JAX_LOG`, default
+    INFO), printed with the time on stderr beside the progress bars; a program that configured logging itself (a
+    handler on the root logger: a notebook's, pytest's) keeps its own. Other libraries' loggers stay at WARNING."""
+    level = os.environ.get(LOG_ENV, "INFO").upper()
+    if level not in LOG_LEVELS:
+        raise SystemExit(f"{name}: {LOG_ENV}={os.environ[LOG_ENV]!r}; valid: {', '.join(LOG_LEVELS)}.")
+    logging.getLogger("emac_jax").setLevel(level)
+    root = logging.getLogger()
+    if not root.handlers:
+        handler = _Stderr()
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s", "%H:%M:%S"))
+        root.addHandler(handler)
 
 
 def value_from_argv(argv, key: str, default: str) -> str:
@@ -140,7 +175,7 @@ def _fresh_start(name: str, workdir, resume: bool, overwrite: bool) -> None:
                          "--workdir.")
     for d in held:
         shutil.rmtree(d)
-    print(f"{name}: --overwrite: removed {', '.join(str(d) for d in held)} (cached stages kept)", flush=True)
+    log.info("%s: --overwrite: removed %s (cached stages kept)", name, ", ".join(str(d) for d in held))
 
 
 def unknown_key(name: str, config, argv) -> None:
@@ -184,6 +219,7 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
     from emac_jax.experiments.validate import check_workdir
 
     argv = list(sys.argv if argv is None else argv)
+    configure_logging(name)
     flags_ = flags.FlagValues()
     try:
         config = get_config(preset_from_argv(argv[1:]))

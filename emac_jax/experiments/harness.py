@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import logging
 import pathlib
 import time
 
@@ -30,6 +31,9 @@ from emac_jax.train import rollout as ro
 from emac_jax.train import stages
 from emac_jax.train.checkpoint import Checkpointer, CheckpointDamagedError, config_to_dict
 from emac_jax.train.emac import validate_config
+
+log = logging.getLogger("emac_jax.experiments")
+
 
 def check_config(config, check=None) -> None:
     """Raises a ValueError naming the bad key for `config` (and every config in `check`, e.g. a sweep's groups).
@@ -80,8 +84,8 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
     if resume:
         check_checkpoints(name, workdir)
     saved.write_text(json.dumps(cfg_dict, indent=1) + "\n")
-    print(f"{name}: preset {config.preset}, devices {jax.devices()}, matmul precision {precision}, run directory "
-          f"{workdir}", flush=True)
+    log.info("%s: preset %s, devices %s, matmul precision %s, run directory %s", name, config.preset, jax.devices(),
+             precision, workdir)
     return cfg_dict
 
 
@@ -105,13 +109,15 @@ def check_checkpoints(name: str, workdir) -> None:
 def build_pipeline(config, workdir):
     """Scenes, models, stage A (the expert's prior) and stages B, C (pi_ref), each built once and cached:
     `(envs, models, lm_params, pi_ref)`."""
+    log.info("building the scenes (MuJoCo MJX, %d px) and the models (vision %s, LM %s)", config.env.image_size,
+             config.model.vision, config.model.lm)
     envs = make_envs(config)
     models = build_models(config, envs)
     compile_ahead(config, envs, models)
     lm_params, vlm_lm, a_metrics = build_lms(config, envs, models, workdir)
-    print(f"stage A done: {a_metrics}", flush=True)
+    log.info("stage A done: %s", a_metrics)
     pi_ref, v_metrics = build_vision(config, envs, models, vlm_lm, workdir)
-    print(f"stages B, C done: {v_metrics}", flush=True)
+    log.info("stages B, C done: %s", v_metrics)
     return envs, models, lm_params, pi_ref
 
 
@@ -168,7 +174,7 @@ def close_ahead(models: Models) -> None:
     how long its jobs compiled."""
     if models.ahead.seconds:
         done = ", ".join(f"{k} {v:.0f} s" for k, v in models.ahead.seconds.items())
-        print(f"compiled ahead on a background thread: {done}", flush=True)
+        log.info("compiled ahead on a background thread: %s", done)
     models.ahead.close()
 
 

@@ -9,6 +9,7 @@ the loss being static).
 
 from __future__ import annotations
 
+import logging
 import pathlib
 
 import jax
@@ -20,6 +21,9 @@ from emac_jax.experiments.pipeline import Envs, Models, stage_c_demos
 from emac_jax.train.checkpoint import config_to_dict
 from emac_jax.train.emac import emac_config, make_emac
 from emac_jax.train.loop import read_metrics, run
+
+log = logging.getLogger("emac_jax.experiments")
+
 
 ROWS = {
     "emac": dict(pretrained=True, replan=True, expert_finetune=True),
@@ -127,6 +131,9 @@ def run_members(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, 
         return f"iteration {it + 1}: train success " + ", ".join(parts) + f" | {extra} | {mets['time_s']:.1f}s"
 
     rundir = pathlib.Path(workdir) / subdir
+    log.info("EMAC+: %d run(s) (%s) x %d iterations in one program; the first iteration %s", len(members),
+             ", ".join(names), config.emac.iterations,
+             "runs the program compiled ahead" if aot is not None else "compiles it (minutes on a CPU, once: cached)")
     state, _ = run(step_fn, stacked, key=jax.random.key(config.seed + 5), iterations=config.emac.iterations,
                    workdir=rundir, config=config_to_dict(config), resume=resume, desc="EMAC+", summary=summary,
                    jit=False)

@@ -14,6 +14,7 @@ stages wait for theirs before their first call.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import pathlib
 import time
 from typing import Any
@@ -39,6 +40,9 @@ from emac_jax.train import stages
 from emac_jax.train.checkpoint import cache_key, config_to_dict
 from emac_jax.train.emac import demo_pairs
 from emac_jax.train.pretrain_lm import PretrainConfig, expert_lm_config, pretrain_lm
+
+log = logging.getLogger("emac_jax.experiments")
+
 
 # task families (tasks.make_tasks), as columns
 FAMILY_NAMES = {"tamp": ("p1", "p2"), "push": ("task1", "task2", "task3"), "manipulation": ("skill",)}
@@ -204,6 +208,8 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
     if path.exists():  # the corpus is a function of the config: built once
         corpus = Corpus.load(path)
     else:
+        log.info("stage A: the scripted expert's corpus, %d episodes x %d skills (compiling its rollout first)",
+                 a.num_envs, a.num_steps)
         if corpus_fn is None:
             text_only = make_env(config, tuple(config.env.id_objects), render=False)  # the corpus needs no camera
             corpus_fn = lambda k: skill_corpus(text_only, envs.world, envs.espec, k, num_envs=a.num_envs,  # noqa

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import logging
 import pathlib
 import subprocess
 import sys
@@ -25,6 +26,8 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+log = logging.getLogger("emac_jax.experiments")
 
 
 def expert_success(config, envs, models, params, *, episodes: int, chunk: int, seed: int = 71) -> dict:
@@ -102,15 +105,15 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     models = pipeline.build_models(config, envs)
     harness.compile_ahead(config, envs, models)
     expert, vlm_lm, a_metrics = pipeline.build_lms(config, envs, models, workdir)
-    print(f"stage A done: {a_metrics}", flush=True)
+    log.info("stage A done: %s", a_metrics)
     pi_ref, v_metrics = pipeline.build_vision(config, envs, models, vlm_lm, workdir)
-    print(f"stages B, C done: {v_metrics}", flush=True)
+    log.info("stages B, C done: %s", v_metrics)
     harness.close_ahead(models)
     t_train = time.perf_counter() - t0
     # scored as shipped: rounded to bfloat16
     expert, pi_ref = base_models.bf16_round(expert), base_models.bf16_round(pi_ref)
     m = config.measure
-    print(f"scoring the expert alone: {m.expert_episodes} episodes per family and distribution", flush=True)
+    log.info("scoring the expert alone: %d episodes per family and distribution", m.expert_episodes)
     metrics = {"expert": expert_success(config, envs, models, expert, episodes=m.expert_episodes, chunk=m.chunk),
                "vlm": evaluation.evaluate(config, envs, models, [pi_ref])[0]}
     names = pipeline.FAMILY_NAMES[pipeline.domain_of(config)]

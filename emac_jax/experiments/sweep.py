@@ -16,8 +16,12 @@ group, the EMAC+ metrics and checkpoints (`group-<i>/`).
 from __future__ import annotations
 
 import itertools
+import logging
 import pathlib
 import time
+
+log = logging.getLogger("emac_jax.experiments")
+
 
 VALUE_KEYS = ("emac.beta", "emac.learning_rate", "emac.lora_lr", "emac.visual_noise", "emac.text_noise",
               "emac.nll_weight", "emac.demo_weight", "emac.trust_region", "row")
@@ -210,11 +214,11 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     harness.start_run("sweep", config, workdir, resume, check=[group_config(config, g["static"]) for g in groups])
     t0 = time.perf_counter()
     n_members = sum(len(g["members"]) for g in groups)
-    print(f"sweep: {len(groups)} group(s), {n_members} EMAC+ runs, grid {grid}", flush=True)
+    log.info("sweep: %d group(s), %d EMAC+ runs, grid %s", len(groups), n_members, grid)
     evals = []
     for i, g in enumerate(groups):
         gc = group_config(config, g["static"])
-        print(f"group {i + 1}/{len(groups)}: {setting_label(g['static'])} ({len(g['members'])} runs)", flush=True)
+        log.info("group %d/%d: %s (%d runs)", i + 1, len(groups), setting_label(g["static"]), len(g["members"]))
         envs = pipeline.make_envs(gc)
         models = pipeline.build_models(gc, envs)
         lm_params, vlm_lm, _ = pipeline.build_lms(gc, envs, models, workdir)
