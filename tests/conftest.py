@@ -1,5 +1,7 @@
 import os
 
+import pytest
+
 # Before anything imports jax or mujoco: tests run on the CPU, and MuJoCo's reference renderer (the camera tests)
 # renders off-screen through OSMesa (.ci/run installs libosmesa6). Setting it here, not in one test module, matters:
 # mujoco picks its GL backend at first import, whichever test module imports it first.
@@ -57,3 +59,21 @@ def pytest_configure(config):
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests keep their order
+
+
+@pytest.fixture
+def stop_at_build(monkeypatch, caplog):
+    """Stops an experiment's `main` where it would build the pipeline (`harness.build_pipeline` raises
+    KeyboardInterrupt, standing in for the minutes of building the stages), with the persistent compilation cache
+    off; returns the list of what `caplog` held at each stop."""
+    from emac_jax.experiments import harness
+
+    seen = []
+
+    def build_pipeline(config, workdir):
+        seen.append(caplog.text)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(harness, "build_pipeline", build_pipeline)
+    monkeypatch.setenv("EMAC_JAX_CACHE", "0")
+    return seen

@@ -180,24 +180,23 @@ def _saved(tmp_path, tree=None, **damage):
     return lambda: load_params(path, TREE)
 
 
-def _checkpoints(tmp_path, damage):
+def _checkpoints(tmp_path, damage=None, restoring_config=None):
+    """Steps 1, 2 saved with config lr=1e-3, then `damage(directory)`; restored by a run of `restoring_config`
+    (default: the same)."""
     from emac_jax.train.checkpoint import Checkpointer
 
     directory = tmp_path / "checkpoints"
     with Checkpointer(directory, config={"lr": 1e-3}) as ck:
         for step in (1, 2):
             ck.save(step, {"w": np.full((3,), float(step), np.float32)})
-    damage(directory)
+    if damage is not None:
+        damage(directory)
 
     def restore():
-        with Checkpointer(directory, config={"lr": 1e-3} if damage is not _config_changed else {"lr": 1e-2}) as ck:
+        with Checkpointer(directory, config=restoring_config or {"lr": 1e-3}) as ck:
             ck.restore({"w": np.zeros((3,), np.float32)})
 
     return restore
-
-
-def _config_changed(directory):
-    pass  # the checkpoints are intact; the run restoring them has another config
 
 
 def _all_state_data_deleted(directory):
@@ -276,9 +275,9 @@ FILES = [
     ("safetensors folder missing", lambda t, m: _loader(t / "nosuch"), _CKPT,
      r"checkpoint directory '.*nosuch' does not exist"),
     # orbax checkpoints (the damage kinds of a latest step: tests/test_resume_damaged.py)
-    ("checkpoint of another config", lambda t, m: _checkpoints(t, _config_changed), "checkpoint.CheckpointMismatchError",
-     r"lr"),
-    ("checkpoint every step damaged", lambda t, m: _checkpoints(t, _all_state_data_deleted),
+    ("checkpoint of another config", lambda t, m: _checkpoints(t, restoring_config={"lr": 1e-2}),
+     "checkpoint.CheckpointMismatchError", r"lr"),
+    ("checkpoint every step damaged", lambda t, m: _checkpoints(t, damage=_all_state_data_deleted),
      "checkpoint.CheckpointDamagedError", r"every checkpoint in .*checkpoints is damaged"),
 ]
 

@@ -498,21 +498,12 @@ def test_the_experiments_run_full_float32_matmuls_on_an_accelerator(monkeypatch)
     assert pipeline.matmul_precision() == "tensorfloat32"
 
 
-def test_the_run_reports_through_logging_before_anything_is_built(tmp_path, monkeypatch, caplog):
+def test_the_run_reports_through_logging_before_anything_is_built(tmp_path, caplog, stop_at_build):
     """The status lines are `logging` records of "emac_jax.experiments" at INFO: the run's first line (preset,
     devices, matmul precision, run directory) is out before the pipeline is built."""
     import logging
 
-    from emac_jax.experiments import harness
-
-    seen = []
-
-    def build_pipeline(config, workdir):
-        seen.append(caplog.text)
-        raise KeyboardInterrupt  # stands in for the minutes of building the stages
-
-    monkeypatch.setattr(harness, "build_pipeline", build_pipeline)
-    monkeypatch.setenv("EMAC_JAX_CACHE", "0")
+    seen = stop_at_build
     with caplog.at_level(logging.INFO, logger="emac_jax.experiments"), pytest.raises(KeyboardInterrupt):
         rt1_tamp.main(configs.get_config("cpu"), tmp_path, False)
     assert "rt1_tamp: preset cpu, devices" in seen[0] and f"run directory {tmp_path}" in seen[0]

@@ -155,20 +155,13 @@ def test_the_host_loop_resumes_from_the_intact_step_bit_identically(tmp_path, ca
         assert ck.all_steps() == [3, 4, 5]
 
 
-def test_resume_checks_the_emac_runs_before_any_stage_is_built(tmp_path, monkeypatch, caplog):
+def test_resume_checks_the_emac_runs_before_any_stage_is_built(tmp_path, caplog, stop_at_build):
     """harness.start_run on --resume: a damaged latest EMAC+ step is skipped (warned, moved aside) before the
     pipeline is built; a run with no intact step is refused before it, naming the run and the fix."""
-    from emac_jax.experiments import harness, rt1_tamp
+    from emac_jax.experiments import rt1_tamp
     from emac_jax.experiments.configs import rt1_tamp as configs
 
-    built = []
-
-    def build_pipeline(config, workdir):
-        built.append(caplog.text)
-        raise KeyboardInterrupt  # stands in for the minutes of building the stages
-
-    monkeypatch.setattr(harness, "build_pipeline", build_pipeline)
-    monkeypatch.setenv("EMAC_JAX_CACHE", "0")
+    built = stop_at_build
     config = configs.get_config("cpu")
     run_dir = _write(tmp_path / "emac" / "checkpoints")
     DAMAGE["state metadata deleted"](run_dir / "3")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import pathlib
 import time
 from typing import Any
@@ -134,14 +135,13 @@ PRECISION_ENV = "JAX_DEFAULT_MATMUL_PRECISION"
 
 def matmul_precision() -> str:
     """The experiments' matmul precision: full float32 ("highest") on a GPU or TPU unless
-    `$JAX_DEFAULT_MATMUL_PRECISION` names another (JAX's own variable; e.g. "default" for the accelerator's faster TF32/bf16 passes); JAX's default
-    on the CPU, whose float32 matmuls are full precision anyway. Returns the precision in force.
+    `$JAX_DEFAULT_MATMUL_PRECISION` names another (JAX's own variable; e.g. "default" for the accelerator's faster
+    TF32/bf16 passes); JAX's default on the CPU, whose float32 matmuls are full precision anyway. Returns the
+    precision in force.
 
     At the GPU's default precision a one-iteration EMAC+ update of the projection differed between two drivers of the
     same computation by more than the update itself (H200: 2.51e-2 against at most 1.94e-2; identical under
     "highest", `experiments/results/emac_step.md`): the learning signal was rounding."""
-    import os
-
     chosen = os.environ.get(PRECISION_ENV, "")
     if chosen:  # JAX read it at import
         return chosen

@@ -53,11 +53,12 @@ def load_params(path: str | os.PathLike, template):
             raise CheckpointError(f"tensor {name!r} in {ckpt.path} is {x.dtype.name}; the parameter tree being loaded "
                                   f"holds {want.name} there (a float and an integer tensor are never cast into each "
                                   "other): the weights are of another model.")
-        if _is_float(x.dtype) and not np.isfinite(np.asarray(x, np.float32)).all():
-            bad = int(np.size(x) - np.isfinite(np.asarray(x, np.float32)).sum())
+        finite = np.isfinite(np.asarray(x, np.float32)) if _is_float(x.dtype) else None
+        if finite is not None and not finite.all():
+            bad = int(np.size(x) - finite.sum())
             raise CheckpointError(f"tensor {name!r} in {ckpt.path} holds {bad} non-finite value(s) (NaN or inf): the "
                                   "weights are damaged or come from a diverged run; write them again.")
-        values.append(np.asarray(x, dtype=getattr(leaf, "dtype", x.dtype)))
+        values.append(np.asarray(x, dtype=want))
     extra = ckpt.unused()
     if extra:
         raise CheckpointError(f"{ckpt.path} holds {len(extra)} tensor(s) the parameter tree has no place for, e.g. "

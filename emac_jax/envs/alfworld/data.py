@@ -45,7 +45,7 @@ def filtered_games(root: str | None = None, splits=("valid_seen",)) -> list[str]
     return out
 
 
-GAME_KEYS = ("pddl_domain", "pddl_problem", "solvable")  # what every game.tw-pddl holds (and `grammar`)
+GAME_KEYS = {"pddl_domain": str, "pddl_problem": str, "solvable": bool}  # what every game.tw-pddl holds (+ grammar)
 
 
 def read_game_json(path: str) -> dict:
@@ -63,7 +63,7 @@ def read_game_json(path: str) -> dict:
         raise GameFormatError(f"{path}: not a text file ({e}); is this a game.tw-pddl file?") from None
     if not isinstance(data, dict):
         raise GameFormatError(f"{path}: top-level JSON is not an object; is this a game.tw-pddl file?")
-    missing = [k for k in GAME_KEYS if not isinstance(data.get(k), str if k != "solvable" else bool)]
+    missing = [k for k, kind in GAME_KEYS.items() if not isinstance(data.get(k), kind)]
     if missing:
         raise GameFormatError(f"{path}: no {', '.join(missing)} (a game.tw-pddl holds {', '.join(GAME_KEYS)}); the "
                               "file is truncated or not a game, re-download it.")
