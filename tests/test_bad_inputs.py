@@ -52,6 +52,7 @@ CLI = [
     (T, "--config.stage_a.learning_rate=nan", r"config.stage_a.learning_rate=nan: must be a finite number > 0"),
     (T, "--config.stage_a.epsilon=1.5", r"config.stage_a.epsilon=1.5: must be a rate in \[0, 1\]"),
     (T, "--config.stage_a.expert_rows=some", r"config.stage_a.expert_rows='some'; valid: 'all', 'plan'"),
+    (T, "--config.stage_a.vlm_steps=-5", r"config.stage_a.vlm_steps=-5: must be an int >= 0"),
     (T, "--config.stage_a.step=1", r"--config.stage_a.step names no key of the config; did you mean "
                                    r"--config.stage_a.steps"),
     # stage B

@@ -100,7 +100,7 @@ def test_a_second_run_into_a_run_directory_needs_resume_or_overwrite(tmp_path, m
         cli.run_cli("reader", configs.get_config, lambda *a: None, argv + ["--overwrite"], workdir="x", runs=False)
 
 
-def test_expert_rows_plan_trains_a_second_lm_on_the_corpus_without_its_agent_rows(tmp_path, monkeypatch):
+def test_expert_rows_plan_and_vlm_steps_train_second_lms_on_the_same_corpus(tmp_path, monkeypatch):
     import types
 
     from emac_jax.agents.corpus import AGENT_KIND, Corpus
@@ -114,7 +114,10 @@ def test_expert_rows_plan_trains_a_second_lm_on_the_corpus_without_its_agent_row
         made.append(key)
         return Corpus(tokens=toks, attention=toks > 0, loss_mask=toks > 0, kind=kind)
 
+    steps = []
+
     def pretrain_lm(pcfg, corpus, *, workdir, desc):
+        steps.append(pcfg)
         trained.append((np.asarray(corpus.kind).tolist(), np.asarray(corpus.tokens)[:, 0].tolist(), desc))
         return f"lm{len(trained)}"
 
@@ -132,6 +135,15 @@ def test_expert_rows_plan_trains_a_second_lm_on_the_corpus_without_its_agent_row
     assert len(made) == 1
     assert trained[1][:2] == ([0, 3, 1, 3, 2, 0], [1, 5, 9, 13, 17, 21])
     assert trained[2][:2] == ([0, 1, 2, 0], [1, 9, 17, 21]) and "plan rows" in trained[2][2]
+    # vlm_steps: the VLM's LM a second, shorter run on every row of the same corpus (its own steps and warm-up)
+    c.stage_a.vlm_steps = 30
+    expert, vlm_lm, m = pipeline.build_lms(c, envs, models, tmp_path, corpus_fn=corpus_fn)
+    assert (expert, vlm_lm) == ("lm6", "lm5") and m["vlm_lm_steps"] == 30 and len(made) == 1
+    assert trained[4][:2] == trained[1][:2] and trained[4][2] == "stage A (the VLM's LM)"
+    assert [p.steps for p in steps[-3:]] == [c.stage_a.steps, 30, c.stage_a.steps]
+    assert steps[-2].warmup_steps == min(c.stage_a.warmup_steps, 3)
+    c.stage_a.expert_rows = "all"
+    assert pipeline.build_lms(c, envs, models, tmp_path, corpus_fn=corpus_fn)[:2] == ("lm7", "lm8")
     c.stage_a.expert_rows = "agent"
     with pytest.raises(ValueError, match=r"config.stage_a.expert_rows='agent'; valid: 'all', 'plan'"):
         harness.check_config(c)

@@ -180,26 +180,41 @@ def build_lms(config, envs: Envs, models: Models, workdir, **kw) -> tuple[Any, A
         expert, card = base_models.load_shipped(config, envs, models, parts=("expert",))
         return expert, None, {"base": "shipped", "base_commit": card.get("commit")}
     lm, metrics = build_stage_a(config, envs, models, workdir, **kw)
+    vlm_lm = lm
+    vlm_steps = vlm_lm_steps(config)
+    if vlm_steps:
+        vlm_lm, m = build_stage_a(config, envs, models, workdir, steps=vlm_steps, **kw)
+        metrics = {**metrics, "vlm_lm_steps": vlm_steps, "vlm_lm_stage_a_s": m["stage_a_s"]}
     if expert_rows(config) == "all":
-        return lm, lm, metrics
+        return lm, vlm_lm, metrics
     expert, m = build_stage_a(config, envs, models, workdir, rows="plan", **kw)
-    return expert, lm, {**metrics, "expert_corpus_rows": m["corpus_rows"], "expert_stage_a_s": m["stage_a_s"]}
+    return expert, vlm_lm, {**metrics, "expert_corpus_rows": m["corpus_rows"], "expert_stage_a_s": m["stage_a_s"]}
+
+
+def vlm_lm_steps(config) -> int:
+    """`config.stage_a.vlm_steps` (default 0): 0, the VLM's frozen LM is stage A's LM; N > 0, a second LM trained N
+    steps on the same corpus (every row; the warm-up cut to a tenth of N at most). A frozen LM trained long on a
+    large corpus leaves the vision side's prefix less to move: over the gpu preset's 8,000-step LM the VQA probe's
+    q2 stayed at chance after 6,000 steps, over the CPU default's 200-step LM it reached 75.6% (results/pretrain.md)."""
+    return int(config.stage_a.get("vlm_steps", 0))  # (an int >= 0: validate.check_experiment)
 
 
 def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None, data_key=None,
-                  rows: str = "all") -> tuple[Any, dict]:
+                  rows: str = "all", steps: int | None = None) -> tuple[Any, dict]:
     """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training.
 
     corpus_fn(key) -> Corpus builds another domain's corpus (default: the tabletop `skill_corpus` of config.env);
     data_key: what else the corpus depends on (e.g. the game files), for its cache key. rows: "all" the corpus's
-    rows, "plan" all but its agent rows (`Corpus.kind == AGENT_KIND`; the same cached corpus)."""
+    rows, "plan" all but its agent rows (`Corpus.kind == AGENT_KIND`; the same cached corpus). steps: train this
+    many steps instead of `config.stage_a.steps` (the warm-up cut to a tenth of them at most)."""
     if rows not in EXPERT_ROWS:
         raise ValueError(f"build_stage_a: rows={rows!r}; valid: {', '.join(map(repr, EXPERT_ROWS))}.")
     a = config.stage_a
     t0 = time.perf_counter()
     agent = agent_rows_spec(config, envs)
-    # the corpus does not depend on which of its rows the expert trains on (expert_rows): one corpus for both LMs
-    a_key = {k: v for k, v in config_to_dict(a).items() if k != "expert_rows"}
+    # the corpus does not depend on which of its rows the expert trains on (expert_rows) nor on the VLM's LM
+    # (vlm_steps): one corpus for every LM
+    a_key = {k: v for k, v in config_to_dict(a).items() if k not in ("expert_rows", "vlm_steps")}
     key = cache_key({"env": config_to_dict(config.env), "stage_a": a_key, "seed": config.seed,
                      "espec": config_to_dict(envs.espec.prompt_shapes()),
                      **({} if agent is None else {"agent": config_to_dict(agent)}),
@@ -219,11 +234,14 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
         corpus.save(path)
     if rows == "plan":
         corpus = corpus.select(np.asarray(corpus.kind) != AGENT_KIND)
-    pcfg = PretrainConfig(lm=models.lm.config, steps=a.steps, batch_size=a.batch_size,
-                          learning_rate=a.learning_rate, warmup_steps=a.warmup_steps, seed=config.seed,
+    n = a.steps if steps is None else steps
+    warmup = a.warmup_steps if steps is None else min(a.warmup_steps, max(1, steps // 10))
+    pcfg = PretrainConfig(lm=models.lm.config, steps=n, batch_size=a.batch_size,
+                          learning_rate=a.learning_rate, warmup_steps=warmup, seed=config.seed,
                           length_bucket=a.get("length_bucket", 0))
-    params = pretrain_lm(pcfg, corpus, workdir=pathlib.Path(workdir) / "stages",
-                         desc="stage A (LM)" if rows == "all" else "stage A (expert LM, plan rows)")
+    desc = "stage A (expert LM, plan rows)" if rows == "plan" else \
+        "stage A (LM)" if steps is None else "stage A (the VLM's LM)"
+    params = pretrain_lm(pcfg, corpus, workdir=pathlib.Path(workdir) / "stages", desc=desc)
     return params, {"corpus_rows": len(corpus), "stage_a_s": round(time.perf_counter() - t0, 1)}
 
 

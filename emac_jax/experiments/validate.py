@@ -20,7 +20,7 @@ COUNTS = ("steps", "batch_size", "num_envs", "num_steps", "rounds", "max_skill_s
           "image_size", "replan_samples", "replan_steps", "seeds", "expert_episodes", "chunk")
 # ints >= 0 (the VQA sizes: 0 where a world has no questions)
 NON_NEGATIVE = ("warmup_steps", "seed", "travel", "descend", "grip", "lift", "settle", "vqa_scenes", "vqa_per_scene",
-                "vqa_steps", "vqa_batch_size", "vqa_replay")
+                "vqa_steps", "vqa_batch_size", "vqa_replay", "vlm_steps")
 RATES = ("stack_prob", "epsilon")  # in [0, 1]
 LEARNING_RATES = ("learning_rate", "replan_temperature")  # finite > 0
 # the largest value a key may take (beyond it no preset's run fits one machine, and a typo is likelier)

@@ -60,7 +60,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.stage_a = ml_collections.ConfigDict(dict(num_envs=2048 if big else 1024, num_steps=30, epsilon=0.2,
                                                plan_steps=4, steps=4000 if big else 2000,
                                                batch_size=64 if big else 16, learning_rate=2e-3, warmup_steps=20,
-                                               length_bucket=32, agent_rows=True, expert_rows="all"))
+                                               length_bucket=32, agent_rows=True, expert_rows="all",
+                                               vlm_steps=0))
     # Stage B: captions of the egocentric image with the text observation; stage C: cloning the expert. (Stages B,
     # C and the evaluation share one compiled rollout: keep num_envs equal and num_steps = env.max_steps.)
     c.stage_b = ml_collections.ConfigDict(dict(steps=1000 if big else 60, batch_size=64 if big else 16,

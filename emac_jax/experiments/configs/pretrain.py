@@ -41,12 +41,13 @@ def get_config(preset: str = "cpu", world: str = "tamp") -> ml_collections.Confi
             # the expert's LM at the CPU default's size ("expert"): the main job runs EMAC+ with it on a 2-core CPU
             # within minutes
             c.model.lm = "expert"
-            # stage A: 12,288 scripted-expert episode steps (the CPU default: 192), 8,000 steps of 128 rows
-            c.stage_a.update(dict(num_envs=2048, steps=8000, batch_size=128, warmup_steps=200))
-            # stage B: captions, then 20,000 steps of 256 fresh VQA answers (results/vqa.md's recipe; the one schedule
-            # whose loss was measured to fall at this scale, to 0.27: results/pretrain.md; the first run's 40,000
-            # ended at 1.53)
-            c.stage_b.update(dict(steps=1000, vqa_fresh=True, vqa_batch_size=256, vqa_steps=20000))
+            # stage A: 12,288 scripted-expert episode steps (the CPU default: 192), 8,000 steps of 128 rows for the
+            # expert; the VLM's frozen LM a second run of 200 steps on the same corpus (over the 8,000-step LM the
+            # vision side learnt q2/q3 far slower: results/pretrain.md)
+            c.stage_a.update(dict(num_envs=2048, steps=8000, batch_size=128, warmup_steps=200, vlm_steps=200))
+            # stage B: captions, then 30,000 steps of 256 fresh VQA answers (results/vqa.md: q2/q3 still rising at
+            # 20,000; results/pretrain.md)
+            c.stage_b.update(dict(steps=1000, vqa_fresh=True, vqa_batch_size=256, vqa_steps=30000))
             # stage C: 256 demonstration episodes of 6 skills, 64 VQA answers replayed in every minibatch
             c.stage_c.update(dict(num_envs=256, steps=2000, batch_size=64, vqa_replay=64))
         # the written models' scores: the expert alone in the text world (episodes per family and distribution),

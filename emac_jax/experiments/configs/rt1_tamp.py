@@ -59,11 +59,13 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # also holds the VLM agent's format (task + own history, `<act>` -> the expert's skill), so the frozen LM inside
     # the VLM answers its prompt with a skill; without them pi_ref said no skill on 48 of 48 steps (results, Run 8).
     # expert_rows: "all", the expert is that LM; "plan", the expert is a second LM trained on the plan rows only
-    # (twice stage A's time; pipeline.build_lms).
+    # (twice stage A's time; pipeline.build_lms). vlm_steps: 0, the VLM's frozen LM is that LM; N, a second LM
+    # trained N steps on the same corpus (a frozen LM trained long leaves the vision side less to move:
+    # pipeline.vlm_lm_steps).
     c.stage_a = ml_collections.ConfigDict(dict(num_envs=256 if big else 32, num_steps=6, epsilon=0.3,
                                                steps=2000 if big else 200, batch_size=64 if big else 16,
                                                learning_rate=2e-3, warmup_steps=20, agent_rows=True,
-                                               expert_rows="all"))
+                                               expert_rows="all", vlm_steps=0))
     # Stage B: alignment (captions) + embodied-VQA question-answer pairs, the vision side trains.
     # (stages B, C and the in-distribution evaluation share one compiled rollout: keep num_envs and num_steps equal)
     # vqa_fresh: every VQA step draws vqa_batch_size / vqa_per_scene new scenes inside the step (no pool to
