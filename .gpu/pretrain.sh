@@ -15,4 +15,5 @@ echo "rc=$?" >> $OUT/pretrain.log
 tr '\r' '\n' < $OUT/pretrain.log | grep -v "it/s\]$" | grep -v "^\s*$" | tail -c 12000 > $OUT/pretrain_short.log
 find runs/pt -name "metrics.jsonl" | while read f; do echo "== $f"; cat "$f"; done > $OUT/metrics_all.txt
 cp runs/pt/base_metrics.json $OUT/ 2>/dev/null
+cd $OUT && [ -d base ] && tar czf base.tgz base && rm -rf base; cd - >/dev/null
 tail -c 3000 $OUT/pretrain_short.log

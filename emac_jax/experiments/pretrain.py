@@ -113,9 +113,6 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     # scored as shipped: rounded to bfloat16
     expert, pi_ref = base_models.bf16_round(expert), base_models.bf16_round(pi_ref)
     m = config.measure
-    log.info("scoring the expert alone: %d episodes per family and distribution", m.expert_episodes)
-    metrics = {"expert": expert_success(config, envs, models, expert, episodes=m.expert_episodes, chunk=m.chunk),
-               "vlm": evaluation.evaluate(config, envs, models, [pi_ref])[0]}
     names = pipeline.FAMILY_NAMES[pipeline.domain_of(config)]
     fams = pipeline.vqa_families(config)
     a, b, c = config.stage_a, config.stage_b, config.stage_c
@@ -134,12 +131,19 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
         "params": {"expert": base_models.count_params(expert), "vlm": base_models.count_params(pi_ref)},
         # (a resumed run's last call: the stages it loaded from their checkpoints count only their loading)
         "train_s_last_call": round(t_train, 1), "resumed": bool(resume), "train_metrics": {**a_metrics, **v_metrics},
-        "metrics": {who: {k: v for k, v in d.items() if not k.endswith("/won")} for who, d in metrics.items()},
+        "metrics": None,
         "measure": {"expert_episodes_per_family": m.expert_episodes,
                     "pi_ref_episodes_per_family": config.eval.num_envs * config.eval.rounds // max(1, len(names)),
                     "vqa_questions": config.eval.vqa_scenes * config.eval.vqa_per_scene},
     }
     out = pathlib.Path(config.out) if config.out else pathlib.Path(workdir) / "base"
+    # written before the scoring (its card's metrics null), so that a call stopped while scoring keeps the weights
+    base_models.write_base(out, config, envs, models, expert, pi_ref, card=card)
+    log.info("wrote %s (not scored yet); scoring the expert alone: %d episodes per family and distribution", out,
+             m.expert_episodes)
+    metrics = {"expert": expert_success(config, envs, models, expert, episodes=m.expert_episodes, chunk=m.chunk),
+               "vlm": evaluation.evaluate(config, envs, models, [pi_ref])[0]}
+    card["metrics"] = {who: {k: v for k, v in d.items() if not k.endswith("/won")} for who, d in metrics.items()}
     card = base_models.write_base(out, config, envs, models, expert, pi_ref, card=card)
     took = "this call" if resume else "trained"
     text = (f"**Base models of {world}** (preset {config.preset}; {took} {t_train / 60:.1f} min, "
