@@ -4,6 +4,8 @@ import math
 import pathlib
 import types
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -520,3 +522,41 @@ def test_the_run_reports_through_logging_before_anything_is_built(tmp_path, capl
         rt1_tamp.main(configs.get_config("cpu"), tmp_path, False)
     assert "rt1_tamp: preset cpu, devices" in seen[0] and f"run directory {tmp_path}" in seen[0]
     assert any(r.levelname == "INFO" and r.name == "emac_jax.experiments" for r in caplog.records)
+
+
+def test_the_vlm_between_stages_b_and_c_is_scored_on_the_evaluations_questions(monkeypatch):
+    """build_vision hands `after_b` the VLM stage B trained (not stage C's), and evaluation.vqa_accuracy scores one
+    VLM on the questions `evaluate` asks (the same key, sizes and splits), in percent per split and family."""
+    from emac_jax.agents import vqa
+    from emac_jax.experiments import evaluation, pipeline
+    from emac_jax.train import stages
+
+    c = configs.get_config("cpu")
+    c.base = "scratch"
+    monkeypatch.setattr(pipeline, "init_vlm", lambda cfg, key: (None, {"vlm": 0}))
+    monkeypatch.setattr(stages, "with_lm_params", lambda p, lm: {**p, "lm": lm})
+    monkeypatch.setattr(stages, "build_stage_b", lambda *a, **k: types.SimpleNamespace(params="B0", metrics={}))
+    monkeypatch.setattr(pipeline, "vqa_tuning", lambda cfg, e, m, p, w: (p + "+vqa", {"loss": 0.1}))
+    monkeypatch.setattr(stages, "build_stage_c", lambda e, v, p, *a, **k: types.SimpleNamespace(
+        params=p + "+bc", metrics={}))
+    monkeypatch.setattr(pipeline, "fresh_vqa", lambda e, n, per: (None, (None, n, per)))
+    ahead = types.SimpleNamespace(wait=lambda job: None)
+    envs = types.SimpleNamespace(train="train", ood="ood", spec=None, world=types.SimpleNamespace(space=None))
+    models = types.SimpleNamespace(ahead=ahead, vlm_config=None, vlm=None)
+    seen = []
+    pi_ref, _ = pipeline.build_vision(c, envs, models, "lm", "/nowhere", after_b=seen.append)
+    assert seen == ["B0+vqa"] and pi_ref == "B0+vqa+bc"
+
+    asked = []
+
+    def dataset(senv, key, scenes, per_scene):
+        asked.append((senv, int(jax.random.key_data(key)[-1]), scenes, per_scene))
+        return jnp.float32(senv == "ood")
+
+    monkeypatch.setattr(vqa, "vqa_dataset", dataset)
+    monkeypatch.setattr(vqa, "batch_accuracy", lambda vlm, p, space, b, fams: {f: 0.25 + 0.25 * b + p for f in fams})
+    acc = evaluation.vqa_accuracy(c, envs, models, jnp.float32(0))
+    ev = c.eval
+    key = int(jax.random.key_data(jax.random.key(c.seed + 31))[-1])
+    assert asked == [("train", key, ev.vqa_scenes, ev.vqa_per_scene), ("ood", key, ev.vqa_scenes, ev.vqa_per_scene)]
+    assert acc == {**{f"id/q{i}": 25.0 for i in range(1, 5)}, **{f"ood/q{i}": 50.0 for i in range(1, 5)}}

@@ -32,6 +32,26 @@ def eval_families(config, round_: int) -> jax.Array | None:
     return jnp.asarray((np.arange(e) + round_ * e) % n, jnp.int32)
 
 
+def _vqa_batch(config, models: Models, split: str, senv):
+    """The evaluation's VQA questions on `split`'s held-out scenes (the same for every agent and every call)."""
+    ev = config.eval
+    models.ahead.wait(vqa_job(split, ev.vqa_scenes, ev.vqa_per_scene))
+    return vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
+
+
+def vqa_accuracy(config, envs: Envs, models: Models, params) -> dict:
+    """VQA accuracy (%) of one VLM per question family, `{split}/{family}`, on the questions `evaluate` asks (the
+    same held-out scenes), without the episodes: e.g. a VLM between stages B and C. Empty for a domain without
+    VQA (push)."""
+    fams = vqa_families(config)
+    if not fams:
+        return {}
+    acc_fn = jax.jit(lambda p, b: vqa.batch_accuracy(models.vlm, p, envs.world.space, b, fams))
+    splits = (("id", envs.train),) + ((("ood", envs.ood),) if envs.ood is not None else ())
+    return {f"{split}/{k}": float(100 * v) for split, senv in splits
+            for k, v in acc_fn(params, _vqa_batch(config, models, split, senv)).items()}
+
+
 def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bool = False) -> list[dict]:
     """Per params: task success (%) per family (tamp: p1, p2; push: task1-task3; manipulation: skill) and VQA
     accuracy (%) per question family of the domain (tamp: q1-q4; manipulation: affordance, failure_detection; push:
@@ -51,10 +71,7 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
                dynamic_ncols=True)
     for split, senv in splits:
         bar.set_postfix(split=split)
-        vbatch = None
-        if fams:
-            models.ahead.wait(vqa_job(split, ev.vqa_scenes, ev.vqa_per_scene))
-            vbatch = vqa.vqa_dataset(senv, jax.random.key(config.seed + 31), ev.vqa_scenes, ev.vqa_per_scene)
+        vbatch = _vqa_batch(config, models, split, senv) if fams else None
         models.ahead.wait(rollout_job(ev.num_envs, config.env.max_skill_steps))
         models.ahead.wait(f"reset {split}")
         for i, p in enumerate(params_list):

@@ -18,7 +18,7 @@ import logging
 import os
 import pathlib
 import time
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -298,11 +298,13 @@ def vqa_tuning(config, envs: Envs, models: Models, params, workdir):
     return out, metrics
 
 
-def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tuple[Any, dict]:
+def build_vision(config, envs: Envs, models: Models, lm_params, workdir, *,
+                 after_b: Callable[[Any], None] | None = None) -> tuple[Any, dict]:
     """Stage B (captions, then VQA pairs) and stage C (behaviour cloning): pi_ref, with the stage-A LM inside.
     `config.stage_b.init_from` (a folder of `hub.save_params`, e.g. `experiments/vqa_probe.py --save`): the whole
     VLM, its LM included, read from there (checked leaf by leaf against this config's VLM) in place of stage B.
-    `config.base="shipped"`: the world's shipped pi_ref (`base_models.load_shipped`) in place of stages B and C."""
+    `config.base="shipped"`: the world's shipped pi_ref (`base_models.load_shipped`) in place of stages B and C.
+    `after_b(params)`: called with the VLM between stages B and C (e.g. to score what stage C keeps of its VQA)."""
     if base_models.base_of(config) == "shipped":
         vlm, card = base_models.load_shipped(config, envs, models, parts=("vlm",))
         vqa_ = {k: v for k, v in card.get("metrics", {}).get("vlm", {}).items() if k.split("/")[-1] in vqa.FAMILIES}
@@ -323,6 +325,8 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir) -> tupl
                                                         warmup_steps=b.steps // 10, seed=config.seed), root)
         params, vqa_metrics = vqa_tuning(config, envs, models, sb.params, workdir)
         sb_metrics = sb.metrics
+    if after_b is not None:
+        after_b(params)
     models.ahead.wait(rollout_job(c.num_envs, c.num_steps))
     extra, extra_id = None, None
     if c.get("vqa_replay", 0) and vqa_families(config):  # VQA answers on fresh scenes beside the demonstrations

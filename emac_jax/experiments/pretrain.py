@@ -8,9 +8,10 @@ card (`experiments.base_models`), ready to ship in `emac_jax/pretrained/<world>/
 Every stage checkpoints into `--workdir` as it goes and a stopped run continues where it stopped (run the same
 command again, or with `--resume`), so the training can go in pieces of a few minutes. The written models are
 scored as shipped (rounded to bfloat16): the expert alone in the text world (`measure.expert_episodes` episodes per
-task family, in and out of distribution, closed loop, greedy) and pi_ref (the experiments' evaluation: task success
-and embodied-VQA accuracy on held-out scenes). The card (`card.json`) holds the command, the commit, the config,
-the data sizes, the steps, these metrics and the sha256 of every file.
+task family, in and out of distribution, closed loop, greedy), pi_ref (the experiments' evaluation: task success
+and embodied-VQA accuracy on held-out scenes) and the VLM's VQA between stages B and C (what stage C keeps of it).
+The card (`card.json`) holds the command, the commit, the config, the data sizes, the steps, these metrics and the
+sha256 of every file.
 """
 
 from __future__ import annotations
@@ -82,7 +83,9 @@ def _commit() -> str:
 def _table(metrics: dict, names, fams) -> str:
     lines = ["| model | split | " + " | ".join(list(names) + list(fams)) + " |",
              "|---|---|" + "---|" * (len(names) + len(fams))]
-    for who, m in (("expert M_l alone (text world)", metrics["expert"]), ("pi_ref (VLM, pixels)", metrics["vlm"])):
+    rows = (("expert M_l alone (text world)", metrics["expert"]), ("pi_ref (VLM, pixels)", metrics["vlm"]),
+            ("the VLM after stage B (before C)", metrics.get("vlm_after_b", {})))
+    for who, m in rows:
         for split in ("id", "ood"):
             cells = [m.get(f"{split}/{c}") for c in list(names) + list(fams)]
             if all(v is None for v in cells):
@@ -106,7 +109,13 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     harness.compile_ahead(config, envs, models)
     expert, vlm_lm, a_metrics = pipeline.build_lms(config, envs, models, workdir)
     log.info("stage A done: %s", a_metrics)
-    pi_ref, v_metrics = pipeline.build_vision(config, envs, models, vlm_lm, workdir)
+    after_b = {}  # the VLM's VQA between stages B and C, as shipped (bfloat16): what stage C keeps of it
+
+    def score_b(params):
+        after_b.update(evaluation.vqa_accuracy(config, envs, models, base_models.bf16_round(params)))
+        log.info("stage B done; its VLM's VQA (%%): %s", {k: round(v, 1) for k, v in after_b.items()})
+
+    pi_ref, v_metrics = pipeline.build_vision(config, envs, models, vlm_lm, workdir, after_b=score_b)
     log.info("stages B, C done: %s", v_metrics)
     harness.close_ahead(models)
     t_train = time.perf_counter() - t0
@@ -142,7 +151,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     log.info("wrote %s (not scored yet); scoring the expert alone: %d episodes per family and distribution", out,
              m.expert_episodes)
     metrics = {"expert": expert_success(config, envs, models, expert, episodes=m.expert_episodes, chunk=m.chunk),
-               "vlm": evaluation.evaluate(config, envs, models, [pi_ref])[0]}
+               "vlm": evaluation.evaluate(config, envs, models, [pi_ref])[0], "vlm_after_b": after_b}
     card["metrics"] = {who: {k: v for k, v in d.items() if not k.endswith("/won")} for who, d in metrics.items()}
     card = base_models.write_base(out, config, envs, models, expert, pi_ref, card=card)
     took = "this call" if resume else "trained"
