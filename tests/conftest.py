@@ -21,32 +21,33 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # The suite runs as `pytest -n 2 --dist loadfile`: each file goes whole to one of two workers, in the order below.
 # Longest first (longest-processing-time scheduling), so that no long file starts last and leaves the other worker
 # idle; the rest follow in alphabetical order. The order is that of the files' summed test times in a full run on
-# this 2-core machine (2026-12-17, optimisation level 0: 60-520 s each); update it when a file's cost changes a lot.
+# this 2-core machine (2026-12-23, optimisation level 0: 25-210 s each); update it when a file's cost changes a lot.
 LONGEST_FIRST = (
-    "test_alfworld_conformance.py",  # the real engine (textworld's PddlEnv)
-    "test_expert.py",
-    "test_emac.py",
-    "test_vqa.py",
-    "test_stages.py",
     "test_emac_devices.py",  # a fresh 4-fake-device process: the solo and the sharded EMAC+ step
-    "test_tabletop_skills.py",
-    "test_tabletop_ppo.py",  # Brax's PPO trainer
-    "test_vlm.py",
-    "test_tabletop_env.py",
+    "test_emac.py",
+    "test_stages.py",
     "test_tabletop_warp.py",  # Warp's kernels compile on first use (~1 min with a cold cache)
-    "test_readme.py",
-    "test_decoder.py",
-    "test_alfworld_replay.py",
-    "test_alfworld_twin.py",
     "test_corpus.py",
-    "test_policy.py",
-    "test_alfworld_expert.py",
-    "test_emac_alfworld.py",
-    "test_hub_parity.py",
-    "test_pretrain_lm.py",
-    "test_lora.py",
-    "test_losses.py",
+    "test_alfworld_conformance.py",  # the real engine (textworld's PddlEnv)
+    "test_tabletop_ppo.py",  # Brax's PPO trainer
+    "test_tabletop_skills.py",
+    "test_expert.py",
+    "test_vqa.py",
+    "test_stage_b_vqa.py",
     "test_alfworld_experiment.py",  # one compiled corpus program on real games
+    "test_update.py",
+    "test_readme.py",
+    "test_pretrain_lm.py",
+    "test_alfworld_twin.py",
+    "test_kill_resume.py",
+    "test_tabletop_env.py",
+    "test_emac_alfworld.py",
+    "test_vlm.py",
+    "test_alfworld_expert.py",
+    "test_alfworld_replay.py",
+    "test_decoder.py",
+    "test_policy.py",
+    "test_alfworld_pixels.py",
 )
 
 

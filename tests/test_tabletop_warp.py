@@ -69,8 +69,9 @@ def test_warp_physics_and_expert_match_the_jax_step(warp):
             return physics.object_pos(s.pipeline_state, env.info)
 
         senv = tabletop.make_skill_env("tamp", render=False, **_impl(impl))
+        # 5 of the 12 skill steps: these scenes' expert episodes take 1-4 (a done episode still steps, frozen)
         got[impl] = (jax.jit(jax.vmap(push))(keys),
-                     jax.jit(jax.vmap(lambda k, senv=senv: experts.rollout(senv, k)))(keys))
+                     jax.jit(jax.vmap(lambda k, senv=senv: experts.rollout(senv, k, num_steps=5)))(keys))
     (pos_j, ep_j), (pos_w, ep_w) = got["jax"], got["warp"]
     assert np.all(np.isfinite(np.asarray(pos_w)))
     np.testing.assert_allclose(np.asarray(pos_w), np.asarray(pos_j), atol=1e-3)

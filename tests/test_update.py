@@ -64,7 +64,9 @@ def test_trust_region_bounds_the_projection_and_the_anchor_is_fit(tiny):
     config, env, kw = tiny
     model, params = kw["vlm"]
     spec = pol.PolicySpec.for_env(env, kw["world"].space, history_len=config.history_len)
-    image = env.reset(jax.random.key(0)).obs.image
+    # any image of the observation's shape (an eager reset, camera included, took 74 of this test's 106 s)
+    obs = jax.eval_shape(env.reset, jax.random.key(0)).obs.image
+    image = jax.random.uniform(jax.random.key(0), obs.shape, maxval=255).astype(obs.dtype)
     pairs = _pairs(spec, image, 4, jax.random.key(1))
     demos = _pairs(spec, image, 4, jax.random.key(2))
     cfg = emac.emac_config(iterations=1, epochs=4, num_batches=1, batch_size=4, learning_rate=0.1, warmup_steps=0)
@@ -100,7 +102,7 @@ def test_the_oracle_teacher_labels_the_chosen_side(tiny):
     s0, _, entries = jax.jit(p.start)(state, jax.random.key(1))
     carry = p.first_carry(s0)
     row = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
-    one = jax.jit(p.one)
+    one, expert_action = jax.jit(p.one), jax.jit(env.expert_action)
     ct, cl = env.command_table()
     eos = kw["world"].space.id("<eos>")
     for i in range(cfg.num_envs):
@@ -108,7 +110,7 @@ def test_the_oracle_teacher_labels_the_chosen_side(tiny):
         _, rec = one(state, row(carry, i), row(entries, i), jax.random.key(2 + i))
         pair = rec["pair"]
         said = np.asarray(pair.chosen_tokens)[np.asarray(pair.chosen_response & pair.chosen_attention)]
-        a = int(env.expert_action(s))
+        a = int(expert_action(s))
         np.testing.assert_array_equal(said, np.append(np.asarray(ct[a])[: int(cl[a])], eos))
 
 
