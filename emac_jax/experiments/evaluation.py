@@ -3,6 +3,8 @@ of distribution, every agent on the same scenes and tasks (paired), and the per-
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,6 +34,17 @@ def eval_families(config, round_: int) -> jax.Array | None:
     return jnp.asarray((np.arange(e) + round_ * e) % n, jnp.int32)
 
 
+def _splits(envs: Envs) -> tuple:
+    """(name, env) of the evaluation's splits: in distribution ("id") and, when the config has them, out of it."""
+    return (("id", envs.train),) + ((("ood", envs.ood),) if envs.ood is not None else ())
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+def _accuracy(params, batch, vlm, space, fams):
+    """vqa.batch_accuracy, jitted once per model, token space and families (`evaluate` and `vqa_accuracy` share it)."""
+    return vqa.batch_accuracy(vlm, params, space, batch, fams)
+
+
 def _vqa_batch(config, models: Models, split: str, senv):
     """The evaluation's VQA questions on `split`'s held-out scenes (the same for every agent and every call)."""
     ev = config.eval
@@ -46,10 +59,9 @@ def vqa_accuracy(config, envs: Envs, models: Models, params) -> dict:
     fams = vqa_families(config)
     if not fams:
         return {}
-    acc_fn = jax.jit(lambda p, b: vqa.batch_accuracy(models.vlm, p, envs.world.space, b, fams))
-    splits = (("id", envs.train),) + ((("ood", envs.ood),) if envs.ood is not None else ())
-    return {f"{split}/{k}": float(100 * v) for split, senv in splits
-            for k, v in acc_fn(params, _vqa_batch(config, models, split, senv)).items()}
+    return {f"{split}/{k}": float(100 * v) for split, senv in _splits(envs)
+            for k, v in _accuracy(params, _vqa_batch(config, models, split, senv), models.vlm, envs.world.space,
+                                  fams).items()}
 
 
 def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bool = False) -> list[dict]:
@@ -65,8 +77,7 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
     frames = {}
     domain = domain_of(config)
     fams = vqa_families(config)
-    acc_fn = jax.jit(lambda p, b: vqa.batch_accuracy(models.vlm, p, envs.world.space, b, fams))
-    splits = (("id", envs.train),) + ((("ood", envs.ood),) if envs.ood is not None else ())
+    splits = _splits(envs)
     bar = tqdm(total=len(splits) * len(params_list) * ev.rounds, desc="evaluation", unit="rollout",
                dynamic_ncols=True)
     for split, senv in splits:
@@ -94,7 +105,7 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
                 out[i][f"{split}/{name}"] = float(100 * won[m].mean()) if m.any() else float("nan")
                 # the episodes' outcomes in scene order (the same scenes for every agent: paired comparisons)
                 out[i][f"{split}/{name}/won"] = won[m].astype(int).tolist()
-            acc = acc_fn(p, vbatch) if fams else {}
+            acc = _accuracy(p, vbatch, models.vlm, envs.world.space, fams) if fams else {}
             for k, v in acc.items():
                 out[i][f"{split}/{k}"] = float(100 * v)
             if keep_frames and i == 0 and split == "id":
