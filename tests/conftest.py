@@ -21,7 +21,7 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # The suite runs as `pytest -n 2 --dist loadfile`: each file goes whole to one of two workers, in the order below.
 # Longest first (longest-processing-time scheduling), so that no long file starts last and leaves the other worker
 # idle; the rest follow in alphabetical order. The order is that of the files' summed test times in a full run on
-# this 2-core machine (2026-12-23, optimisation level 0: 25-210 s each); update it when a file's cost changes a lot.
+# this 2-core machine (2026-12-23, optimisation level 0: 37-235 s each); update it when a file's cost changes a lot.
 LONGEST_FIRST = (
     "test_emac_devices.py",  # a fresh 4-fake-device process: the solo and the sharded EMAC+ step
     "test_emac.py",
