@@ -121,12 +121,13 @@ def build_pipeline(config, workdir):
     return envs, models, lm_params, pi_ref
 
 
-def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
+def compile_ahead(config, envs: Envs, models: Models, emac: bool = True) -> CompileAhead:
     """Queues the compilation of the programs stages B, C, EMAC+ and the evaluation will run, in the order they are
     needed, on a background thread (`ahead.CompileAhead`): they compile while stage A runs. The stages wait for
     their program's job before its first call, which then loads it from the persistent compilation cache (the
     EMAC+ step: calls the job's executable). Only with `config.compile_ahead` (the configs' default: more than 2
-    cores) and the cache on (`EMAC_JAX_CACHE=0` turns both off)."""
+    cores) and the cache on (`EMAC_JAX_CACHE=0` turns both off). `emac=False` leaves out the EMAC+ step (the
+    pretrain command runs none)."""
     models.ahead.close()
     models.ahead = ahead = CompileAhead.start(bool(config.get("compile_ahead", False)))
     if not ahead.enabled:
@@ -154,7 +155,8 @@ def compile_ahead(config, envs: Envs, models: Models) -> CompileAhead:
         jstep, make_state = members_program(config, envs, models, lm, vlm, members, loss=loss)
         return jstep.lower(jax.eval_shape(make_state, lm, vlm), key).compile()
 
-    ahead.submit("emac", emac_job, key=(config_to_dict(config), members, loss))
+    if emac:
+        ahead.submit("emac", emac_job, key=(config_to_dict(config), members, loss))
     if questions and vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene) not in ahead:
         ahead.submit(vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene),
                      lambda: vqa.compile_vqa_dataset(envs.train, ev.vqa_scenes, ev.vqa_per_scene))

@@ -106,7 +106,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     t0 = time.perf_counter()
     envs = pipeline.make_envs(config)
     models = pipeline.build_models(config, envs)
-    harness.compile_ahead(config, envs, models)
+    harness.compile_ahead(config, envs, models, emac=False)  # (no EMAC+ step runs here)
     expert, vlm_lm, a_metrics = pipeline.build_lms(config, envs, models, workdir)
     log.info("stage A done: %s", a_metrics)
     after_b = {}  # the VLM's VQA between stages B and C, as shipped (bfloat16): what stage C keeps of it
