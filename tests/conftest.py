@@ -8,6 +8,10 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+# The suite's experiments build their tiny models from nothing (stages A-C): no shipped base models are found
+# (`base_models.ROOT`, an empty folder, for this process and the commands it starts). The tests of the shipped
+# files read them from `base_models.PACKAGE_ROOT`.
+os.environ["EMAC_JAX_PRETRAINED"] = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_no_pretrained")
 
 # The suite is compile-bound (XLA's backend compile was 46% of the summed test time, tracing and lowering 20% more):
 # it compiles with LLVM's optimisations off. On this 2-core CPU the whole suite took 1,830 s this way against 2,450 s

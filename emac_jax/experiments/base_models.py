@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import pathlib
 
 import numpy as np
@@ -24,7 +25,10 @@ import numpy as np
 from emac_jax.hub import CheckpointError
 
 BASES = ("shipped", "scratch")
-ROOT = pathlib.Path(__file__).resolve().parents[1] / "pretrained"
+# the package's shipped base models; `$EMAC_JAX_PRETRAINED` names another folder of `<world>/` folders (the test
+# suite points it at an empty one: its tiny models train from nothing unless a test names the shipped ones)
+PACKAGE_ROOT = pathlib.Path(__file__).resolve().parents[1] / "pretrained"
+ROOT = pathlib.Path(os.environ.get("EMAC_JAX_PRETRAINED") or PACKAGE_ROOT)
 CARD = "card.json"
 PARTS = ("expert", "vlm")
 # the config keys the shipped weights fix (their values are the card's `arch`; the presets take them by default)
