@@ -27,8 +27,7 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # idle; the rest follow in alphabetical order. The order is that of the files' summed test times in a full run on
 # this 2-core machine (2026-12-23, optimisation level 0: 37-235 s each); update it when a file's cost changes a lot.
 LONGEST_FIRST = (
-    "test_emac_devices.py",  # a fresh 4-fake-device process: the solo and the sharded EMAC+ step
-    "test_emac.py",
+    "test_emac.py",  # with a fresh 4-fake-device process for the sharded EMAC+ step
     "test_stages.py",
     "test_tabletop_warp.py",  # Warp's kernels compile on first use (~1 min with a cold cache)
     "test_corpus.py",

@@ -5,7 +5,10 @@ that still exercise every part: 2 blocks, 16 px camera, 2 skills per episode, th
 (`emac_jax.testing.tiny_emac`).
 """
 
+import os
 import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -27,9 +30,9 @@ def setup():
         traces.append(1)
         return step(state, key)
 
-    jstep = jax.jit(counted)
-    state0 = jax.jit(init)(jax.random.key(1))
-    return dict(init=init, step=jstep, state0=state0, traces=traces, config=config, env=senv, kw=kw)
+    jstep, jinit = jax.jit(counted), jax.jit(init)
+    state0 = jinit(jax.random.key(1))
+    return dict(init=init, jinit=jinit, step=jstep, state0=state0, traces=traces, config=config, env=senv, kw=kw)
 
 
 def _leaves_equal(a, b):
@@ -101,6 +104,28 @@ def test_resume_is_bit_identical_and_no_retrace(setup, tmp_path):
     strip = lambda rows: [{k: v for k, v in r.items() if k != "time_s"} for r in rows]  # noqa: E731
     assert strip(hist[2:]) == strip(rest)
     assert len(setup["traces"]) == 1
+
+
+def test_vmapped_seeds_and_settings_sharded_over_4_devices_equal_their_solo_runs(setup, tmp_path):
+    """4 members (seeds and settings) of a sharded `jax.vmap(step)` over 4 fake CPU devices equal their solo runs.
+    The solo runs are this module's compiled step; the sharded run needs a fresh process (XLA reads
+    `--xla_force_host_platform_device_count` when JAX starts): `tests/_emac_devices_check.py`, which reads the members
+    and the solo outputs from a file."""
+    sys.path.insert(0, str(pathlib.Path(__file__).parent))
+    try:
+        import _emac_devices_check as check
+    finally:
+        sys.path.pop(0)
+    states, keys = check.members(setup["jinit"])
+    solo = [jax.device_get(setup["step"](s, k)) for s, k in zip(states, keys)]
+    check.save(tmp_path / "members.npz", states, keys, solo)
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip())
+    out = subprocess.run([sys.executable, check.__file__, str(tmp_path / "members.npz")], env=env,
+                         capture_output=True, text=True, timeout=1500)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-6000:]
+    assert out.stdout.strip().splitlines()[-1].startswith("OK"), out.stdout
+    assert len(setup["traces"]) == 1  # the members' settings are values: the module's one compiled step ran them
 
 
 def _host_loop():
