@@ -11,6 +11,8 @@ expert M_l) and `vlm/` (pi_ref, the VLM after stage C, its frozen LM inside), ea
 bfloat16. Loading checks, before anything is built, every file's sha256 against the card and the running config's
 fingerprint (the models' configs, the scene layout and the prompt formats) against the one the weights were trained
 with: a damaged file or another config raises `CheckpointError` naming the file or the keys, and the fix.
+`EMAC_JAX_PRETRAINED=<folder>` reads the `<world>/` folders from another place (your own `pretrain` outputs; the
+test suite points it at an empty folder).
 """
 
 from __future__ import annotations
