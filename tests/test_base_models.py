@@ -2,6 +2,7 @@
 fingerprint checked, a damaged or mismatched file refused with an error naming it; the pretraining command's
 checks."""
 
+import pathlib
 import subprocess
 import sys
 
@@ -124,3 +125,19 @@ def test_pretrain_refuses_a_world_it_cannot_build():
     assert r.returncode != 0
     assert "config.world='alfworld'; valid: tamp, push, manipulation" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_the_pretrained_folder_is_the_environments_and_the_suite_reads_none(written):
+    """`$EMAC_JAX_PRETRAINED` names where base models are read from (here the suite's empty folder, so its tiny
+    configs train from nothing); a process given another folder reads that one's card."""
+    import os
+
+    root, card = written
+    assert base_models.ROOT == pathlib.Path(os.environ["EMAC_JAX_PRETRAINED"]) != base_models.PACKAGE_ROOT
+    assert base_models.read_card("tamp") is None and rt1_tamp.get_config("cpu").base == "scratch"
+    code = ("from emac_jax.experiments import base_models as b; c = b.read_card('tamp'); "
+            "print(b.ROOT, c is not None and c['files'] == {files!r})").format(files=card["files"])
+    out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, EMAC_JAX_PRETRAINED=str(root)),
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == [str(root), "True"], out.stdout
