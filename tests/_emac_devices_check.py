@@ -32,14 +32,14 @@ def members(jinit):
     return [jinit(seeds[i]).with_hyper(**settings[i]).with_switches(**switches[i]) for i in range(N_MEMBERS)], keys
 
 
+def _arrays(tree):
+    """`tree`'s leaves as numpy arrays (PRNG keys as their key data)."""
+    leaves = [jnp.asarray(x) for x in jax.tree.leaves(tree)]
+    return [np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x) for x in leaves]
+
+
 def _flat(prefix, tree):
-    out = {}
-    for i, leaf in enumerate(jax.tree.leaves(tree)):
-        leaf = jnp.asarray(leaf)
-        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-            leaf = jax.random.key_data(leaf)
-        out[f"{prefix}/{i}"] = np.asarray(leaf)
-    return out
+    return {f"{prefix}/{i}": x for i, x in enumerate(_arrays(tree))}
 
 
 def _unflat(data, prefix, like):
@@ -69,15 +69,16 @@ def main(path):
     assert len(jax.devices()) == N_MEMBERS, jax.devices()
     config, env, kw = tiny_emac("tiny")
     init, step = make_emac(config, env, **kw)
-    one = jax.eval_shape(init, jax.random.key(0))
     many_like = jax.eval_shape(jax.vmap(init), jax.random.split(jax.random.key(0), N_MEMBERS))
     data = np.load(path)
     states = _unflat(data, "states", many_like)
     keys = jax.random.wrap_key_data(data["keys/0"])
-    solo_out = []
+    solo_out = []  # (the state's leaves, the metrics) of each member's solo run
     for i in range(N_MEMBERS):
+        leaves = [data[k] for k in sorted((k for k in data.files if k.startswith(f"solo{i}/state/")),
+                                          key=lambda k: int(k.rsplit("/", 1)[1]))]
         metrics = {k.split("/", 2)[2]: data[k] for k in data.files if k.startswith(f"solo{i}/metric/")}
-        solo_out.append((_unflat(data, f"solo{i}/state", one), metrics))
+        solo_out.append((leaves, metrics))
 
     traces = []
 
@@ -103,10 +104,9 @@ def main(path):
         s_many, m_many = row(got[0], i), row(got[1], i)
         for k in DISCRETE_METRICS:
             assert m_solo[k] == m_many[k], (i, k, m_solo[k], m_many[k])
-        for a, b in zip(jax.tree.leaves(s_solo), jax.tree.leaves(s_many)):
-            if jnp.issubdtype(jnp.asarray(a).dtype, jax.dtypes.prng_key):
-                a, b = jax.random.key_data(a), jax.random.key_data(b)
-            a, b = np.asarray(a), np.asarray(b)
+        many_leaves = _arrays(s_many)
+        assert len(s_solo) == len(many_leaves), (len(s_solo), len(many_leaves))
+        for a, b in zip(s_solo, many_leaves):
             if a.dtype.kind in "biu" or a.dtype == bool:
                 assert np.array_equal(a, b), (i, a.dtype, a.shape)
             else:

@@ -2,6 +2,7 @@
 fingerprint checked, a damaged or mismatched file refused with an error naming it; the pretraining command's
 checks."""
 
+import os
 import pathlib
 import subprocess
 import sys
@@ -130,8 +131,6 @@ def test_pretrain_refuses_a_world_it_cannot_build():
 def test_the_pretrained_folder_is_the_environments_and_the_suite_reads_none(written):
     """`$EMAC_JAX_PRETRAINED` names where base models are read from (here the suite's empty folder, so its tiny
     configs train from nothing); a process given another folder reads that one's card."""
-    import os
-
     root, card = written
     assert base_models.ROOT == pathlib.Path(os.environ["EMAC_JAX_PRETRAINED"]) != base_models.PACKAGE_ROOT
     assert base_models.read_card("tamp") is None and rt1_tamp.get_config("cpu").base == "scratch"

@@ -111,11 +111,7 @@ def test_vmapped_seeds_and_settings_sharded_over_4_devices_equal_their_solo_runs
     The solo runs are this module's compiled step; the sharded run needs a fresh process (XLA reads
     `--xla_force_host_platform_device_count` when JAX starts): `tests/_emac_devices_check.py`, which reads the members
     and the solo outputs from a file."""
-    sys.path.insert(0, str(pathlib.Path(__file__).parent))
-    try:
-        import _emac_devices_check as check
-    finally:
-        sys.path.pop(0)
+    check = _module(pathlib.Path(__file__).with_name("_emac_devices_check.py"))
     states, keys = check.members(setup["jinit"])
     solo = [jax.device_get(setup["step"](s, k)) for s, k in zip(states, keys)]
     check.save(tmp_path / "members.npz", states, keys, solo)
@@ -128,14 +124,18 @@ def test_vmapped_seeds_and_settings_sharded_over_4_devices_equal_their_solo_runs
     assert len(setup["traces"]) == 1  # the members' settings are values: the module's one compiled step ran them
 
 
-def _host_loop():
+def _module(path: pathlib.Path):
+    """The Python file at `path`, imported as a module of its name."""
     import importlib.util
 
-    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "benchmarks" / "host_loop.py"
-    spec = importlib.util.spec_from_file_location("host_loop", path)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def _host_loop():
+    return _module(pathlib.Path(__file__).resolve().parents[1] / "experiments" / "benchmarks" / "host_loop.py")
 
 
 def test_host_loop_is_the_same_run_and_times_its_parts(setup):
