@@ -140,3 +140,37 @@ def test_the_pretrained_folder_is_the_environments_and_the_suite_reads_none(writ
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.split() == [str(root), "True"], out.stdout
+
+
+def test_the_shipped_tamp_base_models_match_their_card_and_load_at_the_cpu_default(monkeypatch):
+    """The files in `emac_jax/pretrained/tamp/`: every sha256 as its card says, within the issue's 25 MB, scored (the
+    card's metrics present), and the CPU default (which takes them by default) loads them: its fingerprint matches and
+    every tensor has the shape the running models expect."""
+    root = base_models.PACKAGE_ROOT
+    card = base_models.read_card("tamp", root)
+    assert card is not None, f"no shipped base models in {root / 'tamp'}"
+    assert set(card["files"]) == {"expert/config.json", "expert/model.safetensors", "vlm/config.json",
+                                  "vlm/model.safetensors"}
+    assert card["bytes"] == sum((root / "tamp" / f).stat().st_size for f in card["files"]) <= 25e6
+    assert card["dtype"] == "bfloat16" and card["commit"] and card["command"].startswith(
+        "python -m emac_jax.experiments.pretrain")
+    for who, keys in (("expert", ("id/p1", "id/p2", "ood/p1", "ood/p2")),
+                      ("vlm", ("id/p1", "id/q1", "id/q2", "id/q3", "id/q4", "ood/q1", "ood/q4"))):
+        assert all(0 <= card["metrics"][who][k] <= 100 for k in keys), card["metrics"][who]
+    monkeypatch.setattr(base_models, "ROOT", root)
+    c = rt1_tamp.get_config("cpu")
+    assert c.base == "shipped"
+    assert {k: c[k.split(".")[0]][k.split(".")[1]] for k in base_models.ARCH_KEYS} == card["arch"]
+    envs = pipeline.make_envs(c)
+    models = pipeline.build_models(c, envs)
+    expert, vlm, got = base_models.load_shipped(c, envs, models)  # (hashes and fingerprint checked)
+    assert got["files"] == card["files"]
+    for part, params in (("expert", expert), ("vlm", vlm)):
+        want = base_models.template(models, part)
+        assert jax.tree.structure(want) == jax.tree.structure(params)
+        for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(params)):
+            assert a.shape == b.shape and b.dtype == np.float32 and np.isfinite(b).all()
+        assert base_models.count_params(params) == card["params"][part]
+        # stored in bfloat16: rounding to it changes nothing
+        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(base_models.bf16_round(params))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

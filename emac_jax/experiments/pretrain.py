@@ -128,7 +128,8 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     card = {
         "world": world, "command": " ".join(["python -m emac_jax.experiments.pretrain"] + sys.argv[1:]),
         "commit": _commit(), "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "device": str(jax.devices()[0].device_kind), "dtype": "bfloat16", "config": cfg_dict,
+        "device": str(jax.devices()[0].device_kind), "matmul_precision": pipeline.matmul_precision(),
+        "dtype": "bfloat16", "config": cfg_dict,
         "data": {"stage_a_corpus_rows": a_metrics.get("corpus_rows"),
                  "stage_a_episode_steps": a.num_envs * a.num_steps,
                  "stage_b_caption_rows": b.steps * b.batch_size,
