@@ -14,7 +14,9 @@ on the training batch, then pi_theta decodes greedily on every state again. Prin
 states, where the greedy command now goes (the oracle's, pi_ref's old one when it differed, a third command); on
 the held-out states, the agreement with the oracle and how much of pi_ref's correct behaviour survives (of the
 held-out states where pi_ref chose the oracle's command, the fraction still chosen); and the projection's
-relative movement. Pass the same `--config.*` overrides as the run whose stages you read (a missing stage is built).
+relative movement, and the mean VQA accuracy in distribution (the evaluation's held-out questions) after the updates:
+what acting costs seeing (the settings "VQA kept" replay `VQA_REPLAY` answers on new scenes among the
+demonstrations, `--config.emac.vqa_replay`). Pass the same `--config.*` overrides as the run whose stages you read (a missing stage is built).
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+# VQA answers on new scenes among the replayed demonstrations, where a setting keeps VQA (`pipeline.replay_pool`)
+VQA_REPLAY = 256
 # (name, emac config overrides, the trainable part): the experiments' default update (lr 1e-3, plain DPO), the
 # anchors one at a time, the bounded update (lr 3e-4, NLL, demonstrations, trust region), CE (DAgger on the oracle's
 # labels); last, CE with the vision tower trainable too, which the method never does: whether the frozen features can
@@ -42,6 +46,10 @@ SETTINGS = (
     ("ce lr 1e-3", dict(loss="ce", learning_rate=1e-3), "projection"),
     ("ce lr 1e-3 + demos + tr 0.05", dict(loss="ce", learning_rate=1e-3, demo_batch=16, trust_region=0.05),
      "projection"),
+    ("dpo lr 3e-4 + nll 1 + demos & vqa + tr 0.05 (bounded, VQA kept)",
+     dict(learning_rate=3e-4, nll_weight=1.0, demo_batch=16, trust_region=0.05, vqa_replay=VQA_REPLAY), "projection"),
+    ("dpo lr 1e-3 + nll 1 + demos & vqa", dict(learning_rate=1e-3, nll_weight=1.0, demo_batch=16,
+                                             vqa_replay=VQA_REPLAY), "projection"),
     ("ce lr 1e-3, vision tower trainable (diagnostic)", dict(loss="ce", learning_rate=1e-3), "vision"),
 )
 
@@ -55,7 +63,7 @@ def states_of(traj):
 def main(config, workdir, resume: bool = False, *, states: int = 32, updates: int = 64, batch_size: int = 16,
          seed: int = 5, fit_only: int = 0) -> dict:
     from emac_jax.agents import policy as pol
-    from emac_jax.experiments import harness, members, pipeline
+    from emac_jax.experiments import evaluation, harness, members, pipeline
     from emac_jax.train import rollout as ro
     from emac_jax.train import stages
     from emac_jax.train.emac import Hyper, make_policy_update
@@ -77,6 +85,14 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
         data.obs, data.history, data.history_len, data.expert_tokens, star_len, data.action_tokens, said_len)
     oracle, old = np.asarray(data.expert_action), np.asarray(data.action)
     demos = pipeline.stage_c_demos(config, envs, models, pi_ref)
+    with_vqa = config.copy_and_resolve_references()
+    with_vqa.emac.vqa_replay = VQA_REPLAY
+    pools = {0: demos, VQA_REPLAY: pipeline.replay_pool(with_vqa, envs, models, pi_ref)}
+
+    def vqa_id(params):  # the mean VQA accuracy (%) in distribution, on the evaluation's held-out questions
+        acc = evaluation.vqa_accuracy(config, envs, models, params)
+        vals = [v for k, v in acc.items() if k.startswith("id/")]
+        return float(np.mean(vals)) if vals else float("nan")
 
     @jax.jit
     def greedy(params):
@@ -94,8 +110,10 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     for name, over, part in settings:
         t0 = time.perf_counter()
         cfg = members.emac_cfg(config).unlock()
+        over = dict(over)
+        pool = pools[over.pop("vqa_replay", 0)]
         cfg.update(iterations=1, epochs=updates, num_batches=1, batch_size=batch_size, warmup_steps=updates // 10,
-                   **{k: v for k, v in over.items()})
+                   **over)
         cfg.lock()
         init, update = make_policy_update(cfg, models.vlm, trainable=stages.TRAINABLE[part])
         hp = Hyper.from_config(cfg)
@@ -108,8 +126,8 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
                 batch = jax.tree.map(lambda x: x[rows_], pairs)
                 anchor = anchor_ok = None
                 if cfg.demo_batch:
-                    d = jax.random.randint(k2, (cfg.demo_batch,), 0, demos[1].shape[0])
-                    anchor, anchor_ok = jax.tree.map(lambda x: x[d], demos[0]), demos[1][d]
+                    d = jax.random.randint(k2, (cfg.demo_batch,), 0, pool[1].shape[0])
+                    anchor, anchor_ok = jax.tree.map(lambda x: x[d], pool[0]), pool[1][d]
                 vs, m = update(vs, (batch, anchor), (jnp.ones((batch_size,), bool), anchor_ok), hp)
                 return vs, m["movement"]
 
@@ -129,11 +147,12 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
             "held/kept right": float(100 * np.mean(new[right_held] == oracle[right_held])) if right_held.any()
             else float("nan"),
             "movement": float(np.asarray(moves)[-1]),
+            "vqa id": vqa_id(vs.params),
         }
         print(f"{name}: " + ", ".join(f"{k} {v:.3g}" for k, v in rows[name].items() if k != "trainable")
               + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
     start = {"train/oracle": float(100 * np.mean(old[train] == oracle[train])),
-             "held/oracle": float(100 * np.mean(old[held] == oracle[held]))}
+             "held/oracle": float(100 * np.mean(old[held] == oracle[held])), "vqa id": vqa_id(pi_ref)}
     cols = [k for k in next(iter(rows.values())) if k != "trainable"]
     lines = ["| setting | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols),
              "| pi_ref (start) | " + " | ".join(f"{start[c]:.1f}" if c in start else "-" for c in cols) + " |"]

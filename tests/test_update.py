@@ -11,6 +11,7 @@ from emac_jax.experiments import report
 from emac_jax.testing import tiny_emac
 from emac_jax.train import emac
 from emac_jax.train.dpo import PreferenceBatch
+from emac_jax.train.policy_update import concat_pairs, sequence_pairs
 
 
 @pytest.fixture(scope="module")
@@ -48,6 +49,33 @@ def test_new_keys_are_validated():
                     (dict(demo_weight=-0.5), r"demo_weight=-0.5 must be a finite number >= 0")):
         with pytest.raises(ValueError, match=msg):
             emac.validate_config(emac.emac_config(**kw))
+
+
+def test_sequences_replay_as_identical_pairs_beside_the_demonstrations():
+    """`sequence_pairs`: any sequences (VQA answers) as identical pairs, whose NLL alone counts; `concat_pairs`: two
+    pools as one, the shorter sequences right-padded with attention and response off."""
+    image = jnp.zeros((3, 8, 8, 3), jnp.uint8)
+    toks = jnp.arange(15, dtype=jnp.int32).reshape(3, 5) + 1
+    att, resp = jnp.arange(5) < jnp.array([[5], [4], [3]]), jnp.arange(5) >= 2
+    ex = pol.SequenceExample(image=image, tokens=toks, attention=att, response=jnp.broadcast_to(resp, (3, 5)))
+    vqa, ok = sequence_pairs(ex, jnp.array([1, 0, 1]))
+    assert ok.dtype == bool and ok.tolist() == [True, False, True]
+    np.testing.assert_array_equal(vqa.chosen_tokens, vqa.rejected_tokens)
+    np.testing.assert_array_equal(vqa.chosen_response, vqa.rejected_response)
+    t, dt = 7, jax.random.randint(jax.random.key(0), (2, 7), 1, 50)
+    full, tail = jnp.ones((2, t), bool), jnp.broadcast_to(jnp.arange(t) >= 4, (2, t))
+    demos = (PreferenceBatch(image=jnp.ones((2, 8, 8, 3), jnp.uint8), chosen_tokens=dt, chosen_attention=full,
+                             chosen_response=tail, rejected_tokens=dt, rejected_attention=full, rejected_response=tail),
+             jnp.array([True, True]))
+    both, valid = concat_pairs(demos, (vqa, ok))
+    assert both.chosen_tokens.shape == (5, t) and both.image.shape == (5, 8, 8, 3)
+    assert valid.tolist() == [True, True, True, False, True]
+    np.testing.assert_array_equal(both.chosen_tokens[:2], demos[0].chosen_tokens)
+    np.testing.assert_array_equal(both.rejected_tokens[2:, :5], toks)
+    assert not both.chosen_attention[2:, 5:].any() and not both.rejected_response[2:, 5:].any()
+    np.testing.assert_array_equal(both.chosen_attention[2:, :5], att)
+    with pytest.raises(ValueError, match=r"concat_pairs: images \(8, 8, 3\) and \(4, 4, 3\) differ"):
+        concat_pairs(demos, sequence_pairs(ex.replace(image=jnp.zeros((3, 4, 4, 3), jnp.uint8)), ok))
 
 
 def test_demo_replay_needs_demos(tiny):

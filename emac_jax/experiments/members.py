@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from emac_jax import optim
-from emac_jax.experiments.pipeline import Envs, Models, stage_c_demos
+from emac_jax.experiments.pipeline import Envs, Models, replay_pool
 from emac_jax.train.checkpoint import config_to_dict
 from emac_jax.train.emac import emac_config, make_emac
 from emac_jax.train.loop import read_metrics, run
@@ -35,13 +35,26 @@ ROWS = {
 }
 
 
+# keys of an experiment's `emac` section that the experiment reads, not the EMAC+ step: VQA answers on new scenes
+# among the demonstrations it replays (`pipeline.replay_pool`)
+EXPERIMENT_KEYS = ("vqa_replay",)
+
+
 def emac_cfg(config, loss: str | None = None):
     """The EMAC+ step's config (`train.emac.emac_config`) of an experiment config: every key of `config.emac` (a
     key set to None keeps emac_config's default: `horizon` None is the env's own limit), the loss `loss` (else
-    `config.emac.loss`, else "dpo"). A key emac_config does not know is refused with its name."""
-    values = {k: v for k, v in config.emac.items() if v is not None}
+    `config.emac.loss`, else "dpo"). A key emac_config does not know is refused with its name; the experiment's own
+    keys (`EXPERIMENT_KEYS`) are checked here."""
+    values = {k: v for k, v in config.emac.items() if v is not None and k not in EXPERIMENT_KEYS}
     values["loss"] = loss_of(config, loss)
-    return emac_config(**values)
+    cfg = emac_config(**values)
+    n = config.emac.get("vqa_replay", 0)
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        raise ValueError(f"emac config: vqa_replay={n!r} must be an int >= 0.")
+    if n and not cfg.demo_batch:
+        raise ValueError(f"emac config: vqa_replay={n} puts VQA answers among the replayed demonstrations, but "
+                         "demo_batch=0 replays none; set --config.emac.demo_batch (e.g. 16) or vqa_replay=0.")
+    return cfg
 
 
 def loss_of(config, loss: str | None = None) -> str:
@@ -161,7 +174,7 @@ def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, membe
     def make_state(lm=lm_params, vlm=pi_ref, demos=None):
         random_lm = models.lm.init(jax.random.key(config.seed + 99), jnp.ones((1, 8), jnp.int32))["params"]
         if demos is None and ecfg.demo_batch:
-            demos = stage_c_demos(config, envs, models, vlm)
+            demos = replay_pool(config, envs, models, vlm)
         states = []
         for m in members:
             spec = ROWS[m["row"]]

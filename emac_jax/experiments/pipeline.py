@@ -40,6 +40,7 @@ from emac_jax.train import rollout as ro
 from emac_jax.train import stages
 from emac_jax.train.checkpoint import cache_key, config_to_dict
 from emac_jax.train.emac import demo_pairs
+from emac_jax.train.policy_update import concat_pairs, sequence_pairs
 from emac_jax.train.pretrain_lm import PretrainConfig, expert_lm_config, pretrain_lm
 
 log = logging.getLogger("emac_jax.experiments")
@@ -351,6 +352,24 @@ def stage_c_demos(config, envs: Envs, models: Models, params):
     traj = ro.collect_demos(envs.train, models.vlm, envs.spec, params, jax.random.key(config.seed),
                             num_envs=c.num_envs, num_steps=c.num_steps)
     return demo_pairs(envs.spec, traj)
+
+
+# the fold of the run's seed whose key draws EMAC+'s replayed VQA scenes (other keys than the evaluation's)
+VQA_REPLAY_KEY = 0x51A
+
+
+def replay_pool(config, envs: Envs, models: Models, params):
+    """What EMAC+ replays beside D, `emac.demo_batch` rows per minibatch (`train.emac`'s `demo_data`): stage C's
+    demonstrations (`stage_c_demos`), and `emac.vqa_replay` VQA answers on new in-distribution scenes beside them
+    (identical pairs, `policy_update.sequence_pairs`; none where the world has no questions), so that the update of
+    the projection keeps pi_ref's answers as stage C's `vqa_replay` keeps stage B's."""
+    demos = stage_c_demos(config, envs, models, params)
+    n = config.emac.get("vqa_replay", 0)
+    if not n or not vqa_families(config):
+        return demos
+    draw, _ = fresh_vqa(envs, n, config.stage_b.vqa_per_scene)
+    examples, valid = jax.jit(draw)(jax.random.fold_in(jax.random.key(config.seed), VQA_REPLAY_KEY))
+    return concat_pairs(demos, sequence_pairs(examples, valid))
 
 
 def rollout_job(num_envs: int, num_steps: int) -> str:

@@ -14,7 +14,7 @@ from emac_jax.nn.vlm import PROJECTION, VLM
 from emac_jax.train.dpo import DPOState, PreferenceBatch, make_ce_step, make_dpo_step
 from emac_jax.train.emac_state import Hyper, validate_config
 
-__all__ = ["make_policy_update", "demo_pairs"]
+__all__ = ["make_policy_update", "demo_pairs", "sequence_pairs", "concat_pairs"]
 
 DPO_METRICS = {"rewards/accuracies": "dpo/accuracies", "rewards/margins": "dpo/margins",
                 "rewards/chosen": "dpo/chosen", "rewards/rejected": "dpo/rejected",
@@ -78,3 +78,31 @@ def demo_pairs(spec: pol.PolicySpec, demos) -> tuple[PreferenceBatch, jax.Array]
     return pairs, demos.live.astype(bool)
 
 
+
+
+def sequence_pairs(examples: pol.SequenceExample, valid) -> tuple[PreferenceBatch, jax.Array]:
+    """`(PreferenceBatch [N], valid bool[N])` of any batch of `SequenceExample`s (e.g. VQA answers,
+    `vqa.vqa_examples`) as identical pairs, to replay beside the demonstrations: only their NLL counts, so the update
+    keeps what they teach (the projection is the one path from the vision features into the LM for answers as for
+    actions)."""
+    t, a, r = examples.tokens, examples.attention, examples.response
+    return (PreferenceBatch(image=examples.image, chosen_tokens=t, chosen_attention=a, chosen_response=r,
+                            rejected_tokens=t, rejected_attention=a, rejected_response=r),
+            jnp.asarray(valid).astype(bool))
+
+
+def concat_pairs(a: tuple[PreferenceBatch, jax.Array], b: tuple[PreferenceBatch, jax.Array]):
+    """Two `(PreferenceBatch, valid)` pools as one ([Na + Nb]), the shorter sequences right-padded (attention and
+    response False) to the longer's length; the images must have one size."""
+    (pa, va), (pb, vb) = a, b
+    if pa.image.shape[1:] != pb.image.shape[1:]:
+        raise ValueError(f"concat_pairs: images {pa.image.shape[1:]} and {pb.image.shape[1:]} differ; render both "
+                         "pools at one image size.")
+    t = max(pa.chosen_tokens.shape[1], pa.rejected_tokens.shape[1], pb.chosen_tokens.shape[1],
+            pb.rejected_tokens.shape[1])
+    pad = lambda x: jnp.pad(x, ((0, 0), (0, t - x.shape[1])))  # noqa: E731
+    fields = {f: jnp.concatenate([pad(getattr(pa, f)), pad(getattr(pb, f))])
+              for f in ("chosen_tokens", "chosen_attention", "chosen_response", "rejected_tokens",
+                        "rejected_attention", "rejected_response")}
+    return (PreferenceBatch(image=jnp.concatenate([pa.image, pb.image]), **fields),
+            jnp.concatenate([jnp.asarray(va).astype(bool), jnp.asarray(vb).astype(bool)]))
