@@ -82,8 +82,8 @@ CLI = [
     (T, "--config.emac.buffer_capacity=0", r"emac config: buffer_capacity=0 must be a positive int"),
     (T, "--config.emac.history_len=-1", r"emac config: history_len=-1 must be an int >= 0"),
     (T, "--config.emac.vqa_replay=-1", r"emac config: vqa_replay=-1 must be an int >= 0"),
-    (T, "--config.emac.vqa_replay=64", r"emac config: vqa_replay=64 puts VQA answers among the replayed "
-                                       r"demonstrations, but demo_batch=0 replays none; set --config.emac.demo_batch"),
+    (T, "--config.emac.demo_batch=0", r"emac config: vqa_replay=256 puts VQA answers among the replayed "
+                                      r"demonstrations, but demo_batch=0 replays none; set --config.emac.demo_batch"),
     (T, "--config.emac.num_envs=100000000", r"the run needs about .* GiB .* more than this machine's"),
     # evaluation
     (T, "--config.eval.num_envs=0", r"config.eval.num_envs=0: must be an int >= 1"),

@@ -448,9 +448,10 @@ def test_dpo_options_reach_the_emac_step_and_bad_ones_fail_first(tmp_path):
     from emac_jax.experiments import members as ms
     from emac_jax.experiments.configs import alfworld as alfworld_configs
 
-    for get in (configs.get_config, alfworld_configs.get_config, planning_configs.get_config):
+    # (the main job's bounded update mixes in the chosen command's NLL; the other worlds keep the paper's plain DPO)
+    for get, nll in ((configs.get_config, 1.0), (alfworld_configs.get_config, 0.0), (planning_configs.get_config, 0.0)):
         c = get("cpu")
-        assert ms.emac_cfg(c).nll_weight == 0.0 and ms.emac_cfg(c).dpo_loss_type == "sigmoid"
+        assert ms.emac_cfg(c).nll_weight == nll and ms.emac_cfg(c).dpo_loss_type == "sigmoid"
         c.emac.nll_weight, c.emac.dpo_loss_type, c.emac.label_smoothing = 0.5, "ipo", 0.1
         e = ms.emac_cfg(c)
         assert (e.nll_weight, e.dpo_loss_type, e.label_smoothing) == (0.5, "ipo", 0.1)

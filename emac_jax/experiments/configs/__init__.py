@@ -37,4 +37,6 @@ def from_rt1_tamp(name: str, preset: str):
     from emac_jax.experiments.configs import rt1_tamp
 
     big = _check_preset(name, preset)
-    return rt1_tamp.get_config(preset), big
+    c = rt1_tamp.get_config(preset)
+    c.emac.update(rt1_tamp.PLAIN)  # (the bounded update was chosen on TAMP: these worlds keep the paper's until measured)
+    return c, big

@@ -18,6 +18,17 @@ from emac_jax.experiments.configs import (  # noqa: F401 (PRESETS: re-exported)
     DPO_OPTIONS, PRESETS, UPDATE_OPTIONS, base_config)
 
 
+# The interactive update of the main job, chosen on the fixed batch of `experiments/update_control.py` over the shipped
+# base models (results/rt1_tamp.md, Run 18: 64 updates with a perfect teacher): the paper's plain DPO at lr 1e-3 sent
+# 81% of the training states to a third command, kept 6% of the held-out states pi_ref had right and took the VQA
+# accuracy from 80.6% to 41.6%; this update (lr 3e-4, the chosen command's NLL, stage C's demonstrations and VQA
+# answers on new scenes replayed in every minibatch, a 5% trust region on the projection) kept 87.5% and 78.4%.
+# The paper's update: --config.emac.learning_rate=1e-3 --config.emac.nll_weight=0 --config.emac.demo_batch=0
+# --config.emac.trust_region=0 --config.emac.vqa_replay=0 (what rt1_planning and rt1_manipulation run: `PLAIN`).
+BOUNDED = dict(learning_rate=3e-4, nll_weight=1.0, demo_batch=16, trust_region=0.05, vqa_replay=256)
+PLAIN = dict(learning_rate=1e-3, nll_weight=0.0, demo_batch=0, trust_region=0.0, vqa_replay=0)
+
+
 def preset_arch(preset: str) -> dict:
     """The models of a preset without shipped base models (`base_models.ARCH_KEYS`): the VLM's vision side, the LM
     and the image size."""
@@ -88,18 +99,19 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                # demonstrations (0: none), so that cloning on the projection keeps
                                                # stage B's answers (results/vqa.md)
                                                vqa_replay=0))
-    # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys.
-    c.emac = ml_collections.ConfigDict(dict(
-        iterations=10 if big else 3, num_envs=64 if big else 4, epochs=2, batch_size=64 if big else 16,
-        num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, learning_rate=1e-3, warmup_steps=2,
-        history_len=2, lora_steps=4, lora_lr=1e-3,
-        **DPO_OPTIONS, **UPDATE_OPTIONS,
-    ))
+    # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys, with the bounded, anchored update (`BOUNDED`).
+    c.emac = ml_collections.ConfigDict({
+        **dict(iterations=10 if big else 3, num_envs=64 if big else 4, epochs=2, batch_size=64 if big else 16,
+               num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, learning_rate=1e-3, warmup_steps=2,
+               history_len=2, lora_steps=4, lora_lr=1e-3),
+        **DPO_OPTIONS, **UPDATE_OPTIONS, **BOUNDED,
+    })
     # Evaluation: rounds x num_envs fresh scenes per distribution, the planning families (p1, p2) in turn (as many
-    # episodes of each: evaluation.eval_families); VQA questions per family.
+    # episodes of each: evaluation.eval_families); VQA questions per family. The CPU default: 32 episodes per family
+    # and distribution (one episode: 3.1 points; 8 rounds of stage C's 8 scenes, one compiled rollout).
     # (vqa_scenes: as stage B's, or both >= 256, so that both share one compiled question sampler: vqa_dataset
     # samples in chunks of min(256, scenes))
-    c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 8, rounds=4 if big else 2,
+    c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 8, rounds=4 if big else 8,
                                             vqa_scenes=256 if big else 32, vqa_per_scene=4, gif=True))
     c.rows = ("emac", "abla", "frozen_llm")
     return c
