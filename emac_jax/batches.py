@@ -8,7 +8,7 @@ from flax import struct
 
 from emac_jax import checks
 
-__all__ = ["PreferenceBatch"]
+__all__ = ["PreferenceBatch", "concat_padded"]
 
 
 @struct.dataclass
@@ -40,3 +40,17 @@ class PreferenceBatch:
             checks.check_shape(fn, name, getattr(self, name), (b, t), "[B, T]", "the shape of `chosen_tokens`")
         if jnp.shape(self.image)[:1] != (b,):
             raise ValueError(f"{fn}: `image` has shape {jnp.shape(self.image)}; expected [B={b}, S, S, 3].")
+
+
+def concat_padded(a, b):
+    """Two batches of one structure (`PreferenceBatch`, `SequenceExample`, ...) as one ([Ba + Bb]): every leaf
+    concatenated on its batch axis, the `[B, T]` text leaves (tokens, attention, response) first right-padded to the
+    longer T with zeros (padding: attention and response False). The other leaves (images) must agree past the batch
+    axis."""
+    def cat(x, y):
+        if x.ndim == 2:
+            t = max(x.shape[1], y.shape[1])
+            x, y = (jnp.pad(z, ((0, 0), (0, t - z.shape[1]))) for z in (x, y))
+        return jnp.concatenate([x, y])
+
+    return jax.tree.map(cat, a, b)

@@ -16,7 +16,8 @@ the held-out states, the agreement with the oracle and how much of pi_ref's corr
 held-out states where pi_ref chose the oracle's command, the fraction still chosen); and the projection's
 relative movement, and the mean VQA accuracy in distribution (the evaluation's held-out questions) after the updates:
 what acting costs seeing (the settings "VQA kept" replay `VQA_REPLAY` answers on new scenes among the
-demonstrations, `--config.emac.vqa_replay`). Pass the same `--config.*` overrides as the run whose stages you read (a missing stage is built).
+demonstrations, `--config.emac.vqa_replay`). Pass the same `--config.*` overrides as the run whose stages you read
+(a missing stage is built).
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     demos = pipeline.stage_c_demos(config, envs, models, pi_ref)
     with_vqa = config.copy_and_resolve_references()
     with_vqa.emac.vqa_replay = VQA_REPLAY
-    pools = {0: demos, VQA_REPLAY: pipeline.replay_pool(with_vqa, envs, models, pi_ref)}
+    pools = {0: demos, VQA_REPLAY: pipeline.replay_pool(with_vqa, envs, models, pi_ref, demos)}
 
     def vqa_id(params):  # the mean VQA accuracy (%) in distribution, on the evaluation's held-out questions
         acc = evaluation.vqa_accuracy(config, envs, models, params)

@@ -358,12 +358,14 @@ def stage_c_demos(config, envs: Envs, models: Models, params):
 VQA_REPLAY_KEY = 0x51A
 
 
-def replay_pool(config, envs: Envs, models: Models, params):
+def replay_pool(config, envs: Envs, models: Models, params, demos=None):
     """What EMAC+ replays beside D, `emac.demo_batch` rows per minibatch (`train.emac`'s `demo_data`): stage C's
-    demonstrations (`stage_c_demos`), and `emac.vqa_replay` VQA answers on new in-distribution scenes beside them
-    (identical pairs, `policy_update.sequence_pairs`; none where the world has no questions), so that the update of
-    the projection keeps pi_ref's answers as stage C's `vqa_replay` keeps stage B's."""
-    demos = stage_c_demos(config, envs, models, params)
+    demonstrations (`demos`, else collected: `stage_c_demos`), and `emac.vqa_replay` VQA answers on new
+    in-distribution scenes beside them (identical pairs, `policy_update.sequence_pairs`; none where the world has no
+    questions), so that the update of the projection keeps pi_ref's answers as stage C's `vqa_replay` keeps stage
+    B's."""
+    if demos is None:
+        demos = stage_c_demos(config, envs, models, params)
     n = config.emac.get("vqa_replay", 0)
     if not n or not vqa_families(config):
         return demos

@@ -10,6 +10,7 @@ import optax
 
 from emac_jax import optim
 from emac_jax.agents import policy as pol
+from emac_jax.batches import concat_padded
 from emac_jax.nn.vlm import PROJECTION, VLM
 from emac_jax.train.dpo import DPOState, PreferenceBatch, make_ce_step, make_dpo_step
 from emac_jax.train.emac_state import Hyper, validate_config
@@ -78,8 +79,6 @@ def demo_pairs(spec: pol.PolicySpec, demos) -> tuple[PreferenceBatch, jax.Array]
     return pairs, demos.live.astype(bool)
 
 
-
-
 def sequence_pairs(examples: pol.SequenceExample, valid) -> tuple[PreferenceBatch, jax.Array]:
     """`(PreferenceBatch [N], valid bool[N])` of any batch of `SequenceExample`s (e.g. VQA answers,
     `vqa.vqa_examples`) as identical pairs, to replay beside the demonstrations: only their NLL counts, so the update
@@ -98,11 +97,4 @@ def concat_pairs(a: tuple[PreferenceBatch, jax.Array], b: tuple[PreferenceBatch,
     if pa.image.shape[1:] != pb.image.shape[1:]:
         raise ValueError(f"concat_pairs: images {pa.image.shape[1:]} and {pb.image.shape[1:]} differ; render both "
                          "pools at one image size.")
-    t = max(pa.chosen_tokens.shape[1], pa.rejected_tokens.shape[1], pb.chosen_tokens.shape[1],
-            pb.rejected_tokens.shape[1])
-    pad = lambda x: jnp.pad(x, ((0, 0), (0, t - x.shape[1])))  # noqa: E731
-    fields = {f: jnp.concatenate([pad(getattr(pa, f)), pad(getattr(pb, f))])
-              for f in ("chosen_tokens", "chosen_attention", "chosen_response", "rejected_tokens",
-                        "rejected_attention", "rejected_response")}
-    return (PreferenceBatch(image=jnp.concatenate([pa.image, pb.image]), **fields),
-            jnp.concatenate([jnp.asarray(va).astype(bool), jnp.asarray(vb).astype(bool)]))
+    return concat_padded(pa, pb), jnp.concatenate([jnp.asarray(va).astype(bool), jnp.asarray(vb).astype(bool)])

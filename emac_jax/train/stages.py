@@ -40,6 +40,7 @@ from flax import struct
 from emac_jax import optim
 from emac_jax.agents import policy as pol
 from emac_jax.agents.tokens import TokenSpace
+from emac_jax.batches import concat_padded
 from emac_jax.losses import token_cross_entropy
 from emac_jax.nn.vlm import PROJECTION, VLM, vlm_sequence_logprobs
 from emac_jax.train.rollout import Trajectory, collect_captions, collect_demos, evaluate_policy
@@ -184,11 +185,7 @@ def make_caption_step(model: VLM, space: TokenSpace, tx, *, batch_size: int, cap
 def concat_examples(a: pol.SequenceExample, b: pol.SequenceExample) -> pol.SequenceExample:
     """Two batches of sequences as one ([Ba + Bb]), the shorter right-padded to the longer's length (the images must
     have one size)."""
-    t = max(a.tokens.shape[1], b.tokens.shape[1])
-    pad = lambda x: jnp.pad(x, ((0, 0), (0, t - x.shape[1])))  # noqa: E731
-    return pol.SequenceExample(image=jnp.concatenate([a.image, b.image]),
-                               **{f: jnp.concatenate([pad(getattr(a, f)), pad(getattr(b, f))])
-                                  for f in ("tokens", "attention", "response")})
+    return concat_padded(a, b)
 
 
 def make_bc_step(model: VLM, spec: pol.PolicySpec, tx, *, batch_size: int, extra=None):

@@ -102,8 +102,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys, with the bounded, anchored update (`BOUNDED`).
     c.emac = ml_collections.ConfigDict({
         **dict(iterations=10 if big else 3, num_envs=64 if big else 4, epochs=2, batch_size=64 if big else 16,
-               num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, learning_rate=1e-3, warmup_steps=2,
-               history_len=2, lora_steps=4, lora_lr=1e-3),
+               num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, warmup_steps=2, history_len=2,
+               lora_steps=4, lora_lr=1e-3),
         **DPO_OPTIONS, **UPDATE_OPTIONS, **BOUNDED,
     })
     # Evaluation: rounds x num_envs fresh scenes per distribution, the planning families (p1, p2) in turn (as many
