@@ -4,6 +4,7 @@ losing what pi_ref already did right?
     python experiments/update_control.py --workdir runs/rt1_tamp              # the default run's cached stages
     python experiments/update_control.py --workdir runs/rt1_tamp --states 32 --updates 64
     python experiments/update_control.py --workdir runs/rt1_tamp --updates 300 --fit_only 1   # can CE fit the batch?
+    python experiments/update_control.py --workdir runs/rt1_tamp --states 256 --settings 5,10,11,13  # larger learners
 
 pi_ref (the run's stage C) acts greedily in `--states` fresh TAMP scenes for an episode each; every live step is a
 state, labelled by the privileged scripted expert (the oracle). The steps of the first half of the scenes are the
@@ -33,10 +34,12 @@ import numpy as np  # noqa: E402
 
 # VQA answers on new scenes among the replayed demonstrations, where a setting keeps VQA (`pipeline.replay_pool`)
 VQA_REPLAY = 256
-# (name, emac config overrides, the trainable part): the experiments' default update (lr 1e-3, plain DPO), the
-# anchors one at a time, the bounded update (lr 3e-4, NLL, demonstrations, trust region), CE (DAgger on the oracle's
-# labels); last, CE with the vision tower trainable too, which the method never does: whether the frozen features can
-# express the labels at all
+# (name, emac config overrides on top of the paper's plain update `PLAIN`, the trainable part: a key of
+# `stages.TRAINABLE`): the paper's plain update (lr 1e-3, plain DPO), the anchors one at a time, the bounded update
+# (lr 3e-4, NLL, demonstrations, trust region), CE (DAgger on the oracle's labels); then larger learners than the
+# method's linear projection (the Q-Former's top block, the whole Q-Former; last, the vision tower too, which the
+# method never trains): whether the frozen features can express the labels at all, and whether what a larger learner
+# fits carries to held-out states
 SETTINGS = (
     ("dpo lr 1e-3 (default)", dict(learning_rate=1e-3), "projection"),
     ("dpo lr 1e-4", dict(learning_rate=1e-4), "projection"),
@@ -52,6 +55,14 @@ SETTINGS = (
     ("dpo lr 1e-3 + nll 1 + demos & vqa", dict(learning_rate=1e-3, nll_weight=1.0, demo_batch=16,
                                              vqa_replay=VQA_REPLAY), "projection"),
     ("ce lr 1e-3, vision tower trainable (diagnostic)", dict(loss="ce", learning_rate=1e-3), "vision"),
+    ("ce lr 1e-3, q-former top block trainable", dict(loss="ce", learning_rate=1e-3), "qformer_top"),
+    ("ce lr 1e-3, q-former trainable", dict(loss="ce", learning_rate=1e-3), "projection+qformer"),
+    ("dpo lr 3e-4 + nll 1 + demos & vqa, q-former top block trainable",
+     dict(learning_rate=3e-4, nll_weight=1.0, demo_batch=16, vqa_replay=VQA_REPLAY), "qformer_top"),
+    ("dpo lr 3e-4 + nll 1 + demos & vqa, q-former trainable",
+     dict(learning_rate=3e-4, nll_weight=1.0, demo_batch=16, vqa_replay=VQA_REPLAY), "projection+qformer"),
+    ("ce lr 1e-3 + demos & vqa, q-former trainable",
+     dict(loss="ce", learning_rate=1e-3, demo_batch=16, vqa_replay=VQA_REPLAY), "projection+qformer"),
 )
 
 
@@ -62,14 +73,16 @@ def states_of(traj):
 
 
 def main(config, workdir, resume: bool = False, *, states: int = 32, updates: int = 64, batch_size: int = 16,
-         seed: int = 5, fit_only: int = 0) -> dict:
+         seed: int = 5, fit_only: int = 0, settings: str = "") -> dict:
     from emac_jax.agents import policy as pol
     from emac_jax.experiments import evaluation, harness, members, pipeline
+    from emac_jax.experiments.configs.rt1_tamp import PLAIN
     from emac_jax.train import rollout as ro
     from emac_jax.train import stages
     from emac_jax.train.emac import Hyper, make_policy_update
 
     del resume
+    chosen = pick_settings(settings, fit_only)
     pipeline.compilation_cache()
     envs, models, _, pi_ref = harness.build_pipeline(config, workdir)
     steps = config.env.max_skill_steps
@@ -107,16 +120,15 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
           f"{100 * np.mean(old[train] == oracle[train]):.1f}% / {100 * np.mean(old[held] == oracle[held]):.1f}%",
           flush=True)
     rows = {}
-    settings = [s for s in SETTINGS if not fit_only or (s[1].get("loss") == "ce" and len(s[1]) == 2)]
-    for name, over, part in settings:
+    for name, over, part in chosen:
         t0 = time.perf_counter()
         cfg = members.emac_cfg(config).unlock()
-        over = dict(over)
-        pool = pools[over.pop("vqa_replay", 0)]
+        over = {**PLAIN, **over}  # every setting from the paper's plain update, whatever the config's default
+        pool = pools[over.pop("vqa_replay")]
         cfg.update(iterations=1, epochs=updates, num_batches=1, batch_size=batch_size, warmup_steps=updates // 10,
                    **over)
         cfg.lock()
-        init, update = make_policy_update(cfg, models.vlm, trainable=stages.TRAINABLE[part])
+        init, update = make_policy_update(cfg, models.vlm, trainable=stages.trainable_regex(part, models.vlm))
         hp = Hyper.from_config(cfg)
 
         @jax.jit
@@ -162,6 +174,23 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     return {"start": start, "settings": rows, "train_states": int(train.sum()), "held_states": int(held.sum())}
 
 
+def pick_settings(settings: str, fit_only: int = 0) -> list:
+    """The `SETTINGS` a run measures: `settings` a comma-separated list of their indices ("": all); `fit_only`: only
+    plain CE (can the batch be fit at all, by each trainable part?)."""
+    if settings.strip():
+        try:
+            idx = [int(i) for i in settings.split(",")]
+        except ValueError:
+            idx = [-1]
+        if any(not 0 <= i < len(SETTINGS) for i in idx):
+            raise ValueError(f"update_control: --settings={settings!r} must be comma-separated indices in "
+                             f"[0, {len(SETTINGS)}): " + "; ".join(f"{i} {s[0]}" for i, s in enumerate(SETTINGS)))
+        out = [SETTINGS[i] for i in idx]
+    else:
+        out = list(SETTINGS)
+    return [s for s in out if not fit_only or (s[1].get("loss") == "ce" and len(s[1]) == 2)]
+
+
 def cli(argv=None) -> dict:
     from emac_jax.experiments.cli import run_cli
     from emac_jax.experiments.configs.rt1_tamp import get_config
@@ -170,8 +199,9 @@ def cli(argv=None) -> dict:
                    extra={"states": (32, "scenes pi_ref plays (half train, half held out)"),
                           "updates": (64, "minibatch updates per setting"),
                           "batch_size": (16, "pairs per minibatch"), "seed": (5, "the scenes' key"),
-                          "fit_only": (0, "1: only plain CE with the projection and with the vision tower trainable "
-                                          "(can the batch be fit at all?)")}, runs=False)
+                          "fit_only": (0, "1: only plain CE, with each trainable part (can the batch be fit at all?)"),
+                          "settings": ("", "comma-separated indices of the settings to run (default: all)")},
+                   runs=False)
 
 
 if __name__ == "__main__":

@@ -69,17 +69,20 @@ def _command_flags(workdir: str, extra: dict | None, runs: bool) -> list[tuple[s
     if runs:
         out.append(("overwrite", "bool", False, "start the EMAC+ runs in --workdir again (their checkpoints and "
                     "metrics are deleted; the cached stages are kept)"))
-    return out + [(flag, "integer", default, help_) for flag, (default, help_) in (extra or {}).items()]
+    return out + [(flag, "string" if isinstance(default, str) else "integer", default, help_)
+                  for flag, (default, help_) in (extra or {}).items()]
 
 
 def help_text(config, main, command_flags) -> str:
     """What `--help` prints: the experiment's docstring, its flags (`_command_flags`), and every config key with its
     value under the chosen preset (each one a `--config.<key>=<value>` override)."""
     doc = (sys.modules[main.__module__].__doc__ or "").strip()
-    meta = {"string": "=<dir>", "integer": "=<int>", "bool": ""}
+    meta = {"string": "=<str>", "integer": "=<int>", "bool": ""}
     lines = [doc, "", "Flags:"]
     for flag, kind, default, help_ in command_flags:
-        lines.append(f"  {f'--{flag}{meta[kind]}':<24} {help_}" + ("" if kind == "bool" else f" (default: {default})"))
+        shown = "=<dir>" if flag == "workdir" else meta[kind]
+        lines.append(f"  {f'--{flag}{shown}':<24} {help_}" + ("" if kind == "bool" else f" (default: {default!r})"
+                                                                 if kind == "string" else f" (default: {default})"))
     lines += ["  --config.preset=<name>   the scale, picked first: cpu (default), gpu, paper",
               "  --config.<key>=<value>   any key below",
               "", f"Config keys (preset {config.preset}):"]
@@ -206,8 +209,8 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
             check=None):
     """Parses `argv` (default `sys.argv`) and calls `main(config, pathlib.Path(workdir), resume, **extra values)`.
 
-    `extra`: {flag: (default int, help)}, integer flags of the command beside the config's (e.g. a script's episode
-    count). A `--config.<key>` that is no key of the config, or a flag that does not exist, exits with the message
+    `extra`: {flag: (default int or str, help)}, integer or string flags of the command beside the config's (e.g. a
+    script's episode count). A `--config.<key>` that is no key of the config, or a flag that does not exist, exits with the message
     naming it; `--help` (or `-h`) prints the experiment's docstring, its flags and its config keys, and exits.
     `runs`: the command writes EMAC+ runs into the run directory; a directory that already holds some then needs
     `--resume` or `--overwrite`, checked before anything is built (a script that only reads a run's stages passes

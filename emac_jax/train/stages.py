@@ -50,12 +50,22 @@ from emac_jax.train.loop import run
 
 __all__ = ["TrainState", "StageResult", "with_lm_params", "stage_b_config", "stage_c_config", "make_step",
            "make_caption_step", "make_bc_step", "run_stage", "build_stage_b", "build_stage_c", "demo_logprob",
-           "caption_loss", "params_fingerprint", "TRAINABLE"]
+           "caption_loss", "params_fingerprint", "TRAINABLE", "trainable_regex"]
 
 log = logging.getLogger(__name__)
 
 TRAINABLE = {"projection": PROJECTION, "projection+qformer": r"^(projection|qformer)/",
              "vision": r"^(vit|qformer|projection)/"}
+
+
+def trainable_regex(part: str, vlm_model=None) -> str:
+    """The regex of the VLM's trained parameters for `part`: a key of `TRAINABLE`, "qformer_top" (the projection
+    and the Q-Former's last layer: needs `vlm_model`, whose config gives the depth), or a regex itself."""
+    if part == "qformer_top":
+        if vlm_model is None:
+            raise ValueError("trainable 'qformer_top' needs the VLM (its Q-Former's depth).")
+        return rf"^(projection|qformer/layer_{vlm_model.config.qformer.depth - 1})/"
+    return TRAINABLE.get(part, part)
 
 
 @struct.dataclass
