@@ -78,7 +78,6 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     from emac_jax.experiments import evaluation, harness, members, pipeline
     from emac_jax.experiments.configs.rt1_tamp import PLAIN
     from emac_jax.train import rollout as ro
-    from emac_jax.train import stages
     from emac_jax.train.emac import Hyper, make_policy_update
 
     del resume
@@ -128,7 +127,7 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
         cfg.update(iterations=1, epochs=updates, num_batches=1, batch_size=batch_size, warmup_steps=updates // 10,
                    **over)
         cfg.lock()
-        init, update = make_policy_update(cfg, models.vlm, trainable=stages.trainable_regex(part, models.vlm))
+        init, update = make_policy_update(cfg, models.vlm, trainable=part)
         hp = Hyper.from_config(cfg)
 
         @jax.jit

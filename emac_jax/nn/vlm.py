@@ -23,9 +23,25 @@ from emac_jax.nn.layers import dtypes
 from emac_jax.nn.qformer import QFormer
 from emac_jax.nn.vit import ViT
 
-__all__ = ["VLM", "init_vlm", "vlm_sequence_logprobs", "vlm_prefill", "vlm_generate", "vlm_beam_search", "PROJECTION"]
+__all__ = ["VLM", "init_vlm", "vlm_sequence_logprobs", "vlm_prefill", "vlm_generate", "vlm_beam_search", "PROJECTION",
+           "PARTS", "TRAINABLE_PARTS", "trainable_regex"]
 
 PROJECTION = r"^projection/"  # the regex of the trainable part (emac_jax.optim.trainable_mask)
+# the VLM's parts that a stage or the interactive update may train, by name (regexes of `optim.trainable_mask`)
+PARTS = {"projection": PROJECTION, "projection+qformer": r"^(projection|qformer)/",
+         "vision": r"^(vit|qformer|projection)/"}
+# ... and the names `trainable_regex` resolves ("qformer_top": the projection and the Q-Former's last layer)
+TRAINABLE_PARTS = (*PARTS, "qformer_top")
+
+
+def trainable_regex(part: str, vlm_model=None) -> str:
+    """The regex of the VLM's trained parameters for `part`: a key of `PARTS`, "qformer_top" (the projection and
+    the Q-Former's last layer: needs `vlm_model`, whose config gives the depth), or a regex itself."""
+    if part == "qformer_top":
+        if vlm_model is None:
+            raise ValueError("trainable 'qformer_top' needs the VLM (its Q-Former's depth).")
+        return rf"^(projection|qformer/layer_{vlm_model.config.qformer.depth - 1})/"
+    return PARTS.get(part, part)
 
 
 class VLM(nn.Module):

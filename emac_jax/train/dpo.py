@@ -70,6 +70,15 @@ def make_dpo_step(
     if not isinstance(microbatches, int) or microbatches < 1:
         raise ValueError(f"make_dpo_step: microbatches={microbatches!r} must be an int >= 1.")
     beta_default, nll_weight_default = beta, nll_weight
+    # the projection alone trains (the paper): the image features below it are computed once from the frozen tower
+    # and carry no gradient; a larger trainable part (e.g. the Q-Former's top) computes them from the trained
+    # parameters (pi_ref's from pi_ref's), so its gradient reaches them
+    frozen_features = trainable == PROJECTION
+
+    def image_features(train, state, image):
+        if frozen_features:
+            return jax.lax.stop_gradient(model.apply({"params": state.params}, image, method=VLM.image_features))
+        return model.apply({"params": combine(train, state.frozen)}, image, method=VLM.image_features)
 
     def init(params) -> DPOState:
         train, frozen = partition(params, trainable)
@@ -79,8 +88,7 @@ def make_dpo_step(
     def anchor_nll(train, state, anchor: PreferenceBatch, anchor_valid):
         """Mean over the valid rows of the length-averaged NLL of `anchor`'s chosen side (a supervised anchor:
         demonstrations replayed beside the pairs)."""
-        features = jax.lax.stop_gradient(model.apply({"params": state.params}, anchor.image,
-                                                     method=VLM.image_features))
+        features = image_features(train, state, anchor.image)
         attention = anchor.chosen_attention.astype(bool)
         params = combine(train, state.frozen)
         logits, _ = model.apply({"params": params}, features, anchor.chosen_tokens, attention,
@@ -93,14 +101,16 @@ def make_dpo_step(
     def slice_loss(train, state, mb: PreferenceBatch, valid, keep, b, n_valid, n_keep, beta_, nll_w):
         """(the slice's share of the batch loss, its share of the metrics) for one slice `mb` of the batch."""
         bs = mb.chosen_tokens.shape[0]
-        features = model.apply({"params": state.params}, mb.image, method=VLM.image_features)
-        features = jax.lax.stop_gradient(jnp.concatenate([features, features], axis=0))
         tokens = jnp.concatenate([mb.chosen_tokens, mb.rejected_tokens], axis=0)
         attention = jnp.concatenate([mb.chosen_attention, mb.rejected_attention], axis=0).astype(bool)
         response = jnp.concatenate([mb.chosen_response, mb.rejected_response], axis=0).astype(bool) & attention
 
+        fixed = image_features(None, state, mb.image) if frozen_features else None  # once, for both policies
+
         def logps(tr):
             params = combine(tr, state.frozen)
+            features = fixed if frozen_features else image_features(tr, state, mb.image)
+            features = jnp.concatenate([features, features], axis=0)
             logits, _ = model.apply({"params": params}, features, tokens, attention,
                                     method=VLM.logits_from_features)
             return sequence_logprobs(logits, tokens, response, average=average)

@@ -15,6 +15,7 @@ from flax import struct
 from emac_jax.agents.memory import Memory
 from emac_jax.lora import LoraAdapters
 from emac_jax.losses import LOSS_TYPES
+from emac_jax.nn.vlm import TRAINABLE_PARTS
 from emac_jax.train import buffer as buf
 from emac_jax.train.dpo import DPOState
 
@@ -49,6 +50,9 @@ def emac_config(**overrides) -> ml_collections.ConfigDict:
         pi_ref's; an update that goes further is scaled back onto that sphere (0: no bound).
       track_ref: also decode pi_ref's action at every step of the rollout (metrics actions/pi_ref, actions/third).
       learning_rate, warmup_steps, weight_decay: the projection's AdamW.
+      trainable: what pi_theta trains (`nn.vlm.TRAINABLE_PARTS`): "projection" (the paper: only the linear
+        projection), or a larger learner, "qformer_top" (the projection and the Q-Former's last layer) or
+        "projection+qformer"; the trust region then bounds all of it.
       history_len: past actions in the agent's prompt.
       replan, expert_finetune: the ablation switches above. lora_rank, lora_alpha, lora_targets, lora_lr,
       lora_warmup_steps, lora_steps (fine-tune steps per iteration on the iteration's verified replans).
@@ -61,7 +65,7 @@ def emac_config(**overrides) -> ml_collections.ConfigDict:
         epochs=2, batch_size=16, num_batches=4, buffer_capacity=1024,
         loss="dpo", beta=0.1, dpo_loss_type="sigmoid", label_smoothing=0.0, nll_weight=0.0, average=True,
         teacher="lm", pairs="all", demo_batch=0, demo_weight=1.0, trust_region=0.0, track_ref=False,
-        learning_rate=1e-3, warmup_steps=2, weight_decay=0.0,
+        learning_rate=1e-3, warmup_steps=2, weight_decay=0.0, trainable="projection",
         history_len=2,
         replan=True, expert_finetune=True, lora_rank=8, lora_alpha=16.0, lora_targets="(q_proj|v_proj)",
         lora_lr=1e-3, lora_warmup_steps=1, lora_steps=4,
@@ -86,6 +90,7 @@ def validate_config(cfg) -> None:
               "lora_steps"):
         pos(k)
     need("teacher", cfg.teacher in TEACHERS, f"must be one of {TEACHERS}")
+    need("trainable", cfg.trainable in TRAINABLE_PARTS, f"must be one of {TRAINABLE_PARTS}")
     need("pairs", cfg.pairs in PAIRS, f"must be one of {PAIRS}")
     need("demo_batch", isinstance(cfg.demo_batch, int) and not isinstance(cfg.demo_batch, bool)
          and cfg.demo_batch >= 0, "must be an int >= 0")

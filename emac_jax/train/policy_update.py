@@ -11,7 +11,7 @@ import optax
 from emac_jax import optim
 from emac_jax.agents import policy as pol
 from emac_jax.batches import concat_padded
-from emac_jax.nn.vlm import PROJECTION, VLM
+from emac_jax.nn.vlm import VLM, trainable_regex
 from emac_jax.train.dpo import DPOState, PreferenceBatch, make_ce_step, make_dpo_step
 from emac_jax.train.emac_state import Hyper, validate_config
 
@@ -23,7 +23,7 @@ DPO_METRICS = {"rewards/accuracies": "dpo/accuracies", "rewards/margins": "dpo/m
                 "loss/nll": "policy/nll", "loss/anchor": "policy/anchor_nll"}
 
 
-def make_policy_update(config, vlm_model: VLM, *, trainable: str = PROJECTION):
+def make_policy_update(config, vlm_model: VLM, *, trainable: str | None = None):
     """`(init(params) -> DPOState, update(vstate, batch, valid, hyper) -> (vstate, metrics))`: step 5's update of
     pi_theta's projection on one minibatch, as the EMAC+ step runs it (usable on its own: a fixed batch of pairs).
 
@@ -31,11 +31,13 @@ def make_policy_update(config, vlm_model: VLM, *, trainable: str = PROJECTION):
     DPO (`config.loss="dpo"`, with `hyper.nll_weight` x the chosen command's NLL) or token CE on the chosen
     command (`"ce"`, the paper's ablation), plus `hyper.demo_weight` x the demonstrations' NLL; then the trust region
     (`hyper.trust_region`). The optimizer is AdamW over `iterations * epochs * num_batches` updates (linear warm-up
-    of `warmup_steps`, linear decay to 0), its rate scaled by `hyper.lr_scale`. `trainable`: the regex of the
-    parameters that train (the method's: the projection; a wider one is a diagnostic, e.g. whether the frozen
-    vision features can express a teacher's labels at all)."""
+    of `warmup_steps`, linear decay to 0), its rate scaled by `hyper.lr_scale`. `trainable`: the part of the VLM
+    that trains (a name of `nn.vlm.TRAINABLE_PARTS` or a regex; None: `config.trainable`, the method's the
+    projection; a wider one is a larger learner, or a diagnostic: whether the frozen vision features can express a
+    teacher's labels at all)."""
     validate_config(config)
     cfg = config
+    trainable = trainable_regex(cfg.trainable if trainable is None else trainable, vlm_model)
     n_updates = cfg.iterations * cfg.epochs * cfg.num_batches
     vlm_tx = optim.adamw(cfg.learning_rate, n_updates, cfg.warmup_steps, weight_decay=cfg.weight_decay)
     dpo_init, dpo_step = make_dpo_step(vlm_model, optimizer=vlm_tx, beta=cfg.beta, loss_type=cfg.dpo_loss_type,

@@ -42,7 +42,7 @@ from emac_jax.agents import policy as pol
 from emac_jax.agents.tokens import TokenSpace
 from emac_jax.batches import concat_padded
 from emac_jax.losses import token_cross_entropy
-from emac_jax.nn.vlm import PROJECTION, VLM, vlm_sequence_logprobs
+from emac_jax.nn.vlm import PARTS, VLM, trainable_regex, vlm_sequence_logprobs
 from emac_jax.train.rollout import Trajectory, collect_captions, collect_demos, evaluate_policy
 from emac_jax.train.checkpoint import (CheckpointDamagedError, cache_key, config_to_dict, move_aside,
                                        params_fingerprint)
@@ -54,18 +54,7 @@ __all__ = ["TrainState", "StageResult", "with_lm_params", "stage_b_config", "sta
 
 log = logging.getLogger(__name__)
 
-TRAINABLE = {"projection": PROJECTION, "projection+qformer": r"^(projection|qformer)/",
-             "vision": r"^(vit|qformer|projection)/"}
-
-
-def trainable_regex(part: str, vlm_model=None) -> str:
-    """The regex of the VLM's trained parameters for `part`: a key of `TRAINABLE`, "qformer_top" (the projection
-    and the Q-Former's last layer: needs `vlm_model`, whose config gives the depth), or a regex itself."""
-    if part == "qformer_top":
-        if vlm_model is None:
-            raise ValueError("trainable 'qformer_top' needs the VLM (its Q-Former's depth).")
-        return rf"^(projection|qformer/layer_{vlm_model.config.qformer.depth - 1})/"
-    return TRAINABLE.get(part, part)
+TRAINABLE = PARTS  # (the name the stages' configs use)
 
 
 @struct.dataclass

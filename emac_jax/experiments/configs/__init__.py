@@ -7,9 +7,10 @@ PRESETS = ("cpu", "gpu", "paper")
 DPO_OPTIONS = dict(dpo_loss_type="sigmoid", label_smoothing=0.0, nll_weight=0.0)
 # the interactive update's anchors and controls (`train.emac.emac_config`): who labels the pairs, which steps give
 # pairs, stage C's demonstrations replayed in every minibatch, the trust region on the projection; vqa_replay: VQA
-# answers on new scenes among the replayed demonstrations (`pipeline.replay_pool`; the experiment's key)
+# answers on new scenes among the replayed demonstrations (`pipeline.replay_pool`; the experiment's key); trainable:
+# what the update trains (the paper: the projection; `nn.vlm.TRAINABLE_PARTS`)
 UPDATE_OPTIONS = dict(teacher="lm", pairs="all", demo_batch=0, demo_weight=1.0, trust_region=0.0, track_ref=False,
-                      vqa_replay=0)
+                      vqa_replay=0, trainable="projection")
 
 
 def _check_preset(name: str, preset: str) -> bool:
