@@ -63,6 +63,9 @@ SETTINGS = (
      dict(learning_rate=3e-4, nll_weight=1.0, demo_batch=16, vqa_replay=VQA_REPLAY), "projection+qformer"),
     ("ce lr 1e-3 + demos & vqa, q-former trainable",
      dict(loss="ce", learning_rate=1e-3, demo_batch=16, vqa_replay=VQA_REPLAY), "projection+qformer"),
+    ("dpo lr 1e-3 + nll 1, q-former top block trainable", dict(learning_rate=1e-3, nll_weight=1.0), "qformer_top"),
+    ("dpo lr 1e-3 + nll 1 + demos & vqa, q-former top block trainable",
+     dict(learning_rate=1e-3, nll_weight=1.0, demo_batch=16, vqa_replay=VQA_REPLAY), "qformer_top"),
 )
 
 
