@@ -120,8 +120,10 @@ def test_trust_region_bounds_the_projection_and_the_anchor_is_fit(tiny):
 
 
 def test_the_trainable_part_is_what_moves(tiny):
-    """`trainable` (`emac.trainable`): the projection alone (the paper), or the projection and the Q-Former's last
-    layer ("qformer_top"); nothing else leaves pi_ref's values, and an unknown part is refused by name."""
+    """`trainable` (`emac.trainable`) "qformer_top": the projection and the Q-Former's last layer move under DPO (the
+    step once stopped the image features' gradient, so the Q-Former never moved), nothing else leaves pi_ref's
+    values; an unknown part is refused by name. (The projection alone: test_emac's
+    test_step_updates_what_trains_and_nothing_else.)"""
     from emac_jax import optim
 
     config, env, kw = tiny
@@ -131,19 +133,16 @@ def test_the_trainable_part_is_what_moves(tiny):
     image = jax.random.uniform(jax.random.key(0), obs.shape, maxval=255).astype(obs.dtype)
     pairs, valid = _pairs(spec, image, 4, jax.random.key(1)), jnp.ones((4,), bool)
     top = f"qformer/layer_{model.config.qformer.depth - 1}/"
-    for part, moved in (("projection", ("projection/",)), ("qformer_top", ("projection/", top))):
-        cfg = emac.emac_config(iterations=1, epochs=2, num_batches=1, batch_size=4, learning_rate=0.05,
-                               warmup_steps=0, trainable=part)
-        init, update = emac.make_policy_update(cfg, model)
-        vs = init(params)
-        for _ in range(2):
-            vs, _ = update(vs, (pairs, None), (valid, None), emac.Hyper.from_config(cfg))
-        flat = lambda tree: {optim.path_name(p): np.asarray(x)  # noqa: E731
-                             for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
-        before, after = flat(params), flat(vs.params)
-        changed = {k for k in before if not np.array_equal(before[k], after[k])}
-        assert changed and all(k.startswith(moved) for k in changed), (part, sorted(changed)[:5])
-        assert any(k.startswith(moved[-1]) for k in changed), (part, moved[-1])
+    cfg = emac.emac_config(iterations=1, epochs=1, num_batches=1, batch_size=4, learning_rate=0.05, warmup_steps=0,
+                           trainable="qformer_top")
+    init, update = emac.make_policy_update(cfg, model)
+    vs, _ = jax.jit(update)(init(params), (pairs, None), (valid, None), emac.Hyper.from_config(cfg))
+    flat = lambda tree: {optim.path_name(p): np.asarray(x)  # noqa: E731
+                         for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    before, after = flat(params), flat(vs.params)
+    changed = {k for k in before if not np.array_equal(before[k], after[k])}
+    assert changed and all(k.startswith(("projection/", top)) for k in changed), sorted(changed)[:5]
+    assert any(k.startswith(top) for k in changed) and any(k.startswith("projection/") for k in changed), changed
     with pytest.raises(ValueError, match=r"trainable='vit' must be one of \('projection'"):
         emac.validate_config(emac.emac_config(trainable="vit"))
 
