@@ -43,6 +43,7 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
         return np.array([c >= 0 and table[c][0] == skills.K["pick"] and table[c][1] == b for c, b in zip(cmd, x)])
 
     clear = picks_x(oracle)  # the oracle's first command is "pick X": nothing to clear first
+    said_x = picks_x(said)
     out = {}
     for f in (0, 1):
         for case, mask in (("clear", clear), ("covered", ~clear)):
@@ -50,7 +51,7 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
             if not m.any():
                 continue
             row = {"scenes": int(m.sum()), "first = oracle's": float(100 * np.mean(said[m] == oracle[m])),
-                   "first = 'pick X'": float(100 * np.mean(picks_x(said)[m])), "won": float(100 * np.mean(won[m]))}
+                   "first = 'pick X'": float(100 * np.mean(said_x[m])), "won": float(100 * np.mean(won[m]))}
             out[f"p{f + 1} {case}"] = row
             print(f"p{f + 1}, X {case}: " + ", ".join(f"{k} {v:.3g}" for k, v in row.items()), flush=True)
     ea, a = np.asarray(traj.expert_action)[live], np.asarray(traj.action)[live]

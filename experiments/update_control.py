@@ -34,12 +34,12 @@ import numpy as np  # noqa: E402
 
 # VQA answers on new scenes among the replayed demonstrations, where a setting keeps VQA (`pipeline.replay_pool`)
 VQA_REPLAY = 256
-# (name, emac config overrides on top of the paper's plain update `PLAIN`, the trainable part: a key of
-# `stages.TRAINABLE`): the paper's plain update (lr 1e-3, plain DPO), the anchors one at a time, the bounded update
-# (lr 3e-4, NLL, demonstrations, trust region), CE (DAgger on the oracle's labels); then larger learners than the
-# method's linear projection (the Q-Former's top block, the whole Q-Former; last, the vision tower too, which the
-# method never trains): whether the frozen features can express the labels at all, and whether what a larger learner
-# fits carries to held-out states
+# (name, emac config overrides on top of the paper's plain update `PLAIN`, the trainable part: a name of
+# `nn.vlm.TRAINABLE_PARTS`): the paper's plain update (lr 1e-3, plain DPO), the anchors one at a time, the bounded
+# update (lr 3e-4, NLL, demonstrations, trust region), CE (DAgger on the oracle's labels); then larger learners than
+# the method's linear projection (the vision tower too, which the method never trains; the Q-Former's top block, the
+# whole Q-Former): whether the frozen features can express the labels at all, and whether what a larger learner fits
+# carries to held-out states
 SETTINGS = (
     ("dpo lr 1e-3 (default)", dict(learning_rate=1e-3), "projection"),
     ("dpo lr 1e-4", dict(learning_rate=1e-4), "projection"),
@@ -202,7 +202,7 @@ def cli(argv=None) -> dict:
                           "updates": (64, "minibatch updates per setting"),
                           "batch_size": (16, "pairs per minibatch"), "seed": (5, "the scenes' key"),
                           "fit_only": (0, "1: only plain CE, with each trainable part (can the batch be fit at all?)"),
-                          "settings": ("", "comma-separated indices of the settings to run (default: all)")},
+                          "settings": ("", "comma-separated indices of the settings to run ('': all)")},
                    runs=False)
 
 

@@ -81,8 +81,7 @@ def help_text(config, main, command_flags) -> str:
     lines = [doc, "", "Flags:"]
     for flag, kind, default, help_ in command_flags:
         shown = "=<dir>" if flag == "workdir" else meta[kind]
-        lines.append(f"  {f'--{flag}{shown}':<24} {help_}" + ("" if kind == "bool" else f" (default: {default!r})"
-                                                                 if kind == "string" else f" (default: {default})"))
+        lines.append(f"  {f'--{flag}{shown}':<24} {help_}" + ("" if kind == "bool" else f" (default: {default!r})"))
     lines += ["  --config.preset=<name>   the scale, picked first: cpu (default), gpu, paper",
               "  --config.<key>=<value>   any key below",
               "", f"Config keys (preset {config.preset}):"]
@@ -210,8 +209,8 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
     """Parses `argv` (default `sys.argv`) and calls `main(config, pathlib.Path(workdir), resume, **extra values)`.
 
     `extra`: {flag: (default int or str, help)}, integer or string flags of the command beside the config's (e.g. a
-    script's episode count). A `--config.<key>` that is no key of the config, or a flag that does not exist, exits with the message
-    naming it; `--help` (or `-h`) prints the experiment's docstring, its flags and its config keys, and exits.
+    script's episode count). A `--config.<key>` that is no key of the config, or a flag that does not exist, exits
+    with the message naming it; `--help` (or `-h`) prints the experiment's docstring, its flags and its config keys, and exits.
     `runs`: the command writes EMAC+ runs into the run directory; a directory that already holds some then needs
     `--resume` or `--overwrite`, checked before anything is built (a script that only reads a run's stages passes
     False). `check(config)`: the experiment's validation, run after parsing and before `--overwrite` deletes

@@ -42,7 +42,7 @@ from emac_jax.agents import policy as pol
 from emac_jax.agents.tokens import TokenSpace
 from emac_jax.batches import concat_padded
 from emac_jax.losses import token_cross_entropy
-from emac_jax.nn.vlm import PARTS, VLM, trainable_regex, vlm_sequence_logprobs
+from emac_jax.nn.vlm import PARTS, VLM, vlm_sequence_logprobs
 from emac_jax.train.rollout import Trajectory, collect_captions, collect_demos, evaluate_policy
 from emac_jax.train.checkpoint import (CheckpointDamagedError, cache_key, config_to_dict, move_aside,
                                        params_fingerprint)
@@ -50,7 +50,7 @@ from emac_jax.train.loop import run
 
 __all__ = ["TrainState", "StageResult", "with_lm_params", "stage_b_config", "stage_c_config", "make_step",
            "make_caption_step", "make_bc_step", "run_stage", "build_stage_b", "build_stage_c", "demo_logprob",
-           "caption_loss", "params_fingerprint", "TRAINABLE", "trainable_regex"]
+           "caption_loss", "params_fingerprint", "TRAINABLE"]
 
 log = logging.getLogger(__name__)
 
