@@ -210,7 +210,8 @@ def run_cli(name: str, get_config, main, argv=None, *, workdir: str, extra: dict
 
     `extra`: {flag: (default int or str, help)}, integer or string flags of the command beside the config's (e.g. a
     script's episode count). A `--config.<key>` that is no key of the config, or a flag that does not exist, exits
-    with the message naming it; `--help` (or `-h`) prints the experiment's docstring, its flags and its config keys, and exits.
+    with the message naming it; `--help` (or `-h`) prints the experiment's docstring, its flags and its config keys,
+    and exits.
     `runs`: the command writes EMAC+ runs into the run directory; a directory that already holds some then needs
     `--resume` or `--overwrite`, checked before anything is built (a script that only reads a run's stages passes
     False). `check(config)`: the experiment's validation, run after parsing and before `--overwrite` deletes
