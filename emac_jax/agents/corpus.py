@@ -49,18 +49,20 @@ from emac_jax.agents.tokens import push_history
 from emac_jax.envs.core import select
 
 __all__ = ["Corpus", "KINDS", "AGENT_KIND", "tamp_plan", "push_plan", "manipulation_plan", "skill_corpus",
-           "tamp_corpus", "CORPUS_DOMAINS", "finish_corpus", "agent_row", "check_agent_spec"]
+           "tamp_corpus", "CORPUS_DOMAINS", "finish_corpus", "agent_row", "check_agent_spec", "VQA_KIND", "VLM_KINDS"]
 
 
-KINDS = ("plan", "plan with memory", "replan", "agent action")  # Corpus.kind's values, by index
+KINDS = ("plan", "plan with memory", "replan", "agent action", "vqa answer")  # Corpus.kind's values, by index
 AGENT_KIND = KINDS.index("agent action")  # the VLM agent's rows (`agent_spec`), not the expert's prompt format
+VQA_KIND = KINDS.index("vqa answer")  # embodied-VQA answers read from the scene code (`vqa_rows`)
+VLM_KINDS = (AGENT_KIND, VQA_KIND)  # the rows in the VLM's formats (the expert's own LM may leave them out)
 _FIELDS = ("tokens", "attention", "loss_mask", "kind")  # a Corpus's arrays, one row each
 
 
 @struct.dataclass
 class Corpus:
     """N rows: tokens int32[N, T] (unshifted, right-padded), attention bool[N, T], loss_mask bool[N, T] (the plan
-    tokens), kind int32[N] (`KINDS`: 0 plan, 1 plan with memory, 2 replan, 3 agent action)."""
+    tokens), kind int32[N] (`KINDS`: 0 plan, 1 plan with memory, 2 replan, 3 agent action, 4 vqa answer)."""
 
     tokens: jax.Array
     attention: jax.Array
@@ -114,27 +116,41 @@ def finish_corpus(rows, valid, kind, multiple: int = 16) -> Corpus:
     return Corpus(tokens=toks[:, :t], attention=att[:, :t], loss_mask=lm[:, :t], kind=kind.astype(np.int32))
 
 
-def agent_row(agent_spec, obs, hist, hlen, action_tokens, action_len, length: int):
+def agent_row(agent_spec, obs, hist, hlen, action_tokens, action_len, length: int, prefix=None):
     """The VLM agent's behaviour-cloning sequence (`policy.bc_example`: task, own history, `<act>` -> the expert's
-    action + `<eos>`; no observation: in the VLM the visual tokens supply it), as a corpus row of `length`."""
+    action + `<eos>`), as a corpus row of `length`. Its observation: none (`prefix=None`: the LM learns the marginal
+    over scenes), or the scene code `prefix` int32[Q] read first, where the VLM has its Q visual tokens."""
     from emac_jax.agents.policy import bc_example
 
     ex_ = bc_example(agent_spec, obs, hist, hlen, action_tokens, action_len)
+    return prefixed_row(prefix, ex_.tokens, ex_.attention, ex_.response, length)
+
+
+def prefixed_row(prefix, tokens, attention, loss_mask, length: int):
+    """A sequence `(tokens, attention, loss_mask)` as a corpus row of `length`, after `prefix` int32[Q] (attended,
+    not scored; None: no prefix), right-padded."""
+    if prefix is not None:
+        q = prefix.shape[0]
+        tokens = jnp.concatenate([prefix.astype(tokens.dtype), tokens])
+        attention = jnp.concatenate([jnp.ones((q,), bool), attention])
+        loss_mask = jnp.concatenate([jnp.zeros((q,), bool), loss_mask])
     pad = lambda x: jnp.pad(x, (0, length - x.shape[0]))  # noqa: E731
-    return pad(ex_.tokens), pad(ex_.attention), pad(ex_.response)
+    return pad(tokens), pad(attention), pad(loss_mask)
 
 
-def check_agent_spec(fn: str, agent_spec, spec: ExpertSpec, k: int) -> None:
+def check_agent_spec(fn: str, agent_spec, spec: ExpertSpec, k: int, prefix_len: int = 0) -> None:
     """Raises a ValueError (naming `fn`) when the agent's rows (`agent_spec`, or None for none) do not fit: its
-    action width must be the world's command width `k`, its sequences at most `spec.row_len`."""
+    action width must be the world's command width `k`, its sequences (after a prefix of `prefix_len`) at most
+    `spec.row_len`."""
     if agent_spec is None:
         return
     if agent_spec.action_len != k:
         raise ValueError(f"{fn}: agent_spec.action_len={agent_spec.action_len} but the world's commands are {k} "
                          "tokens wide; build it with PolicySpec.for_env(env, world.space).")
-    if agent_spec.seq_len > spec.row_len:
-        raise ValueError(f"{fn}: the agent's rows ({agent_spec.seq_len} tokens: agent_spec.seq_len) do not fit the "
-                         f"corpus rows ({spec.row_len}: spec.row_len); shorten the agent's history_len.")
+    if agent_spec.seq_len + prefix_len > spec.row_len:
+        raise ValueError(f"{fn}: the agent's rows ({agent_spec.seq_len} tokens: agent_spec.seq_len, after a "
+                         f"{prefix_len}-token scene code) do not fit the corpus rows ({spec.row_len}: spec.row_len); "
+                         "shorten the agent's history_len.")
 
 
 # ---------------------------------------------------------------------------------------------------- TAMP
@@ -247,8 +263,10 @@ def _with_task(senv, obs, task):
 
 
 def _episode(senv, world: tw.TextWorld, spec: ExpertSpec, key, num_steps: int, epsilon: float,
-             extra_tasks: int, memory_prob: float, plan_steps: int, agent_spec=None):
-    from emac_jax.envs.tabletop import experts, tasks
+             extra_tasks: int, memory_prob: float, plan_steps: int, agent_spec=None, scene_prefix: bool = False,
+             vqa_rows: int = 0):
+    from emac_jax.agents import vqa, vqa_questions
+    from emac_jax.envs.tabletop import experts, tasks, text
 
     plan_of = _PLANS[senv.domain]
 
@@ -316,9 +334,16 @@ def _episode(senv, world: tw.TextWorld, spec: ExpertSpec, key, num_steps: int, e
         # act: the expert, or with probability epsilon a random admissible skill
         rand = jax.random.categorical(ks[2], jnp.where(obs.admissible, 0.0, -jnp.inf)).astype(jnp.int32)
         e_act = experts.expert_action(senv, state)
+        code = text.scene_code(data, senv.info) if scene_prefix else None  # where the VLM has its visual tokens
         if agent_spec is not None:  # the VLM's format: task + own history -> the expert's action (stage C's label)
-            out.append(agent_row(agent_spec, obs, hist, hlen, ct[e_act], cl[e_act], L))
+            out.append(agent_row(agent_spec, obs, hist, hlen, ct[e_act], cl[e_act], L, code))
             ok.append(live & (cl[e_act] > 0)), kinds.append(jnp.int32(AGENT_KIND))
+        if vqa_rows:  # the VLM's questions about this scene, answered from its code
+            qs = vqa_questions.sample_questions(senv, state, ks[4], vqa_rows)
+            for j in range(vqa_rows):
+                ex_ = vqa.vqa_example(agent_spec.space, obs.image, jax.tree.map(lambda x: x[j], qs))
+                out.append(prefixed_row(code, ex_.tokens, ex_.attention, ex_.response, L))
+                ok.append(live & qs.valid[j]), kinds.append(jnp.int32(VQA_KIND))
         own = plan_of(senv, lut, data, rows_tab[task], 1, start_of(state))[0]
         agree = ~live | (own == e_act) | (own < 0)
         act = jnp.where(jax.random.uniform(ks[3]) < epsilon, rand, e_act)
@@ -339,14 +364,17 @@ def _episode(senv, world: tw.TextWorld, spec: ExpertSpec, key, num_steps: int, e
 
 def skill_corpus(senv, world: tw.TextWorld, spec: ExpertSpec, key, *, num_envs: int = 32, num_steps: int = 6,
                  epsilon: float = 0.3, extra_tasks: int = 3, memory_prob: float = 0.3, plan_steps: int = 8,
-                 agent_spec=None, return_stats: bool = False):
+                 agent_spec=None, scene_prefix: bool = False, vqa_rows: int = 0, return_stats: bool = False):
     """A corpus from `num_envs` vmapped episodes of `num_steps` skills (see the module docstring) of a tabletop
     `SkillEnv` of a domain in `CORPUS_DOMAINS` (`render=False` saves the camera's cost): TAMP plans from `tamp_plan`,
     pushing plans from `push_plan`, manipulation plans (one skill per task) from `manipulation_plan`.
 
     Rows per visited live state: 1 + extra_tasks plan rows, 1 impossible-skill replan, 1 replan after a
     physically failed skill, and with `agent_spec` (the VLM agent's `PolicySpec`) 1 agent row (see the module
-    docstring). Deterministic in `key`. With `return_stats`, returns `(corpus, stats)`;
+    docstring). `scene_prefix`: the agent rows read the scene code (`envs.tabletop.text.scene_code`) first, where
+    the VLM has its visual tokens; `vqa_rows`: that many embodied-VQA questions about each state
+    (`agents.vqa_questions`, the VLM's question format), answered after the scene code (needs `scene_prefix` and
+    `agent_spec`, whose TokenSpace they use). Deterministic in `key`. With `return_stats`, returns `(corpus, stats)`;
     `stats["expert_agreement"]` is the fraction of visited live states where the plan's first step equals
     `expert_action`.
     """
@@ -359,12 +387,22 @@ def skill_corpus(senv, world: tw.TextWorld, spec: ExpertSpec, key, *, num_envs: 
         raise ValueError(f"skill_corpus: spec.history_len={spec.history_len}, but the tabletop corpora have no "
                          "command history (their text worlds are Markov: `describe` states the whole scene); use "
                          "ExpertSpec(history_len=0).")
-    check_agent_spec("skill_corpus", agent_spec, spec, world.max_command_len)
-    ck = (id(senv), world, spec, num_steps, epsilon, extra_tasks, memory_prob, plan_steps, agent_spec)
+    if (scene_prefix or vqa_rows) and (agent_spec is None or senv.domain != "tamp"):
+        raise ValueError(f"skill_corpus: scene_prefix={scene_prefix}, vqa_rows={vqa_rows} need the agent's rows "
+                         f"(agent_spec) of a TAMP env (got domain {senv.domain!r}); the scene code is TAMP's.")
+    if vqa_rows and not scene_prefix:
+        raise ValueError(f"skill_corpus: vqa_rows={vqa_rows} answers from the scene code: pass scene_prefix=True.")
+    from emac_jax.envs.tabletop import text
+
+    check_agent_spec("skill_corpus", agent_spec, spec, world.max_command_len,
+                     text.scene_code_len(senv.info) if scene_prefix else 0)
+    ck = (id(senv), world, spec, num_steps, epsilon, extra_tasks, memory_prob, plan_steps, agent_spec, scene_prefix,
+          vqa_rows)
     fn = _JIT.get(ck)
     if fn is None:
-        fn = _JIT[ck] = jax.jit(jax.vmap(lambda k: _episode(senv, world, spec, k, num_steps, epsilon,
-                                                            extra_tasks, memory_prob, plan_steps, agent_spec)))
+        fn = _JIT[ck] = jax.jit(jax.vmap(lambda k: _episode(senv, world, spec, k, num_steps, epsilon, extra_tasks,
+                                                            memory_prob, plan_steps, agent_spec, scene_prefix,
+                                                            vqa_rows)))
     rows, ok, kinds, agree = fn(jax.random.split(key, num_envs))
     corpus = finish_corpus(rows, ok, kinds)
     if return_stats:

@@ -28,7 +28,7 @@ from emac_jax import optim
 from emac_jax.agents import expert as ex
 from emac_jax.agents import policy as pol
 from emac_jax.agents import vqa
-from emac_jax.agents.corpus import AGENT_KIND, Corpus, skill_corpus
+from emac_jax.agents.corpus import VLM_KINDS, Corpus, skill_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
 from emac_jax.experiments import base_models
@@ -200,13 +200,87 @@ def vlm_lm_steps(config) -> int:
     return int(config.stage_a.get("vlm_steps", 0))  # (an int >= 0: validate.check_experiment)
 
 
+def scene_prefix(config) -> bool:
+    """`config.stage_a.scene_prefix` (default False): stage A's agent rows (and its `vqa_rows` questions) read the
+    scene code (`envs.tabletop.text.scene_code`) where the VLM has its visual tokens, so the frozen LM inside the VLM
+    acts from the scene (without it, from the task alone); stage B's `align_steps` then teach each visual token its
+    code token's embedding (`scene_alignment`)."""
+    return bool(config.stage_a.get("scene_prefix", False))
+
+
+def fresh_scenes(envs: Envs, num_scenes: int, max_steps: int = 2):
+    """`draw(key) -> (image uint8[S, ...], code int32[S, 2 N], valid bool[S])`: `num_scenes` new in-distribution
+    scenes, each after 0 to `max_steps` (uniform) random admissible skills (so that held and moved blocks occur), with
+    their scene codes (jittable)."""
+    from emac_jax.envs.tabletop import text
+
+    senv = envs.train
+
+    def one(key):
+        k_keep, k_reset, *ks = jax.random.split(key, 2 + max_steps)
+        state = senv.reset(k_reset)
+        keep = jax.random.randint(k_keep, (), 0, max_steps + 1)
+        for i, k in enumerate(ks):
+            a = jax.random.categorical(k, jnp.where(state.obs.admissible, 0.0, -jnp.inf)).astype(jnp.int32)
+            nxt = senv.step(state, a)
+            state = jax.tree.map(lambda x, y: jnp.where(i < keep, x, y), nxt, state)  # noqa: B023
+        return state.obs.image, text.scene_code(state.pipeline_state, senv.info), jnp.bool_(True)
+
+    return lambda key: jax.vmap(one)(jax.random.split(key, num_scenes))
+
+
+def scene_alignment(config, envs: Envs, models: Models, params, workdir):
+    """Stage B's scene-code alignment (`stage_b.align_steps` > 0 with `scene_prefix`): the vision side learns to
+    write each visual token as the frozen LM's embedding of its scene-code token (`stages.align_loss`), on
+    `stage_b.align_batch` scenes per step (`fresh_scenes`): new ones in every step, or (`stage_b.align_pool` = N > 0)
+    drawn from a pool of N made once (a skill's physics in every step costs more than the step); `params` unchanged
+    when off."""
+    b = config.stage_b
+    n = int(b.get("align_steps", 0))
+    if not n:
+        return params, {}
+    if not scene_prefix(config):
+        raise ValueError(f"config.stage_b.align_steps={n} aligns the visual tokens with the scene code that stage A's "
+                         "rows read: set --config.stage_a.scene_prefix=True (or align_steps=0).")
+    from emac_jax.envs.tabletop import text
+
+    q, width = models.vlm_config.qformer.num_queries, text.scene_code_len(envs.train.info)
+    if q != width:
+        raise ValueError(f"scene alignment: the VLM has {q} visual tokens (qformer.num_queries) but the scene code "
+                         f"is {width} tokens wide (2 per object, env.num_objects={envs.train.info.num_objects}); "
+                         "they must match.")
+    batch, pool = int(b.get("align_batch", b.batch_size)), int(b.get("align_pool", 0))
+    if pool:  # a fixed pool of scenes, drawn in chunks of at most 1,024 (one compile), sampled by every step
+        size = min(1024, pool)
+        fn = jax.jit(fresh_scenes(envs, size))
+        chunks = [fn(jax.random.fold_in(jax.random.key(config.seed + 23), i)) for i in range(-(-pool // size))]
+        data = jax.tree.map(lambda *x: jnp.concatenate(x)[:pool], *chunks)
+
+        def draw_fn(d, key):
+            idx = jax.random.randint(key, (batch,), 0, pool)
+            return jax.tree.map(lambda x: x[idx], d)
+    else:
+        data, fresh = None, fresh_scenes(envs, batch)
+        draw_fn = lambda _, key: fresh(key)  # noqa: E731
+    tx = optim.adamw(b.learning_rate, n, max(1, n // 10), weight_decay=0.0, clip_norm=1.0)
+    init_fn, step_fn = stages.make_align_step(models.vlm, tx, draw_fn)
+    cfg = stages.stage_b_config(steps=n, batch_size=batch,
+                                learning_rate=b.learning_rate, warmup_steps=max(1, n // 10), seed=config.seed,
+                                ckpt_every=max(100, n // 10), log_every=max(10, n // 100))
+    parts = {"model": config_to_dict(models.vlm_config), "env": config_to_dict(envs.train.fingerprint()),
+             "params": stages.params_fingerprint(params), "pool": pool}
+    out, metrics, _, _ = stages.run_stage("stage_b_align", cfg, parts, init_fn, step_fn, params, data,
+                                          pathlib.Path(workdir) / "stages", True)
+    return out, metrics
+
+
 def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None, data_key=None,
                   rows: str = "all", steps: int | None = None) -> tuple[Any, dict]:
     """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training.
 
     corpus_fn(key) -> Corpus builds another domain's corpus (default: the tabletop `skill_corpus` of config.env);
     data_key: what else the corpus depends on (e.g. the game files), for its cache key. rows: "all" the corpus's
-    rows, "plan" all but its agent rows (`Corpus.kind == AGENT_KIND`; the same cached corpus). steps: train this
+    rows, "plan" all but its rows in the VLM's formats (`Corpus.kind` in `VLM_KINDS`; the same cached corpus). steps: train this
     many steps instead of `config.stage_a.steps` (the warm-up cut to a tenth of them at most)."""
     if rows not in EXPERT_ROWS:
         raise ValueError(f"build_stage_a: rows={rows!r}; valid: {', '.join(map(repr, EXPERT_ROWS))}.")
@@ -229,12 +303,14 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
         if corpus_fn is None:
             text_only = make_env(config, tuple(config.env.id_objects), render=False)  # the corpus needs no camera
             corpus_fn = lambda k: skill_corpus(text_only, envs.world, envs.espec, k, num_envs=a.num_envs,  # noqa
-                                               num_steps=a.num_steps, epsilon=a.epsilon, agent_spec=agent)
+                                               num_steps=a.num_steps, epsilon=a.epsilon, agent_spec=agent,
+                                               scene_prefix=scene_prefix(config),
+                                               vqa_rows=int(a.get("vqa_rows", 0)))
         corpus = corpus_fn(jax.random.key(config.seed + 11))
         path.parent.mkdir(parents=True, exist_ok=True)
         corpus.save(path)
     if rows == "plan":
-        corpus = corpus.select(np.asarray(corpus.kind) != AGENT_KIND)
+        corpus = corpus.select(~np.isin(np.asarray(corpus.kind), VLM_KINDS))
     n = a.steps if steps is None else steps
     warmup = a.warmup_steps if steps is None else min(a.warmup_steps, max(1, steps // 10))
     pcfg = PretrainConfig(lm=models.lm.config, steps=n, batch_size=a.batch_size,
@@ -265,7 +341,7 @@ def vqa_tuning(config, envs: Envs, models: Models, params, workdir):
     held out). Else the steps sample a fixed pool of `vqa_scenes` scenes (on the gpu preset's 512 scenes the VQA loss
     fell to 0.17 while held-out answers stayed at chance; `experiments/results/vqa.md`)."""
     b = config.stage_b
-    if not vqa_families(config):
+    if not vqa_families(config) or not b.vqa_steps:
         return params, {}
     fresh = bool(b.get("vqa_fresh", False))
     space, senv = envs.world.space, envs.train
@@ -324,8 +400,9 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir, *,
                                   stages.stage_b_config(steps=b.steps, batch_size=b.batch_size, num_envs=b.num_envs,
                                                         num_steps=b.num_steps, learning_rate=b.learning_rate,
                                                         warmup_steps=b.steps // 10, seed=config.seed), root)
-        params, vqa_metrics = vqa_tuning(config, envs, models, sb.params, workdir)
-        sb_metrics = sb.metrics
+        params, align_metrics = scene_alignment(config, envs, models, sb.params, workdir)
+        params, vqa_metrics = vqa_tuning(config, envs, models, params, workdir)
+        sb_metrics = {**sb.metrics, **{f"align_{k}": v for k, v in align_metrics.items()}}
     if after_b is not None:
         after_b(params)
     models.ahead.wait(rollout_job(c.num_envs, c.num_steps))
@@ -339,6 +416,7 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir, *,
                                                     trainable=c.trainable, warmup_steps=c.steps // 10,
                                                     seed=config.seed), root, extra=extra, extra_id=extra_id)
     metrics = {"caption_loss": sb_metrics.get("caption_loss"), "vqa_loss": vqa_metrics.get("loss"),
+               **{k: sb_metrics[k] for k in ("align_loss", "align_accuracy") if k in sb_metrics},
                "demo_logprob_start": sc.metrics.get("demo_logprob_start"),
                "demo_logprob": sc.metrics.get("demo_logprob")}
     return sc.params, metrics

@@ -112,7 +112,12 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     after_b = {}  # the VLM's VQA between stages B and C, as shipped (bfloat16): what stage C keeps of it
 
     def score_b(params):
-        after_b.update(evaluation.vqa_accuracy(config, envs, models, base_models.bf16_round(params)))
+        p = base_models.bf16_round(params)
+        if config.measure.get("tasks_after_b", False):  # its task success too (the evaluation's scenes)
+            after_b.update({k: v for k, v in evaluation.evaluate(config, envs, models, [p])[0].items()
+                            if not k.endswith("/won")})
+        else:
+            after_b.update(evaluation.vqa_accuracy(config, envs, models, p))
         log.info("stage B done; its VLM's VQA (%%): %s", {k: round(v, 1) for k, v in after_b.items()})
 
     pi_ref, v_metrics = pipeline.build_vision(config, envs, models, vlm_lm, workdir, after_b=score_b)

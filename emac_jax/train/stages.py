@@ -49,7 +49,8 @@ from emac_jax.train.checkpoint import (CheckpointDamagedError, cache_key, config
 from emac_jax.train.loop import run
 
 __all__ = ["TrainState", "StageResult", "with_lm_params", "stage_b_config", "stage_c_config", "make_step",
-           "make_caption_step", "make_bc_step", "run_stage", "build_stage_b", "build_stage_c", "demo_logprob",
+           "make_caption_step", "make_align_step", "align_loss", "make_bc_step", "run_stage", "build_stage_b",
+           "build_stage_c", "demo_logprob",
            "caption_loss", "params_fingerprint", "TRAINABLE"]
 
 log = logging.getLogger(__name__)
@@ -140,14 +141,22 @@ def _optimizer(cfg) -> optax.GradientTransformation:
 
 
 # -------------------------------------------------------------------------------------------- train steps
-def make_step(model: VLM, tx, example_fn):
-    """`init(params, trainable) -> (TrainState, frozen)` and `step(state, frozen, data, key) -> (state, metrics)`:
-    token CE on the response tokens of `example_fn(data, key) -> SequenceExample` batch (with `weight` bool[B])."""
+def _init(tx):
+    """A stage's `init(params, trainable) -> (TrainState, frozen)`."""
 
     def init(params, trainable: str):
         train, frozen = optim.partition(params, trainable)
         train = jax.tree.map(jnp.copy, train)  # the step donates its state: never alias the caller's params
         return TrainState(step=jnp.zeros((), jnp.int32), trainable=train, opt_state=tx.init(train)), frozen
+
+    return init
+
+
+def make_step(model: VLM, tx, example_fn):
+    """`init(params, trainable) -> (TrainState, frozen)` and `step(state, frozen, data, key) -> (state, metrics)`:
+    token CE on the response tokens of `example_fn(data, key) -> SequenceExample` batch (with `weight` bool[B])."""
+
+    init = _init(tx)
 
     def step(state: TrainState, frozen, data, key):
         batch, weight = example_fn(data, jax.random.fold_in(key, state.step))
@@ -162,6 +171,48 @@ def make_step(model: VLM, tx, example_fn):
         updates, opt_state = tx.update(grads, state.opt_state, state.trainable)
         train = optax.apply_updates(state.trainable, updates)
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "tokens": jnp.sum(mask)}
+        return state.replace(step=state.step + 1, trainable=train, opt_state=opt_state), metrics
+
+    return init, step
+
+
+def align_loss(model: VLM, params, image, code, valid=None):
+    """The visual tokens' distance to the LM's embeddings of the scene code (`envs.tabletop.text.scene_code`):
+    `(loss, accuracy)`, the loss the squared distance of each of the Q visual tokens of `image` [B, S, S, 3] to the
+    frozen LM's input embedding of its code token `code` int32[B, Q], over the embeddings' mean squared norm (1 at
+    the origin); accuracy: the fraction of visual tokens whose nearest embedding is their code token's. `valid`
+    bool[B] (default all) weighs the images."""
+    vis = model.apply({"params": params}, image, method=lambda m, i: m.project(m.image_features(i)))
+    table = params["lm"]["embed_tokens"]["embedding"].astype(jnp.float32)
+    if code.shape != vis.shape[:2]:
+        raise ValueError(f"align_loss: `code` has shape {code.shape}, the VLM gives {vis.shape[:2]} visual tokens "
+                         "per image; the VLM's qformer.num_queries must be the scene code's width.")
+    vis = vis.astype(jnp.float32)
+    scale = jnp.mean(jnp.sum(table ** 2, -1))
+    err = jnp.sum((vis - table[code]) ** 2, -1) / scale
+    dist = jnp.sum(vis ** 2, -1)[..., None] - 2 * vis @ table.T + jnp.sum(table ** 2, -1)
+    hit = (jnp.argmin(dist, -1) == code).astype(jnp.float32)
+    w = jnp.ones(code.shape[:1]) if valid is None else valid.astype(jnp.float32)
+    n = jnp.maximum(jnp.sum(w) * code.shape[1], 1.0)
+    return jnp.sum(err * w[:, None]) / n, jnp.sum(hit * w[:, None]) / n
+
+
+def make_align_step(model: VLM, tx, draw):
+    """`(init, step)` as `make_step`'s, the loss `align_loss` on `draw(data, key) -> (image, code, valid)`: stage B's
+    scene-code alignment (each visual token learns its code token's embedding, the LM frozen)."""
+
+    init = _init(tx)
+
+    def step(state: TrainState, frozen, data, key):
+        image, code, valid = draw(data, jax.random.fold_in(key, state.step))
+
+        def loss_fn(train):
+            return align_loss(model, optim.combine(train, frozen), image, code, valid)
+
+        (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
+        updates, opt_state = tx.update(grads, state.opt_state, state.trainable)
+        train = optax.apply_updates(state.trainable, updates)
+        metrics = {"loss": loss, "accuracy": acc, "grad_norm": optax.tree.norm(grads)}
         return state.replace(step=state.step + 1, trainable=train, opt_state=opt_state), metrics
 
     return init, step

@@ -4,6 +4,12 @@
 "... is on the table left .", "... is in the bowl .", "... is in the gripper ."), whether cans stand or lie,
 the left-to-right order of the objects, what the gripper holds and whether the drawer is open, as int32 tokens
 of `VOCAB` (0 is padding). It is jittable: fixed-size phrase slots with masks, compacted in order.
+
+`scene_code(data, info)` is the same scene at a fixed width, two tokens per object slot in the scene's object order:
+its colour and where it is (the colour of the object it rests on; the table's third, `left` / `centre` / `right`,
+when on the table; `gripper`, `bowl` or `drawer`), `<pad> <pad>` for an absent object. Fixed positions make it the
+text twin of the VLM's visual tokens: stage A's agent and VQA rows read it where the VLM has its visual tokens, and
+stage B aligns each visual token with the embedding of its code token (`train.stages.make_align_step`).
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ from mujoco import mjx
 from emac_jax.envs.tabletop import physics
 from emac_jax.envs.tabletop.scene import COLOURS, KINDS, TABLE_X, SceneInfo
 
-__all__ = ["VOCAB", "encode", "decode", "describe", "tok", "TEXT_LEN"]
+__all__ = ["VOCAB", "encode", "decode", "describe", "scene_code", "scene_code_len", "tok", "TEXT_LEN"]
 
 _WORDS = (
     "<pad>", "<unk>", ".", ",", ":", "?",
@@ -130,3 +136,36 @@ def describe(data: mjx.Data, info: SceneInfo, length: int = TEXT_LEN) -> tuple[j
     slots.append(jnp.concatenate([jnp.stack([T("from"), T("left"), T("to"), T("right"), T(":")]), seq]))
     masks.append(jnp.concatenate([jnp.ones(5, bool), seq_m]))
     return compact(jnp.concatenate(slots), jnp.concatenate(masks), length)
+
+
+def scene_code_len(info: SceneInfo) -> int:
+    """The width of `scene_code`: two tokens per object slot."""
+    return 2 * info.num_objects
+
+
+def scene_code(data: mjx.Data, info: SceneInfo) -> jax.Array:
+    """int32[2 N]: the scene at a fixed width (module docstring), `(colour, where)` per object slot in order.
+
+    Raises a ValueError when two objects share a colour (the code names objects by colour alone)."""
+    colours = [o.colour for o in info.spec.objects]
+    if len(set(colours)) != len(colours):
+        raise ValueError(f"scene_code: the scene's objects share colours ({colours}); the code names an object by "
+                         "its colour, so it needs a scene of distinct colours (the TAMP domain's).")
+    names = jnp.asarray(_name_tokens(info))
+    pos = physics.object_pos(data, info)
+    pres = physics.present(data, info)
+    held = physics.held_object(data, info)
+    on = physics.on_top(data, info)
+    from emac_jax.envs.tabletop.skills import containment  # (a cycle at import time, as in describe)
+
+    cont = containment(data, info)
+    n = info.num_objects
+    reg = jnp.clip(jnp.floor((pos[:, 0] + TABLE_X) / (2 * TABLE_X / 3)), 0, 2).astype(jnp.int32)
+    reg_tok = jnp.asarray([tok("left"), tok("centre"), tok("right")])[reg]
+    in_grip = held == jnp.arange(n)
+    where = jnp.select([in_grip, cont[:, 0], cont[:, 1], jnp.any(on, -1)],
+                       [jnp.int32(tok("gripper")), jnp.int32(tok("bowl")), jnp.int32(tok("drawer")),
+                        names[jnp.argmax(on, -1), 0]], reg_tok)
+    code = jnp.stack([names[:, 0], where], -1)
+    return jnp.where(pres[:, None], code, 0).reshape(-1).astype(jnp.int32)
+

@@ -52,6 +52,8 @@ def get_config(preset: str = "cpu", world: str = "tamp") -> ml_collections.Confi
             c.stage_c.update(dict(num_envs=256, steps=2000, batch_size=64, vqa_replay=64))
         # the written models' scores: the expert alone in the text world (episodes per family and distribution),
         # pi_ref (the evaluation's scenes and questions: eval.*)
-        c.measure = ml_collections.ConfigDict(dict(expert_episodes=256 if big else 16, chunk=256 if big else 16))
+        # (tasks_after_b: the VLM between stages B and C scored on the tasks too, not only on VQA)
+        c.measure = ml_collections.ConfigDict(dict(expert_episodes=256 if big else 16, chunk=256 if big else 16,
+                                                   tasks_after_b=False))
         c.rows = ("emac",)  # (unused: no EMAC+ runs here; checked as every experiment's)
     return c

@@ -69,6 +69,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     # Stage A: the expert's prior from scripted-expert corpora (agents.corpus.tamp_corpus). agent_rows: the corpus
     # also holds the VLM agent's format (task + own history, `<act>` -> the expert's skill), so the frozen LM inside
     # the VLM answers its prompt with a skill; without them pi_ref said no skill on 48 of 48 steps (results, Run 8).
+    # scene_prefix: the agent rows read the scene code (envs.tabletop.text.scene_code, 2 tokens per block) where the
+    # VLM has its 16 visual tokens, so the frozen LM acts from the scene, not from the task alone (pi_ref picked the
+    # task's block even when it was covered: results/rt1_tamp.md, Run 19); vqa_rows: that many VQA questions per
+    # state answered from the code (pipeline.scene_prefix).
     # expert_rows: "all", the expert is that LM; "plan", the expert is a second LM trained on the plan rows only
     # (twice stage A's time; pipeline.build_lms). vlm_steps: 0, the VLM's frozen LM is that LM; N, a second LM
     # trained N steps on the same corpus (a frozen LM trained long leaves the vision side less to move:
@@ -76,7 +80,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.stage_a = ml_collections.ConfigDict(dict(num_envs=256 if big else 32, num_steps=6, epsilon=0.3,
                                                steps=2000 if big else 200, batch_size=64 if big else 16,
                                                learning_rate=2e-3, warmup_steps=20, agent_rows=True,
-                                               expert_rows="all", vlm_steps=0))
+                                               expert_rows="all", vlm_steps=0, scene_prefix=False, vqa_rows=0))
     # Stage B: alignment (captions) + embodied-VQA question-answer pairs, the vision side trains.
     # (stages B, C and the in-distribution evaluation share one compiled rollout: keep num_envs and num_steps equal)
     # vqa_fresh: every VQA step draws vqa_batch_size / vqa_per_scene new scenes inside the step (no pool to
@@ -88,6 +92,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                vqa_fresh=True, vqa_batch_size=256 if big else 16,
                                                vqa_scenes=512 if big else 32, vqa_per_scene=4,
                                                vqa_steps=20000 if big else 60,
+                                               # scene-code alignment (with stage_a.scene_prefix): steps of
+                                               # align_batch scenes, new ones or from a pool of align_pool
+                                               # made once (pipeline.scene_alignment; 0: none)
+                                               align_steps=0, align_batch=64 if big else 16, align_pool=0,
                                                # a folder of hub.save_params: the whole VLM (its LM too) read from
                                                # there in place of stage B ("": stage B runs)
                                                init_from=""))

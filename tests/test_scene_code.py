@@ -1,0 +1,97 @@
+"""The scene code (`envs.tabletop.text.scene_code`), its corpus rows and the visual tokens' alignment with it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from _scenes import UP, scene_state  # noqa: I001
+
+from emac_jax.agents import corpus as cp
+from emac_jax.agents import expert as ex
+from emac_jax.agents.textworld import TextWorld
+from emac_jax.envs.tabletop import scene, text
+
+
+def test_the_code_names_each_blocks_colour_and_support():
+    """Two tokens per object slot in the scene's order: its colour and what it rests on (a block's colour, the
+    table's third), `<pad> <pad>` for a parked object; read from physics."""
+    parked = {i: ((scene.PARK_X, 0.1 * i, 0.03), UP) for i in range(3, 8)}
+    setup = {0: ((-0.3, 0.0, 0.022), UP), 1: ((-0.3, 0.0, 0.062), UP), 2: ((0.3, 0.1, 0.02), UP), **parked}
+    _, info, data = scene_state("tamp", setup)
+    code = np.asarray(text.scene_code(data, info))
+    assert code.shape == (text.scene_code_len(info),) == (16,)
+    assert text.decode(code[:6]) == "red left green red blue right"
+    assert not code[6:].any()
+
+
+@pytest.fixture(scope="module")
+def prefixed():
+    from emac_jax.agents.policy import PolicySpec
+    from emac_jax.envs import tabletop
+
+    senv = tabletop.make_skill_env("tamp", render=False, num_objects=3, min_objects=3, max_objects=3)
+    world = TextWorld.for_tabletop(senv)
+    spec = ex.ExpertSpec(world.space, prompt_len=128, plan_len=48)
+    aspec = PolicySpec.for_env(senv, world.space, history_len=2)
+    kw = dict(num_envs=2, num_steps=2, extra_tasks=1, agent_spec=aspec)
+    plain = cp.tamp_corpus(senv, world, spec, jax.random.key(0), **kw)
+    coded = cp.tamp_corpus(senv, world, spec, jax.random.key(0), scene_prefix=True, vqa_rows=2, **kw)
+    return senv, world, spec, aspec, plain, coded
+
+
+def test_agent_and_vqa_rows_read_the_scene_code_first(prefixed):
+    """With `scene_prefix`, each agent row is the plain corpus's, after the state's 6-token code (attended, never
+    scored); `vqa_rows` adds questions about the state, answered after the same code; the expert's rows are
+    unchanged."""
+    senv, world, spec, aspec, plain, coded = prefixed
+    q = text.scene_code_len(senv.info)
+    kp, kc = np.asarray(plain.kind), np.asarray(coded.kind)
+    for k in (0, 2):
+        np.testing.assert_array_equal(np.asarray(coded.tokens)[kc == k][:, :64],
+                                      np.asarray(plain.tokens)[kp == k][:, :64])
+    a_plain = np.flatnonzero(kp == cp.AGENT_KIND)
+    a_coded = np.flatnonzero(kc == cp.AGENT_KIND)
+    assert len(a_plain) == len(a_coded) >= 2
+    colours = {text.tok(o.colour) for o in senv.info.spec.objects}
+    for i, j in zip(a_plain, a_coded):
+        n = int(plain.attention[i].sum())
+        tc = np.asarray(coded.tokens[j])
+        np.testing.assert_array_equal(tc[q:q + n], np.asarray(plain.tokens[i][:n]))
+        assert coded.attention[j][:q].all() and not coded.loss_mask[j][:q].any()
+        assert set(tc[:q:2].tolist()) == colours  # 3 blocks, all present: each slot's colour
+    vqa_rows = np.flatnonzero(kc == cp.VQA_KIND)
+    assert len(vqa_rows) >= 2
+    for j in vqa_rows:
+        n = int(coded.attention[j].sum())
+        t, m = np.asarray(coded.tokens[j][:n]), np.asarray(coded.loss_mask[j][:n])
+        prompt, answer = world.decode(t[q:][~m[q:]]), world.decode(t[m])
+        assert prompt.startswith("<bos> <task> ") and prompt.endswith("<act>") and answer.endswith("<eos>"), prompt
+    with pytest.raises(ValueError, match="scene_prefix=True"):
+        cp.tamp_corpus(senv, world, spec, jax.random.key(0), num_envs=1, num_steps=1, agent_spec=aspec, vqa_rows=1)
+
+
+def test_align_loss_is_zero_exactly_at_the_code_embeddings():
+    """`stages.align_loss`: 0 and accuracy 1 when every visual token is its code token's embedding; a token moved
+    onto another embedding costs that distance and counts as wrong."""
+    from emac_jax.nn import get_preset, init_vlm
+    from emac_jax.train import stages
+
+    cfg = get_preset("tiny")
+    model, params = init_vlm(cfg, jax.random.key(0))
+    table = params["lm"]["embed_tokens"]["embedding"]
+    image = jax.random.randint(jax.random.key(1), (2, cfg.vit.image_size, cfg.vit.image_size, 3), 0, 256
+                               ).astype(jnp.uint8)
+    code = jnp.asarray(np.arange(2 * cfg.qformer.num_queries).reshape(2, -1) + 1, jnp.int32)
+    feats = model.apply({"params": params}, image, method=lambda m, i: m.image_features(i))
+    # the projection that writes exactly the code's embeddings from these features (least squares: 8 tokens)
+    x = np.asarray(feats).reshape(-1, feats.shape[-1])
+    y = np.asarray(table)[np.asarray(code).reshape(-1)]
+    xa = np.concatenate([x, np.ones((len(x), 1))], 1)
+    w = np.linalg.lstsq(xa, y, rcond=None)[0]
+    exact = {**params, "projection": {"kernel": jnp.asarray(w[:-1]), "bias": jnp.asarray(w[-1])}}
+    loss, acc = stages.align_loss(model, exact, image, code)
+    assert float(loss) < 1e-6 and float(acc) == 1.0
+    loss0, acc0 = stages.align_loss(model, params, image, code)
+    assert float(loss0) > 0.5 and float(acc0) < 0.5
+    with pytest.raises(ValueError, match="num_queries"):
+        stages.align_loss(model, params, image, code[:, :-1])
