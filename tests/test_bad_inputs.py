@@ -53,6 +53,9 @@ CLI = [
     (T, "--config.stage_a.epsilon=1.5", r"config.stage_a.epsilon=1.5: must be a rate in \[0, 1\]"),
     (T, "--config.stage_a.expert_rows=some", r"config.stage_a.expert_rows='some'; valid: 'all', 'plan'"),
     (T, "--config.stage_a.vlm_steps=-5", r"config.stage_a.vlm_steps=-5: must be an int >= 0"),
+    (T, "--config.stage_b.align_steps=10", r"config.stage_b.align_steps=10: reads the scene code: set "
+                                           r"--config.stage_a.scene_prefix=True too"),
+    (T, "--config.stage_c.align_weight=-1", r"config.stage_c.align_weight=-1.0: must be a finite number >= 0"),
     (T, "--config.stage_a.step=1", r"--config.stage_a.step names no key of the config; did you mean "
                                    r"--config.stage_a.steps"),
     # stage B

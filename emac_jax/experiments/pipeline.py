@@ -232,9 +232,9 @@ def fresh_scenes(envs: Envs, num_scenes: int, max_steps: int = 2):
 def scene_alignment(config, envs: Envs, models: Models, params, workdir):
     """Stage B's scene-code alignment (`stage_b.align_steps` > 0 with `scene_prefix`): the vision side learns to
     write each visual token as the frozen LM's embedding of its scene-code token (`stages.align_loss`), on
-    `stage_b.align_batch` scenes per step (`fresh_scenes`): new ones in every step, or (`stage_b.align_pool` = N > 0)
-    drawn from a pool of N made once (a skill's physics in every step costs more than the step); `params` unchanged
-    when off."""
+    `stage_b.align_batch` scenes per step (`fresh_scenes`, each after 0 to `stage_b.align_skills` random skills): new
+    ones in every step, or (`stage_b.align_pool` = N > 0) drawn from a pool of N made once (a skill's physics in every
+    step costs more than the step); `params` unchanged when off."""
     b = config.stage_b
     n = int(b.get("align_steps", 0))
     if not n:
@@ -250,9 +250,10 @@ def scene_alignment(config, envs: Envs, models: Models, params, workdir):
                          f"is {width} tokens wide (2 per object, env.num_objects={envs.train.info.num_objects}); "
                          "they must match.")
     batch, pool = int(b.get("align_batch", b.batch_size)), int(b.get("align_pool", 0))
+    skills = int(b.get("align_skills", 2))
     if pool:  # a fixed pool of scenes, drawn in chunks of at most 1,024 (one compile), sampled by every step
         size = min(1024, pool)
-        fn = jax.jit(fresh_scenes(envs, size))
+        fn = jax.jit(fresh_scenes(envs, size, skills))
         chunks = [fn(jax.random.fold_in(jax.random.key(config.seed + 23), i)) for i in range(-(-pool // size))]
         data = jax.tree.map(lambda *x: jnp.concatenate(x)[:pool], *chunks)
 
@@ -260,7 +261,7 @@ def scene_alignment(config, envs: Envs, models: Models, params, workdir):
             idx = jax.random.randint(key, (batch,), 0, pool)
             return jax.tree.map(lambda x: x[idx], d)
     else:
-        data, fresh = None, fresh_scenes(envs, batch)
+        data, fresh = None, fresh_scenes(envs, batch, skills)
         draw_fn = lambda _, key: fresh(key)  # noqa: E731
     tx = optim.adamw(b.learning_rate, n, max(1, n // 10), weight_decay=0.0, clip_norm=1.0)
     init_fn, step_fn = stages.make_align_step(models.vlm, tx, draw_fn)
@@ -268,7 +269,7 @@ def scene_alignment(config, envs: Envs, models: Models, params, workdir):
                                 learning_rate=b.learning_rate, warmup_steps=max(1, n // 10), seed=config.seed,
                                 ckpt_every=max(100, n // 10), log_every=max(10, n // 100))
     parts = {"model": config_to_dict(models.vlm_config), "env": config_to_dict(envs.train.fingerprint()),
-             "params": stages.params_fingerprint(params), "pool": pool}
+             "params": stages.params_fingerprint(params), "pool": pool, "skills": skills}
     out, metrics, _, _ = stages.run_stage("stage_b_align", cfg, parts, init_fn, step_fn, params, data,
                                           pathlib.Path(workdir) / "stages", True)
     return out, metrics
@@ -410,11 +411,20 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir, *,
     if c.get("vqa_replay", 0) and vqa_families(config):  # VQA answers on fresh scenes beside the demonstrations
         extra, (_, scenes, per_scene) = fresh_vqa(envs, c.vqa_replay, b.vqa_per_scene)
         extra_id = ["vqa fresh", scenes, per_scene]
+    anchor, anchor_id = None, None
+    if c.get("align_weight", 0.0):  # the scene-code alignment beside the cloning (else cloning undoes it)
+        if not scene_prefix(config):
+            raise ValueError(f"config.stage_c.align_weight={c.align_weight} keeps the visual tokens on the scene code: "
+                             "set --config.stage_a.scene_prefix=True (or align_weight=0).")
+        draw, w = fresh_scenes(envs, c.align_batch, c.align_skills), float(c.align_weight)
+        anchor = lambda p, key: w * stages.align_loss(models.vlm, p, *draw(key))[0]  # noqa: E731
+        anchor_id = ["align fresh", w, c.align_batch, c.align_skills]
     sc = stages.build_stage_c(envs.train, models.vlm, params, envs.spec,
                               stages.stage_c_config(steps=c.steps, batch_size=c.batch_size, num_envs=c.num_envs,
                                                     num_steps=c.num_steps, learning_rate=c.learning_rate,
                                                     trainable=c.trainable, warmup_steps=c.steps // 10,
-                                                    seed=config.seed), root, extra=extra, extra_id=extra_id)
+                                                    seed=config.seed), root, extra=extra, extra_id=extra_id,
+                              anchor=anchor, anchor_id=anchor_id)
     metrics = {"caption_loss": sb_metrics.get("caption_loss"), "vqa_loss": vqa_metrics.get("loss"),
                **{k: sb_metrics[k] for k in ("align_loss", "align_accuracy") if k in sb_metrics},
                "demo_logprob_start": sc.metrics.get("demo_logprob_start"),

@@ -17,10 +17,12 @@ __all__ = ["check_experiment", "check_workdir", "memory_estimate", "flat_items",
 
 # keys that count something (an int >= 1), wherever they appear
 COUNTS = ("steps", "batch_size", "num_envs", "num_steps", "rounds", "max_skill_steps", "max_steps", "num_objects",
-          "image_size", "replan_samples", "replan_steps", "seeds", "expert_episodes", "chunk")
+          "image_size", "replan_samples", "replan_steps", "seeds", "expert_episodes", "chunk", "align_batch")
 # ints >= 0 (the VQA sizes: 0 where a world has no questions)
 NON_NEGATIVE = ("warmup_steps", "seed", "travel", "descend", "grip", "lift", "settle", "vqa_scenes", "vqa_per_scene",
-                "vqa_steps", "vqa_batch_size", "vqa_replay", "vlm_steps")
+                "vqa_steps", "vqa_batch_size", "vqa_replay", "vlm_steps", "vqa_rows", "align_steps", "align_pool",
+                "align_skills")
+WEIGHTS = ("align_weight",)  # finite >= 0
 RATES = ("stack_prob", "epsilon")  # in [0, 1]
 LEARNING_RATES = ("learning_rate", "replan_temperature")  # finite > 0
 # the largest value a key may take (beyond it no preset's run fits one machine, and a typo is likelier)
@@ -52,6 +54,9 @@ def _check_value(key: str, name: str, v) -> None:
     elif name in RATES:
         if not _is_number(v) or not 0.0 <= v <= 1.0:
             raise _bad(key, v, "must be a rate in [0, 1]")
+    elif name in WEIGHTS:
+        if not _is_number(v) or not math.isfinite(v) or v < 0:
+            raise _bad(key, v, "must be a finite number >= 0")
     elif name in LEARNING_RATES:
         if not _is_number(v) or not math.isfinite(v) or v <= 0:
             raise _bad(key, v, "must be a finite number > 0")
@@ -82,6 +87,21 @@ def _check_objects(env) -> None:
                                       f"env.num_objects={n}")
 
 
+def _check_scene_code(config) -> None:
+    """The scene-code keys (`pipeline.scene_prefix`) need `stage_a.scene_prefix`, a TAMP world and as many visual
+    tokens as the code has tokens (checked where the models are built: `pipeline.scene_alignment`)."""
+    a, b, c = (config.get(k, {}) for k in ("stage_a", "stage_b", "stage_c"))
+    on = a.get("scene_prefix", False)
+    if not isinstance(on, bool):
+        raise _bad("stage_a.scene_prefix", on, "must be True or False")
+    for key, v in (("stage_a.vqa_rows", a.get("vqa_rows", 0)), ("stage_b.align_steps", b.get("align_steps", 0)),
+                   ("stage_c.align_weight", c.get("align_weight", 0.0))):
+        if v and not on:
+            raise _bad(key, v, "reads the scene code: set --config.stage_a.scene_prefix=True too (or 0)")
+    if on and not a.get("agent_rows", True):
+        raise _bad("stage_a.scene_prefix", on, "puts the scene code in the agent rows: needs stage_a.agent_rows=True")
+
+
 def check_experiment(config) -> None:
     """Raises a ValueError naming the first bad key of `config` (an experiment config: env, model, stage_a-c,
     expert, emac, eval, rows, seeds), or when the run would not fit this machine's memory (`memory_estimate`)."""
@@ -105,6 +125,7 @@ def check_experiment(config) -> None:
         get_preset(model.vision, vit={"image_size": config.env.image_size})
     except ValueError as e:
         raise _bad("env.image_size", config.env.image_size, f"does not fit model.vision={model.vision!r} ({e})")
+    _check_scene_code(config)
     trainable = config.get("stage_c", {}).get("trainable")
     if trainable is not None and trainable not in TRAINABLE:
         raise _bad("stage_c.trainable", trainable, f"must be one of {', '.join(TRAINABLE)}")

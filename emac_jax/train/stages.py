@@ -152,9 +152,10 @@ def _init(tx):
     return init
 
 
-def make_step(model: VLM, tx, example_fn):
+def make_step(model: VLM, tx, example_fn, anchor=None):
     """`init(params, trainable) -> (TrainState, frozen)` and `step(state, frozen, data, key) -> (state, metrics)`:
-    token CE on the response tokens of `example_fn(data, key) -> SequenceExample` batch (with `weight` bool[B])."""
+    token CE on the response tokens of `example_fn(data, key) -> SequenceExample` batch (with `weight` bool[B]),
+    plus `anchor(params, key) -> float32[]` when given (e.g. a weighted `align_loss` on fresh scenes)."""
 
     init = _init(tx)
 
@@ -165,12 +166,16 @@ def make_step(model: VLM, tx, example_fn):
         def loss_fn(train):
             params = optim.combine(train, frozen)
             logits = model.apply({"params": params}, batch.image, batch.tokens, batch.attention)
-            return token_cross_entropy(logits, batch.tokens, mask, shift=True)
+            ce = token_cross_entropy(logits, batch.tokens, mask, shift=True)
+            extra = jnp.float32(0) if anchor is None else anchor(params, jax.random.fold_in(jax.random.fold_in(key, state.step), 1))
+            return ce + extra, extra
 
-        loss, grads = jax.value_and_grad(loss_fn)(state.trainable)
+        (loss, extra), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
         updates, opt_state = tx.update(grads, state.opt_state, state.trainable)
         train = optax.apply_updates(state.trainable, updates)
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "tokens": jnp.sum(mask)}
+        if anchor is not None:
+            metrics["anchor"] = extra
         return state.replace(step=state.step + 1, trainable=train, opt_state=opt_state), metrics
 
     return init, step
@@ -238,10 +243,11 @@ def concat_examples(a: pol.SequenceExample, b: pol.SequenceExample) -> pol.Seque
     return concat_padded(a, b)
 
 
-def make_bc_step(model: VLM, spec: pol.PolicySpec, tx, *, batch_size: int, extra=None):
+def make_bc_step(model: VLM, spec: pol.PolicySpec, tx, *, batch_size: int, extra=None, anchor=None):
     """Stage C's `(init, step)`; `data` = a flat `Trajectory` of demos, minibatches drawn among its live steps.
     `extra(key) -> (SequenceExample [E], valid bool[E])`: more sequences in every minibatch (e.g. VQA answers on fresh
-    scenes, so that cloning on the projection keeps what stage B taught it: `pipeline.build_vision`)."""
+    scenes, so that cloning on the projection keeps what stage B taught it: `pipeline.build_vision`). `anchor`: as
+    `make_step`'s (e.g. the scene-code alignment, so that cloning keeps the visual tokens on the code)."""
 
     def example_fn(data: Trajectory, key):
         k_demo, k_extra = jax.random.split(key)
@@ -255,7 +261,7 @@ def make_bc_step(model: VLM, spec: pol.PolicySpec, tx, *, batch_size: int, extra
         more, ok = extra(k_extra)
         return concat_examples(ex, more), jnp.concatenate([d.live.astype(bool), ok.astype(bool)])
 
-    return make_step(model, tx, example_fn)
+    return make_step(model, tx, example_fn, anchor)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "spec"))
@@ -350,27 +356,30 @@ def build_stage_b(env, model: VLM, params, spec: pol.PolicySpec, config=None, wo
 
 def build_stage_c(env, model: VLM, params, spec: pol.PolicySpec, config=None, workdir="runs/stages", *,
                   progress: bool = True, evaluate: bool = False, demos: Trajectory | None = None,
-                  extra=None, extra_id=None) -> StageResult:
+                  extra=None, extra_id=None, anchor=None, anchor_id=None) -> StageResult:
     """Stage C (behaviour cloning on expert demonstrations) from `params` (stage B's); the result is pi_ref.
 
     `metrics`: `demo_logprob_start` / `demo_logprob` (mean per-token log-likelihood of the expert's actions on the
     demos), with `evaluate=True` also `success_start` / `success` (`evaluate_policy`, greedy, `num_envs` fresh
     episodes of `num_steps`), and the last step's training metrics. `demos`: a flat `Trajectory` from
     `collect_demos` to use instead of collecting them (as for stage B's `data`). `extra`: `make_bc_step`'s, with
-    `extra_id` (any JSON value) naming it in the stage's cache key."""
+    `extra_id` (any JSON value) naming it in the stage's cache key; `anchor` likewise, with `anchor_id`."""
     cfg = config or stage_c_config()
     _check_config("stage_c_config", cfg)
     if demos is None:
         demos = collect_demos(env, model, spec, params, jax.random.key(cfg.seed), num_envs=cfg.num_envs,
                               num_steps=cfg.num_steps)
     tx = _optimizer(cfg)
-    if (extra is None) != (extra_id is None):
-        raise ValueError("build_stage_c: pass `extra` and `extra_id` (its name in the cache key) together.")
-    init, step = make_bc_step(model, spec, tx, batch_size=cfg.batch_size, extra=extra)
+    if (extra is None) != (extra_id is None) or (anchor is None) != (anchor_id is None):
+        raise ValueError("build_stage_c: pass `extra` and `extra_id` (its name in the cache key) together, and "
+                         "`anchor` with `anchor_id`.")
+    init, step = make_bc_step(model, spec, tx, batch_size=cfg.batch_size, extra=extra, anchor=anchor)
     parts = {"model": config_to_dict(model.config), "spec": config_to_dict(spec),
              "env": config_to_dict(env.fingerprint()), "params": params_fingerprint(params)}
     if extra is not None:
         parts["extra"] = extra_id
+    if anchor is not None:
+        parts["anchor"] = anchor_id
     lp = lambda p: demo_logprob(model, spec, p, demos)  # noqa: E731
     metrics0 = {"demo_logprob_start": float(lp(params))}
     ev = functools.partial(evaluate_policy, env, model, spec, key=jax.random.key(cfg.seed + 7),

@@ -93,9 +93,11 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                vqa_scenes=512 if big else 32, vqa_per_scene=4,
                                                vqa_steps=20000 if big else 60,
                                                # scene-code alignment (with stage_a.scene_prefix): steps of
-                                               # align_batch scenes, new ones or from a pool of align_pool
-                                               # made once (pipeline.scene_alignment; 0: none)
+                                               # align_batch scenes after 0..align_skills random skills, new
+                                               # ones or from a pool of align_pool made once
+                                               # (pipeline.scene_alignment; 0: none)
                                                align_steps=0, align_batch=64 if big else 16, align_pool=0,
+                                               align_skills=2,
                                                # a folder of hub.save_params: the whole VLM (its LM too) read from
                                                # there in place of stage B ("": stage B runs)
                                                init_from=""))
@@ -106,7 +108,11 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                # VQA answers on fresh scenes in every minibatch beside the
                                                # demonstrations (0: none), so that cloning on the projection keeps
                                                # stage B's answers (results/vqa.md)
-                                               vqa_replay=0))
+                                               vqa_replay=0,
+                                               # the scene-code alignment beside the cloning (with
+                                               # stage_a.scene_prefix), weighted, on align_batch fresh scenes
+                                               # after 0..align_skills random skills (0: off)
+                                               align_weight=0.0, align_batch=64 if big else 16, align_skills=0))
     # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys, with the bounded, anchored update (`BOUNDED`).
     c.emac = ml_collections.ConfigDict({
         **dict(iterations=10 if big else 3, num_envs=64 if big else 4, epochs=2, batch_size=64 if big else 16,
