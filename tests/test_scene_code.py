@@ -95,3 +95,31 @@ def test_align_loss_is_zero_exactly_at_the_code_embeddings():
     assert float(loss0) > 0.5 and float(acc0) < 0.5
     with pytest.raises(ValueError, match="num_queries"):
         stages.align_loss(model, params, image, code[:, :-1])
+
+
+def test_a_stage_step_with_the_alignment_as_its_anchor_moves_the_visual_tokens_onto_the_code():
+    """`stages.make_step(..., anchor=...)` (stage C's `stage_c.align_weight`): with no token to clone (all weights 0)
+    the anchor alone trains, and 30 steps on the projection bring the visual tokens nearer their code's embeddings."""
+    from emac_jax import optim
+    from emac_jax.agents.policy import SequenceExample
+    from emac_jax.nn import get_preset, init_vlm
+    from emac_jax.train import stages
+
+    cfg = get_preset("tiny")
+    model, params = init_vlm(cfg, jax.random.key(0))
+    s = cfg.vit.image_size
+    image = jax.random.randint(jax.random.key(1), (4, s, s, 3), 0, 256).astype(jnp.uint8)
+    code = jnp.asarray(np.arange(4 * cfg.qformer.num_queries).reshape(4, -1) % 7 + 1, jnp.int32)
+    ex_ = SequenceExample(image=image[:2], tokens=jnp.ones((2, 6), jnp.int32), attention=jnp.ones((2, 6), bool),
+                          response=jnp.ones((2, 6), bool))
+    init, step = stages.make_step(model, optim.adamw(3e-2, 30, 1, weight_decay=0.0, clip_norm=1.0),
+                                  lambda _, k: (ex_, jnp.zeros((2,), bool)),
+                                  anchor=lambda p, k: stages.align_loss(model, p, image, code)[0])
+    state, frozen = init(params, stages.TRAINABLE["projection"])
+    before = float(stages.align_loss(model, params, image, code)[0])
+    jstep = jax.jit(step)
+    for _ in range(30):
+        state, metrics = jstep(state, frozen, None, jax.random.key(2))
+    after = float(stages.align_loss(model, optim.combine(state.trainable, frozen), image, code)[0])
+    assert float(metrics["anchor"]) == pytest.approx(float(metrics["loss"]))  # no cloning term: all weights 0
+    assert after < 0.5 * before, (before, after)
