@@ -29,7 +29,9 @@ followed by the privileged expert's next command and `<eos>` (stage C's behaviou
 `policy.bc_example`; no observation: inside the VLM the visual tokens supply it). The VLM's LM is stage A's, frozen;
 without these rows it has only read the plan format and answers `<act>` with plan fragments (`the white block
 step 3:`), which no projection trained for 100 steps turns into commands: measured in `experiments/results/
-rt1_tamp.md`, Run 8.
+rt1_tamp.md`, Run 8. Without an observation the LM acts from the task alone (it picks the task's block even when it
+is covered: Run 19); `scene_prefix=True` (TAMP) puts the scene code (`envs.tabletop.text.scene_code`) first in each
+agent row, where the VLM has its visual tokens, and `vqa_rows` adds embodied-VQA questions answered after it (Run 20).
 """
 
 from __future__ import annotations

@@ -281,8 +281,8 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
 
     corpus_fn(key) -> Corpus builds another domain's corpus (default: the tabletop `skill_corpus` of config.env);
     data_key: what else the corpus depends on (e.g. the game files), for its cache key. rows: "all" the corpus's
-    rows, "plan" all but its rows in the VLM's formats (`Corpus.kind` in `VLM_KINDS`; the same cached corpus). steps: train this
-    many steps instead of `config.stage_a.steps` (the warm-up cut to a tenth of them at most)."""
+    rows, "plan" all but its rows in the VLM's formats (`Corpus.kind` in `VLM_KINDS`; the same cached corpus).
+    steps: train this many steps instead of `config.stage_a.steps` (the warm-up cut to a tenth of them at most)."""
     if rows not in EXPERT_ROWS:
         raise ValueError(f"build_stage_a: rows={rows!r}; valid: {', '.join(map(repr, EXPERT_ROWS))}.")
     a = config.stage_a

@@ -167,7 +167,8 @@ def make_step(model: VLM, tx, example_fn, anchor=None):
             params = optim.combine(train, frozen)
             logits = model.apply({"params": params}, batch.image, batch.tokens, batch.attention)
             ce = token_cross_entropy(logits, batch.tokens, mask, shift=True)
-            extra = jnp.float32(0) if anchor is None else anchor(params, jax.random.fold_in(jax.random.fold_in(key, state.step), 1))
+            k_anchor = jax.random.fold_in(jax.random.fold_in(key, state.step), 1)
+            extra = jnp.float32(0) if anchor is None else anchor(params, k_anchor)
             return ce + extra, extra
 
         (loss, extra), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
