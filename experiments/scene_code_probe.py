@@ -74,7 +74,11 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
             dist = jnp.sum(vis ** 2, -1)[..., None] - 2 * vis @ table.T + jnp.sum(table ** 2, -1)
             read = jnp.argmin(dist, -1)
             inputs = {"code": table[code], "pixels": vis, "read code": table[read]}
-            res = {"token": jnp.mean(read == code), "scene": jnp.mean(jnp.all(read == code, -1))}
+            res = {"token": jnp.mean(read == code), "scene": jnp.mean(jnp.all(read == code, -1)),
+                   # the colour slots (is the block there?) and the support slots of present blocks (where is it?)
+                   "colour": jnp.mean(read[:, ::2] == code[:, ::2]),
+                   "support": jnp.sum((read[:, 1::2] == code[:, 1::2]) & (code[:, ::2] > 0))
+                   / jnp.maximum(jnp.sum(code[:, ::2] > 0), 1)}
             n, c = qs.candidates.shape[1:3]
             seq = jax.vmap(jax.vmap(jax.vmap(vqa._sequence, (None, None, None, 0, 0)), (None, 0, 0, 0, 0)),
                            (None, 0, 0, 0, 0))
@@ -109,9 +113,10 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
         dtab = np.asarray(senv.dictionary.table)
         oracle = np.asarray(r["oracle"])
         clear = (dtab[oracle, 0] == skills.K["pick"]) & (dtab[oracle, 1] == rows[:, 1])
-        print(f"[{split}] {scenes} scenes: code tokens read right {100 * r['token']:.1f}%, whole scenes "
+        print(f"[{split}] {scenes} scenes: code tokens read right {100 * r['token']:.1f}% (colour slots "
+              f"{100 * r['colour']:.1f}%, present blocks' supports {100 * r['support']:.1f}%), whole scenes "
               f"{100 * r['scene']:.1f}%", flush=True)
-        res = {"token": float(r["token"]), "scene": float(r["scene"])}
+        res = {k: float(r[k]) for k in ("token", "scene", "colour", "support")}
         for name in ("code", "pixels", "read code"):
             q = {f: round(100 * float(v), 1) for f, v in r[f"{name} vqa"].items()}
             first = np.asarray(r[f"{name} first"])
