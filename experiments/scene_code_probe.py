@@ -25,15 +25,6 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def _logits(m, visual, tokens, attention):
-    """The VLM's text logits with `visual` float[B, Q, D] in place of its visual tokens."""
-    text = m.lm.embed(tokens)
-    embeds = jnp.concatenate([visual.astype(text.dtype), text], 1)
-    mask = jnp.concatenate([jnp.ones(visual.shape[:2], bool), attention.astype(bool)], 1)
-    logits, _ = m.lm(inputs_embeds=embeds, attention_mask=mask)
-    return logits[:, visual.shape[1]:]
-
-
 def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int = 9, per_scene: int = 4,
          realign: int = 0, pool: int = 512) -> dict:
     from emac_jax.agents import policy as pol
@@ -42,6 +33,8 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
     from emac_jax.envs.tabletop import experts, skills, text
     from emac_jax.experiments import harness, pipeline
     from emac_jax.losses import sequence_logprobs
+    from emac_jax.nn.vlm import VLM
+    from emac_jax.train.stages import nearest_tokens
 
     del resume
     pipeline.compilation_cache()
@@ -71,8 +64,7 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
             s, qs, code, oracle = jax.vmap(one)(jax.random.split(key, scenes))
             table = jnp.asarray(p["lm"]["embed_tokens"]["embedding"])
             vis = model.apply({"params": p}, s.obs.image, method=lambda m, i: m.project(m.image_features(i)))
-            dist = jnp.sum(vis ** 2, -1)[..., None] - 2 * vis @ table.T + jnp.sum(table ** 2, -1)
-            read = jnp.argmin(dist, -1)
+            read = nearest_tokens(vis, table)
             inputs = {"code": table[code], "pixels": vis, "read code": table[read]}
             res = {"token": jnp.mean(read == code), "scene": jnp.mean(jnp.all(read == code, -1)),
                    # the colour slots (is the block there?) and the support slots of present blocks (where is it?)
@@ -93,8 +85,8 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
             at, aa, ar = jax.vmap(lambda o: jax.vmap(lambda a: agent_seq(o, a))(acts))(s.obs)
             for name, v in inputs.items():
                 def score(v1, t, a, r):
-                    lg = model.apply({"params": p}, jnp.broadcast_to(v1, (t.shape[0],) + v1.shape), t, a,
-                                     method=_logits)
+                    lg, _ = model.apply({"params": p}, jnp.broadcast_to(v1, (t.shape[0],) + v1.shape), t, a,
+                                        method=VLM.logits_from_visual)
                     return sequence_logprobs(lg, t, r & a)
 
                 lq = jax.vmap(score)(v, qt.reshape(scenes, n * c, -1), qa.reshape(scenes, n * c, -1),

@@ -32,6 +32,7 @@ from emac_jax.agents.corpus import VLM_KINDS, Corpus, skill_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
 from emac_jax.experiments import base_models
+from emac_jax.experiments.validate import check_scene_code
 from emac_jax.experiments.ahead import CompileAhead
 from emac_jax.nn import DecoderLM, get_preset, init_vlm
 from emac_jax.nn.config import VLMConfig
@@ -239,9 +240,7 @@ def scene_alignment(config, envs: Envs, models: Models, params, workdir):
     n = int(b.get("align_steps", 0))
     if not n:
         return params, {}
-    if not scene_prefix(config):
-        raise ValueError(f"config.stage_b.align_steps={n} aligns the visual tokens with the scene code that stage A's "
-                         "rows read: set --config.stage_a.scene_prefix=True (or align_steps=0).")
+    check_scene_code(config)  # (the code that stage A's rows read: stage_a.scene_prefix)
     from emac_jax.envs.tabletop import text
 
     q, width = models.vlm_config.qformer.num_queries, text.scene_code_len(envs.train.info)
@@ -413,9 +412,7 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir, *,
         extra_id = ["vqa fresh", scenes, per_scene]
     anchor, anchor_id = None, None
     if c.get("align_weight", 0.0):  # the scene-code alignment beside the cloning (else cloning undoes it)
-        if not scene_prefix(config):
-            raise ValueError(f"config.stage_c.align_weight={c.align_weight} keeps the visual tokens on the scene code: "
-                             "set --config.stage_a.scene_prefix=True (or align_weight=0).")
+        check_scene_code(config)
         draw, w = fresh_scenes(envs, c.align_batch, c.align_skills), float(c.align_weight)
         anchor = lambda p, key: w * stages.align_loss(models.vlm, p, *draw(key))[0]  # noqa: E731
         anchor_id = ["align fresh", w, c.align_batch, c.align_skills]

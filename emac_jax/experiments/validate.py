@@ -13,7 +13,7 @@ import math
 import os
 import pathlib
 
-__all__ = ["check_experiment", "check_workdir", "memory_estimate", "flat_items", "COUNTS", "LIMITS"]
+__all__ = ["check_experiment", "check_scene_code", "check_workdir", "memory_estimate", "flat_items", "COUNTS", "LIMITS"]
 
 # keys that count something (an int >= 1), wherever they appear
 COUNTS = ("steps", "batch_size", "num_envs", "num_steps", "rounds", "max_skill_steps", "max_steps", "num_objects",
@@ -87,7 +87,7 @@ def _check_objects(env) -> None:
                                       f"env.num_objects={n}")
 
 
-def _check_scene_code(config) -> None:
+def check_scene_code(config) -> None:
     """The scene-code keys (`pipeline.scene_prefix`) need `stage_a.scene_prefix`, a TAMP world and as many visual
     tokens as the code has tokens (checked where the models are built: `pipeline.scene_alignment`)."""
     a, b, c = (config.get(k, {}) for k in ("stage_a", "stage_b", "stage_c"))
@@ -125,7 +125,7 @@ def check_experiment(config) -> None:
         get_preset(model.vision, vit={"image_size": config.env.image_size})
     except ValueError as e:
         raise _bad("env.image_size", config.env.image_size, f"does not fit model.vision={model.vision!r} ({e})")
-    _check_scene_code(config)
+    check_scene_code(config)
     trainable = config.get("stage_c", {}).get("trainable")
     if trainable is not None and trainable not in TRAINABLE:
         raise _bad("stage_c.trainable", trainable, f"must be one of {', '.join(TRAINABLE)}")

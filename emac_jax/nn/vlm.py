@@ -68,15 +68,19 @@ class VLM(nn.Module):
 
         `logits[:, t]` predicts `tokens[:, t + 1]`; with a cache, the visual tokens and the text are written to it.
         """
+        return self.logits_from_visual(self.project(features), tokens, attention_mask, cache)
+
+    def logits_from_visual(self, visual, tokens, attention_mask=None, cache: KVCache | None = None):
+        """`logits_from_features` given the visual tokens `float[B, Q, lm.dim]` themselves (the projection's output,
+        or any vectors in the LM's embedding space, e.g. the embeddings of a scene code's tokens)."""
         fn = "VLM"
         b, t = checks.check_rank(fn, "tokens", tokens, 2, "int[B, T]")
         checks.check_integer(fn, "tokens", tokens, "int[B, T]")
-        if features.shape[0] != b:
-            raise ValueError(f"{fn}: image batch {features.shape[0]} != text batch {b} (`tokens`: int[B, T]).")
+        if visual.shape[0] != b:
+            raise ValueError(f"{fn}: image batch {visual.shape[0]} != text batch {b} (`tokens`: int[B, T]).")
         if attention_mask is None:
             attention_mask = jnp.ones((b, t), bool)
         checks.check_shape(fn, "attention_mask", attention_mask, (b, t), "bool[B, T]", "the shape of `tokens`")
-        visual = self.project(features)
         q = visual.shape[1]
         text = self.lm.embed(tokens)
         embeds = jnp.concatenate([visual.astype(text.dtype), text], axis=1)

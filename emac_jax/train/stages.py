@@ -49,7 +49,7 @@ from emac_jax.train.checkpoint import (CheckpointDamagedError, cache_key, config
 from emac_jax.train.loop import run
 
 __all__ = ["TrainState", "StageResult", "with_lm_params", "stage_b_config", "stage_c_config", "make_step",
-           "make_caption_step", "make_align_step", "align_loss", "make_bc_step", "run_stage", "build_stage_b",
+           "make_caption_step", "make_align_step", "align_loss", "nearest_tokens", "make_bc_step", "run_stage", "build_stage_b",
            "build_stage_c", "demo_logprob",
            "caption_loss", "params_fingerprint", "TRAINABLE"]
 
@@ -152,6 +152,13 @@ def _init(tx):
     return init
 
 
+def _apply(tx, state: TrainState, grads) -> TrainState:
+    """The state after one optimizer step on `grads`."""
+    updates, opt_state = tx.update(grads, state.opt_state, state.trainable)
+    return state.replace(step=state.step + 1, trainable=optax.apply_updates(state.trainable, updates),
+                         opt_state=opt_state)
+
+
 def make_step(model: VLM, tx, example_fn, anchor=None):
     """`init(params, trainable) -> (TrainState, frozen)` and `step(state, frozen, data, key) -> (state, metrics)`:
     token CE on the response tokens of `example_fn(data, key) -> SequenceExample` batch (with `weight` bool[B]),
@@ -172,14 +179,19 @@ def make_step(model: VLM, tx, example_fn, anchor=None):
             return ce + extra, extra
 
         (loss, extra), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
-        updates, opt_state = tx.update(grads, state.opt_state, state.trainable)
-        train = optax.apply_updates(state.trainable, updates)
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "tokens": jnp.sum(mask)}
         if anchor is not None:
             metrics["anchor"] = extra
-        return state.replace(step=state.step + 1, trainable=train, opt_state=opt_state), metrics
+        return _apply(tx, state, grads), metrics
 
     return init, step
+
+
+def nearest_tokens(vectors, table):
+    """int32[...]: the id of the row of `table` float[V, D] nearest (Euclidean) each of `vectors` float[..., D] (e.g.
+    the scene code the visual tokens are nearest)."""
+    dist = jnp.sum(vectors ** 2, -1)[..., None] - 2 * vectors @ table.T + jnp.sum(table ** 2, -1)
+    return jnp.argmin(dist, -1).astype(jnp.int32)
 
 
 def align_loss(model: VLM, params, image, code, valid=None):
@@ -196,8 +208,7 @@ def align_loss(model: VLM, params, image, code, valid=None):
     vis = vis.astype(jnp.float32)
     scale = jnp.mean(jnp.sum(table ** 2, -1))
     err = jnp.sum((vis - table[code]) ** 2, -1) / scale
-    dist = jnp.sum(vis ** 2, -1)[..., None] - 2 * vis @ table.T + jnp.sum(table ** 2, -1)
-    hit = (jnp.argmin(dist, -1) == code).astype(jnp.float32)
+    hit = (nearest_tokens(vis, table) == code).astype(jnp.float32)
     w = jnp.ones(code.shape[:1]) if valid is None else valid.astype(jnp.float32)
     n = jnp.maximum(jnp.sum(w) * code.shape[1], 1.0)
     return jnp.sum(err * w[:, None]) / n, jnp.sum(hit * w[:, None]) / n
@@ -216,10 +227,7 @@ def make_align_step(model: VLM, tx, draw):
             return align_loss(model, optim.combine(train, frozen), image, code, valid)
 
         (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
-        updates, opt_state = tx.update(grads, state.opt_state, state.trainable)
-        train = optax.apply_updates(state.trainable, updates)
-        metrics = {"loss": loss, "accuracy": acc, "grad_norm": optax.tree.norm(grads)}
-        return state.replace(step=state.step + 1, trainable=train, opt_state=opt_state), metrics
+        return _apply(tx, state, grads), {"loss": loss, "accuracy": acc, "grad_norm": optax.tree.norm(grads)}
 
     return init, step
 

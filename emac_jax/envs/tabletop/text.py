@@ -82,6 +82,12 @@ def _name_tokens(info: SceneInfo) -> np.ndarray:
     return np.array([[tok(o.colour), tok(o.kind)] for o in info.spec.objects], np.int32)
 
 
+def _region_tokens(pos: jax.Array) -> jax.Array:
+    """int32[N]: `left` / `centre` / `right`, the third of the table under each object (positions float[N, 3])."""
+    reg = jnp.clip(jnp.floor((pos[:, 0] + TABLE_X) / (2 * TABLE_X / 3)), 0, 2).astype(jnp.int32)
+    return jnp.asarray([tok("left"), tok("centre"), tok("right")])[reg]
+
+
 def describe(data: mjx.Data, info: SceneInfo, length: int = TEXT_LEN) -> tuple[jax.Array, jax.Array]:
     """The text observation of the physics state: (tokens int32[length], count int32[])."""
     n = info.num_objects
@@ -98,8 +104,7 @@ def describe(data: mjx.Data, info: SceneInfo, length: int = TEXT_LEN) -> tuple[j
     cont = containment(data, info)
     under = jnp.argmax(on, -1)
     on_obj = jnp.any(on, -1)
-    reg = jnp.clip(jnp.floor((pos[:, 0] + TABLE_X) / (2 * TABLE_X / 3)), 0, 2).astype(jnp.int32)
-    reg_tok = jnp.asarray([tok("left"), tok("centre"), tok("right")])[reg]
+    reg_tok = _region_tokens(pos)
     T = lambda w: jnp.int32(tok(w))  # noqa: E731
     slots, masks = [], []
     for i in range(n):
@@ -160,8 +165,7 @@ def scene_code(data: mjx.Data, info: SceneInfo) -> jax.Array:
 
     cont = containment(data, info)
     n = info.num_objects
-    reg = jnp.clip(jnp.floor((pos[:, 0] + TABLE_X) / (2 * TABLE_X / 3)), 0, 2).astype(jnp.int32)
-    reg_tok = jnp.asarray([tok("left"), tok("centre"), tok("right")])[reg]
+    reg_tok = _region_tokens(pos)
     in_grip = held == jnp.arange(n)
     where = jnp.select([in_grip, cont[:, 0], cont[:, 1], jnp.any(on, -1)],
                        [jnp.int32(tok("gripper")), jnp.int32(tok("bowl")), jnp.int32(tok("drawer")),
