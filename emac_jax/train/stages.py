@@ -49,9 +49,8 @@ from emac_jax.train.checkpoint import (CheckpointDamagedError, cache_key, config
 from emac_jax.train.loop import run
 
 __all__ = ["TrainState", "StageResult", "with_lm_params", "stage_b_config", "stage_c_config", "make_step",
-           "make_caption_step", "make_align_step", "align_loss", "nearest_tokens", "make_bc_step", "run_stage", "build_stage_b",
-           "build_stage_c", "demo_logprob",
-           "caption_loss", "params_fingerprint", "TRAINABLE"]
+           "make_caption_step", "make_align_step", "align_loss", "nearest_tokens", "make_bc_step", "run_stage",
+           "build_stage_b", "build_stage_c", "demo_logprob", "caption_loss", "params_fingerprint", "TRAINABLE"]
 
 log = logging.getLogger(__name__)
 
