@@ -58,7 +58,10 @@ CLI = [
     (T, "--config.stage_c.align_weight=-1", r"config.stage_c.align_weight=-1.0: must be a finite number >= 0"),
     (T, "--config.stage_a.step=1", r"--config.stage_a.step names no key of the config; did you mean "
                                    r"--config.stage_a.steps"),
+    (T, "--config.stage_a.init_from=/no/such/base", r"config.stage_a.init_from='/no/such/base': must be a folder "
+                                                    r"of <world>/ base-model folders"),
     # stage B
+    (T, "--config.stage_b.align_fresh=-4", r"config.stage_b.align_fresh=-4: must be an int >= 0"),
     (T, "--config.stage_b.batch_size=0", r"config.stage_b.batch_size=0: must be an int >= 1"),
     (T, "--config.stage_b.learning_rate=inf", r"config.stage_b.learning_rate=inf: must be a finite number > 0"),
     (T, "--config.stage_b.vqa_steps=-1", r"config.stage_b.vqa_steps=-1: must be an int >= 0"),

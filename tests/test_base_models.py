@@ -56,6 +56,22 @@ def test_written_base_models_load_back_as_their_bf16_rounding(tiny, written):
     assert 2 * n < card["bytes"] < 2.2 * n + 20_000
 
 
+def test_stage_a_reads_its_lm_from_a_written_base(tiny, written, tmp_path):
+    """`stage_a.init_from`: stage A's LM is the base's expert (bf16 on disk), the VLM's too; no corpus is built."""
+    c, envs, models, expert, _ = tiny
+    root, _ = written
+    c = c.copy_and_resolve_references()
+    c.stage_a.init_from = str(root)
+    e, vlm_lm, m = pipeline.build_lms(c, envs, models, tmp_path / "run")
+    assert vlm_lm is e and m["stage_a_from"] == str(root)
+    for a, b in zip(jax.tree.leaves(base_models.bf16_round(expert)), jax.tree.leaves(e)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not (tmp_path / "run").exists()  # (nothing trained, nothing cached)
+    c.stage_a.vlm_steps = 5
+    with pytest.raises(ValueError, match=r"stage_a.init_from=.* needs stage_a.vlm_steps=0"):
+        pipeline.build_lms(c, envs, models, tmp_path / "run")
+
+
 def test_a_damaged_file_is_refused_naming_it(tiny, written):
     c, envs, models, *_ = tiny
     root, _ = written

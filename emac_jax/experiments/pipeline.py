@@ -181,6 +181,14 @@ def build_lms(config, envs: Envs, models: Models, workdir, **kw) -> tuple[Any, A
     if base_models.base_of(config) == "shipped":
         expert, card = base_models.load_shipped(config, envs, models, parts=("expert",))
         return expert, None, {"base": "shipped", "base_commit": card.get("commit")}
+    src = config.stage_a.get("init_from", "")
+    if src:  # stage A's LM from a base-model folder (its card checked): stages B and C train over it
+        if vlm_lm_steps(config) or expert_rows(config) != "all":
+            raise ValueError(f"config.stage_a.init_from={src!r} reads one LM (the expert's, also the VLM's): it needs "
+                             "stage_a.vlm_steps=0 and stage_a.expert_rows='all'.")
+        expert, card = base_models.load_shipped(config, envs, models, root=pathlib.Path(src), parts=("expert",))
+        return expert, expert, {"stage_a_from": str(src), "stage_a_commit": card.get("commit"),
+                                "corpus_rows": card.get("data", {}).get("stage_a_corpus_rows")}
     lm, metrics = build_stage_a(config, envs, models, workdir, **kw)
     vlm_lm = lm
     vlm_steps = vlm_lm_steps(config)
@@ -235,7 +243,8 @@ def scene_alignment(config, envs: Envs, models: Models, params, workdir):
     write each visual token as the frozen LM's embedding of its scene-code token (`stages.align_loss`), on
     `stage_b.align_batch` scenes per step (`fresh_scenes`, each after 0 to `stage_b.align_skills` random skills): new
     ones in every step, or (`stage_b.align_pool` = N > 0) drawn from a pool of N made once (a skill's physics in every
-    step costs more than the step); `params` unchanged when off."""
+    step costs more than the step), with `stage_b.align_fresh` new reset scenes beside them in every step (cheap: no
+    skill; a pool alone is fit and read worse on new scenes, results/pretrain.md); `params` unchanged when off."""
     b = config.stage_b
     n = int(b.get("align_steps", 0))
     if not n:
@@ -249,16 +258,22 @@ def scene_alignment(config, envs: Envs, models: Models, params, workdir):
                          f"is {width} tokens wide (2 per object, env.num_objects={envs.train.info.num_objects}); "
                          "they must match.")
     batch, pool = int(b.get("align_batch", b.batch_size)), int(b.get("align_pool", 0))
-    skills = int(b.get("align_skills", 2))
+    skills, n_fresh = int(b.get("align_skills", 2)), int(b.get("align_fresh", 0))
     if pool:  # a fixed pool of scenes, drawn in chunks of at most 1,024 (one compile), sampled by every step
         size = min(1024, pool)
         fn = jax.jit(fresh_scenes(envs, size, skills))
         chunks = [fn(jax.random.fold_in(jax.random.key(config.seed + 23), i)) for i in range(-(-pool // size))]
         data = jax.tree.map(lambda *x: jnp.concatenate(x)[:pool], *chunks)
 
+        extra = fresh_scenes(envs, n_fresh, 0) if n_fresh else None
+
         def draw_fn(d, key):
-            idx = jax.random.randint(key, (batch,), 0, pool)
-            return jax.tree.map(lambda x: x[idx], d)
+            k_idx, k_new = jax.random.split(key) if extra is not None else (key, None)
+            idx = jax.random.randint(k_idx, (batch,), 0, pool)
+            drawn = jax.tree.map(lambda x: x[idx], d)
+            if extra is None:
+                return drawn
+            return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), drawn, extra(k_new))
     else:
         data, fresh = None, fresh_scenes(envs, batch, skills)
         draw_fn = lambda _, key: fresh(key)  # noqa: E731
@@ -268,7 +283,8 @@ def scene_alignment(config, envs: Envs, models: Models, params, workdir):
                                 learning_rate=b.learning_rate, warmup_steps=max(1, n // 10), seed=config.seed,
                                 ckpt_every=max(100, n // 10), log_every=max(10, n // 100))
     parts = {"model": config_to_dict(models.vlm_config), "env": config_to_dict(envs.train.fingerprint()),
-             "params": stages.params_fingerprint(params), "pool": pool, "skills": skills}
+             "params": stages.params_fingerprint(params), "pool": pool, "skills": skills,
+             **({"fresh": n_fresh} if pool and n_fresh else {})}
     out, metrics, _, _ = stages.run_stage("stage_b_align", cfg, parts, init_fn, step_fn, params, data,
                                           pathlib.Path(workdir) / "stages", True)
     return out, metrics
@@ -289,7 +305,7 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
     agent = agent_rows_spec(config, envs)
     # the corpus does not depend on which of its rows the expert trains on (expert_rows) nor on the VLM's LM
     # (vlm_steps): one corpus for every LM
-    a_key = {k: v for k, v in config_to_dict(a).items() if k not in ("expert_rows", "vlm_steps")}
+    a_key = {k: v for k, v in config_to_dict(a).items() if k not in ("expert_rows", "vlm_steps", "init_from")}
     key = cache_key({"env": config_to_dict(config.env), "stage_a": a_key, "seed": config.seed,
                      "espec": config_to_dict(envs.espec.prompt_shapes()),
                      **({} if agent is None else {"agent": config_to_dict(agent)}),

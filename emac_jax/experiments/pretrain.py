@@ -151,6 +151,10 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
                     "pi_ref_episodes_per_family": config.eval.num_envs * config.eval.rounds // max(1, len(names)),
                     "vqa_questions": config.eval.vqa_scenes * config.eval.vqa_per_scene},
     }
+    if a.get("init_from", ""):  # stage A's LM came from another base: its data and steps are that card's
+        src = base_models.read_card(world, pathlib.Path(a.init_from)) or {}
+        card["data"].update({k: v for k, v in src.get("data", {}).items() if k.startswith("stage_a")})
+        card["steps"]["stage_a"] = src.get("steps", {}).get("stage_a")
     out = pathlib.Path(config.out) if config.out else pathlib.Path(workdir) / "base"
     # written before the scoring (its card's metrics null), so that a call stopped while scoring keeps the weights
     base_models.write_base(out, config, envs, models, expert, pi_ref, card=card)

@@ -21,7 +21,7 @@ COUNTS = ("steps", "batch_size", "num_envs", "num_steps", "rounds", "max_skill_s
 # ints >= 0 (the VQA sizes: 0 where a world has no questions)
 NON_NEGATIVE = ("warmup_steps", "seed", "travel", "descend", "grip", "lift", "settle", "vqa_scenes", "vqa_per_scene",
                 "vqa_steps", "vqa_batch_size", "vqa_replay", "vlm_steps", "vqa_rows", "align_steps", "align_pool",
-                "align_skills")
+                "align_skills", "align_fresh")
 WEIGHTS = ("align_weight",)  # finite >= 0
 RATES = ("stack_prob", "epsilon")  # in [0, 1]
 LEARNING_RATES = ("learning_rate", "replan_temperature")  # finite > 0
@@ -116,6 +116,10 @@ def check_experiment(config) -> None:
     if init_from and not (pathlib.Path(init_from) / "config.json").is_file():
         raise _bad("stage_b.init_from", init_from, "must be a folder that hub.save_params wrote (config.json + "
                                                    "model.safetensors), or \"\" to run stage B")
+    a_from = config.get("stage_a", {}).get("init_from", "")
+    if a_from and not any(pathlib.Path(a_from).glob("*/card.json")):
+        raise _bad("stage_a.init_from", a_from, "must be a folder of <world>/ base-model folders (each with "
+                                                "card.json, as pretrain's --config.out writes), or \"\" to run stage A")
     model = config.get("model", {})
     if model.get("vision") not in PRESETS:
         raise _bad("model.vision", model.get("vision"), f"must be one of {', '.join(PRESETS)}")

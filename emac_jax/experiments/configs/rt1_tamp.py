@@ -80,7 +80,11 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.stage_a = ml_collections.ConfigDict(dict(num_envs=256 if big else 32, num_steps=6, epsilon=0.3,
                                                steps=2000 if big else 200, batch_size=64 if big else 16,
                                                learning_rate=2e-3, warmup_steps=20, agent_rows=True,
-                                               expert_rows="all", vlm_steps=0, scene_prefix=False, vqa_rows=0))
+                                               expert_rows="all", vlm_steps=0, scene_prefix=False, vqa_rows=0,
+                                               # a folder of <world>/ base-model folders (pretrain's --config.out
+                                               # parent): stage A's LM read from its expert in place of training
+                                               # ("": stage A runs; pipeline.build_lms)
+                                               init_from=""))
     # Stage B: alignment (captions) + embodied-VQA question-answer pairs, the vision side trains.
     # (stages B, C and the in-distribution evaluation share one compiled rollout: keep num_envs and num_steps equal)
     # vqa_fresh: every VQA step draws vqa_batch_size / vqa_per_scene new scenes inside the step (no pool to
@@ -94,10 +98,11 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                vqa_steps=20000 if big else 60,
                                                # scene-code alignment (with stage_a.scene_prefix): steps of
                                                # align_batch scenes after 0..align_skills random skills, new
-                                               # ones or from a pool of align_pool made once
+                                               # ones or from a pool of align_pool made once, with align_fresh
+                                               # new reset scenes beside the pool's in every step
                                                # (pipeline.scene_alignment; 0: none)
                                                align_steps=0, align_batch=64 if big else 16, align_pool=0,
-                                               align_skills=2,
+                                               align_skills=2, align_fresh=0,
                                                # a folder of hub.save_params: the whole VLM (its LM too) read from
                                                # there in place of stage B ("": stage B runs)
                                                init_from=""))
