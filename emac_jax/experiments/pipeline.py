@@ -394,8 +394,9 @@ def vqa_tuning(config, envs: Envs, models: Models, params, workdir):
 def build_vision(config, envs: Envs, models: Models, lm_params, workdir, *,
                  after_b: Callable[[Any], None] | None = None) -> tuple[Any, dict]:
     """Stage B (captions, then VQA pairs) and stage C (behaviour cloning): pi_ref, with the stage-A LM inside.
-    `config.stage_b.init_from` (a folder of `hub.save_params`, e.g. `experiments/vqa_probe.py --save`): the whole
-    VLM, its LM included, read from there (checked leaf by leaf against this config's VLM) in place of stage B.
+    `config.stage_b.init_from` (a folder of `hub.save_params`, e.g. `experiments/vqa_probe.py --save`, or a base's
+    `vlm/`): the whole VLM, its LM included, read from there (checked leaf by leaf against this config's VLM) in place
+    of stage B's captions and VQA; its scene-code alignment (`stage_b.align_steps`) still runs over it.
     `config.base="shipped"`: the world's shipped pi_ref (`base_models.load_shipped`) in place of stages B and C.
     `after_b(params)`: called with the VLM between stages B and C (e.g. to score what stage C keeps of its VQA)."""
     if base_models.base_of(config) == "shipped":
@@ -409,7 +410,9 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir, *,
     if b.get("init_from", ""):  # a trained VLM (vision side, projection and its LM) in place of stage B
         from emac_jax.hub import load_params
 
-        params, sb_metrics, vqa_metrics = load_params(b.init_from, params), {}, {}
+        params, vqa_metrics = load_params(b.init_from, params), {}
+        params, align_metrics = scene_alignment(config, envs, models, params, workdir)  # (further, when asked)
+        sb_metrics = {f"align_{k}": v for k, v in align_metrics.items()}
     else:
         models.ahead.wait(rollout_job(b.num_envs, b.num_steps))
         sb = stages.build_stage_b(envs.train, models.vlm, params, envs.spec,

@@ -104,7 +104,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                align_steps=0, align_batch=64 if big else 16, align_pool=0,
                                                align_skills=2, align_fresh=0,
                                                # a folder of hub.save_params: the whole VLM (its LM too) read from
-                                               # there in place of stage B ("": stage B runs)
+                                               # there in place of stage B's captions and VQA ("": stage B runs)
                                                init_from=""))
     # Stage C: behaviour cloning on expert demonstrations (pi_ref).
     c.stage_c = ml_collections.ConfigDict(dict(steps=1000 if big else 100, batch_size=64 if big else 16,
