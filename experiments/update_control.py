@@ -8,7 +8,8 @@ losing what pi_ref already did right?
 
 pi_ref (the run's stage C) acts greedily in `--states` fresh TAMP scenes for an episode each; every live step is a
 state, labelled by the privileged scripted expert (the oracle). The steps of the first half of the scenes are the
-fixed training batch (pairs: chosen = the oracle's command, rejected = pi_ref's own); the other half are held out.
+fixed training batch (pairs: chosen = the oracle's command, rejected = pi_ref's own; `--pairs failed`: only the
+states of the episodes pi_ref lost, as `--config.emac.pairs=failed`); the other half are held out.
 Each setting of the update (`train.emac.make_policy_update`, the function the EMAC+ step runs on each minibatch:
 DPO or CE, the NLL mix, stage C's demonstrations replayed, the trust region) takes `--updates` minibatch updates
 on the training batch, then pi_theta decodes greedily on every state again. Printed per setting: on the training
@@ -76,7 +77,7 @@ def states_of(traj):
 
 
 def main(config, workdir, resume: bool = False, *, states: int = 32, updates: int = 64, batch_size: int = 16,
-         seed: int = 5, fit_only: int = 0, settings: str = "") -> dict:
+         seed: int = 5, fit_only: int = 0, settings: str = "", pairs: str = "all") -> dict:
     from emac_jax.agents import policy as pol
     from emac_jax.experiments import evaluation, harness, members, pipeline
     from emac_jax.experiments.configs.rt1_tamp import PLAIN
@@ -88,9 +89,11 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     pipeline.compilation_cache()
     envs, models, _, pi_ref = harness.build_pipeline(config, workdir)
     steps = config.env.max_skill_steps
-    traj = ro.rollout(envs.train, models.vlm, envs.spec, pi_ref, jax.random.key(seed),
-                      jnp.int32(ro.MODES["policy"]), num_envs=states, num_steps=steps).flat()
+    full = ro.rollout(envs.train, models.vlm, envs.spec, pi_ref, jax.random.key(seed),
+                      jnp.int32(ro.MODES["policy"]), num_envs=states, num_steps=steps)
+    traj = full.flat()
     scene = np.repeat(np.arange(states), steps)[np.asarray(traj.live)]
+    won = np.asarray(full.won)[scene]  # (each state's episode: won by pi_ref)
     data = states_of(traj)
     train, held = scene < states // 2, scene >= states // 2
     ct, cl = envs.train.command_table()
@@ -116,11 +119,16 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
             data.obs, data.history, data.history_len)
 
     assert np.array_equal(np.asarray(greedy(pi_ref)), old), "greedy decoding of pi_ref is not the rollout's"
-    idx_train = np.flatnonzero(train)
+    if pairs not in ("all", "failed"):
+        raise ValueError(f"update_control: --pairs={pairs!r} must be 'all' or 'failed'.")
+    idx_train = np.flatnonzero(train & (~won if pairs == "failed" else True))
     right_held = held & (old == oracle)
+    lost_held = held & ~won
     print(f"{int(train.sum())} training states, {int(held.sum())} held out; pi_ref agrees with the oracle on "
-          f"{100 * np.mean(old[train] == oracle[train]):.1f}% / {100 * np.mean(old[held] == oracle[held]):.1f}%",
-          flush=True)
+          f"{100 * np.mean(old[train] == oracle[train]):.1f}% / {100 * np.mean(old[held] == oracle[held]):.1f}%; "
+          f"pi_ref won {100 * np.mean(np.asarray(full.won)):.1f}% of the scenes, and "
+          f"{100 * np.mean(won[train & (old != oracle)]):.1f}% of the training states where it differs from the "
+          f"oracle are in won episodes; the update trains on {idx_train.size} states (--pairs={pairs})", flush=True)
     rows = {}
     for name, over, part in chosen:
         t0 = time.perf_counter()
@@ -161,13 +169,16 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
             "held/oracle": float(100 * np.mean(new[held] == oracle[held])),
             "held/kept right": float(100 * np.mean(new[right_held] == oracle[right_held])) if right_held.any()
             else float("nan"),
+            "held/oracle, lost episodes": float(100 * np.mean(new[lost_held] == oracle[lost_held])),
             "movement": float(np.asarray(moves)[-1]),
             "vqa id": vqa_id(vs.params),
         }
         print(f"{name}: " + ", ".join(f"{k} {v:.3g}" for k, v in rows[name].items() if k != "trainable")
               + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
     start = {"train/oracle": float(100 * np.mean(old[train] == oracle[train])),
-             "held/oracle": float(100 * np.mean(old[held] == oracle[held])), "vqa id": vqa_id(pi_ref)}
+             "held/oracle": float(100 * np.mean(old[held] == oracle[held])),
+             "held/oracle, lost episodes": float(100 * np.mean(old[lost_held] == oracle[lost_held])),
+             "vqa id": vqa_id(pi_ref)}
     cols = [k for k in next(iter(rows.values())) if k != "trainable"]
     lines = ["| setting | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols),
              "| pi_ref (start) | " + " | ".join(f"{start[c]:.1f}" if c in start else "-" for c in cols) + " |"]
@@ -202,7 +213,9 @@ def cli(argv=None) -> dict:
                           "updates": (64, "minibatch updates per setting"),
                           "batch_size": (16, "pairs per minibatch"), "seed": (5, "the scenes' key"),
                           "fit_only": (0, "1: only plain CE, with each trainable part (can the batch be fit at all?)"),
-                          "settings": ("", "comma-separated indices of the settings to run ('': all)")},
+                          "settings": ("", "comma-separated indices of the settings to run ('': all)"),
+                          "pairs": ("all", "the training states: 'all', or only those of episodes pi_ref lost "
+                                           "('failed', EMMA's; as --config.emac.pairs)")},
                    runs=False)
 
 
