@@ -86,6 +86,8 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
 
     del resume
     chosen = pick_settings(settings, fit_only)
+    if pairs not in ("all", "failed"):
+        raise ValueError(f"update_control: --pairs={pairs!r} must be 'all' or 'failed'.")
     pipeline.compilation_cache()
     envs, models, _, pi_ref = harness.build_pipeline(config, workdir)
     steps = config.env.max_skill_steps
@@ -100,7 +102,7 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     spec = envs.spec
     star_len = data.expert_len
     said_len = jax.vmap(pol.tokens_length)(data.action_tokens)
-    pairs = jax.vmap(lambda o, h, hl, c, cn, r, rn: pol.preference_example(spec, o, h, hl, c, cn, r, rn))(
+    prefs = jax.vmap(lambda o, h, hl, c, cn, r, rn: pol.preference_example(spec, o, h, hl, c, cn, r, rn))(
         data.obs, data.history, data.history_len, data.expert_tokens, star_len, data.action_tokens, said_len)
     oracle, old = np.asarray(data.expert_action), np.asarray(data.action)
     demos = pipeline.stage_c_demos(config, envs, models, pi_ref)
@@ -119,8 +121,6 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
             data.obs, data.history, data.history_len)
 
     assert np.array_equal(np.asarray(greedy(pi_ref)), old), "greedy decoding of pi_ref is not the rollout's"
-    if pairs not in ("all", "failed"):
-        raise ValueError(f"update_control: --pairs={pairs!r} must be 'all' or 'failed'.")
     idx_train = np.flatnonzero(train & (~won if pairs == "failed" else True))
     right_held = held & (old == oracle)
     lost_held = held & ~won
@@ -146,7 +146,7 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
             def body(vs, k):
                 k1, k2 = jax.random.split(k)
                 rows_ = jax.random.choice(k1, jnp.asarray(idx_train), (batch_size,))
-                batch = jax.tree.map(lambda x: x[rows_], pairs)
+                batch = jax.tree.map(lambda x: x[rows_], prefs)
                 anchor = anchor_ok = None
                 if cfg.demo_batch:
                     d = jax.random.randint(k2, (cfg.demo_batch,), 0, pool[1].shape[0])
