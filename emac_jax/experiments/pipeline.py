@@ -265,15 +265,16 @@ def scene_alignment(config, envs: Envs, models: Models, params, workdir):
         chunks = [fn(jax.random.fold_in(jax.random.key(config.seed + 23), i)) for i in range(-(-pool // size))]
         data = jax.tree.map(lambda *x: jnp.concatenate(x)[:pool], *chunks)
 
-        extra = fresh_scenes(envs, n_fresh, 0) if n_fresh else None
-
         def draw_fn(d, key):
-            k_idx, k_new = jax.random.split(key) if extra is not None else (key, None)
-            idx = jax.random.randint(k_idx, (batch,), 0, pool)
-            drawn = jax.tree.map(lambda x: x[idx], d)
-            if extra is None:
-                return drawn
-            return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), drawn, extra(k_new))
+            idx = jax.random.randint(key, (batch,), 0, pool)
+            return jax.tree.map(lambda x: x[idx], d)
+
+        if n_fresh:  # new reset scenes beside the pool's
+            pooled, extra = draw_fn, fresh_scenes(envs, n_fresh, 0)
+
+            def draw_fn(d, key):
+                k_idx, k_new = jax.random.split(key)
+                return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), pooled(d, k_idx), extra(k_new))
     else:
         data, fresh = None, fresh_scenes(envs, batch, skills)
         draw_fn = lambda _, key: fresh(key)  # noqa: E731
@@ -407,21 +408,21 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir, *,
     params = stages.with_lm_params(params, lm_params)
     b, c = config.stage_b, config.stage_c
     root = pathlib.Path(workdir) / "stages"
-    if b.get("init_from", ""):  # a trained VLM (vision side, projection and its LM) in place of stage B
+    loaded = bool(b.get("init_from", ""))
+    if loaded:  # a trained VLM (vision side, projection and its LM) in place of stage B's captions and VQA
         from emac_jax.hub import load_params
 
-        params, vqa_metrics = load_params(b.init_from, params), {}
-        params, align_metrics = scene_alignment(config, envs, models, params, workdir)  # (further, when asked)
-        sb_metrics = {f"align_{k}": v for k, v in align_metrics.items()}
+        params, sb_metrics = load_params(b.init_from, params), {}
     else:
         models.ahead.wait(rollout_job(b.num_envs, b.num_steps))
         sb = stages.build_stage_b(envs.train, models.vlm, params, envs.spec,
                                   stages.stage_b_config(steps=b.steps, batch_size=b.batch_size, num_envs=b.num_envs,
                                                         num_steps=b.num_steps, learning_rate=b.learning_rate,
                                                         warmup_steps=b.steps // 10, seed=config.seed), root)
-        params, align_metrics = scene_alignment(config, envs, models, sb.params, workdir)
-        params, vqa_metrics = vqa_tuning(config, envs, models, params, workdir)
-        sb_metrics = {**sb.metrics, **{f"align_{k}": v for k, v in align_metrics.items()}}
+        params, sb_metrics = sb.params, sb.metrics
+    params, align_metrics = scene_alignment(config, envs, models, params, workdir)
+    params, vqa_metrics = (params, {}) if loaded else vqa_tuning(config, envs, models, params, workdir)
+    sb_metrics = {**sb_metrics, **{f"align_{k}": v for k, v in align_metrics.items()}}
     if after_b is not None:
         after_b(params)
     models.ahead.wait(rollout_job(c.num_envs, c.num_steps))
