@@ -67,6 +67,9 @@ SETTINGS = (
     ("dpo lr 1e-3 + nll 1, q-former top block trainable", dict(learning_rate=1e-3, nll_weight=1.0), "qformer_top"),
     ("dpo lr 1e-3 + nll 1 + demos & vqa, q-former top block trainable",
      dict(learning_rate=1e-3, nll_weight=1.0, demo_batch=16, vqa_replay=VQA_REPLAY), "qformer_top"),
+    ("ce lr 3e-4", dict(loss="ce", learning_rate=3e-4), "projection"),
+    ("ce lr 1e-4", dict(loss="ce", learning_rate=1e-4), "projection"),
+    ("ce lr 3e-5", dict(loss="ce", learning_rate=3e-5), "projection"),
 )
 
 
@@ -129,6 +132,10 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
           f"pi_ref won {100 * np.mean(np.asarray(full.won)):.1f}% of the scenes, and "
           f"{100 * np.mean(won[train & (old != oracle)]):.1f}% of the training states where it differs from the "
           f"oracle are in won episodes; the update trains on {idx_train.size} states (--pairs={pairs})", flush=True)
+    table = np.asarray(envs.train.dictionary.table)
+    kinds = disagreements(table, old, oracle)
+    print("where pi_ref differs from the oracle (% of those states): "
+          + ", ".join(f"{k} {v:.1f}" for k, v in kinds.items()), flush=True)
     rows = {}
     for name, over, part in chosen:
         t0 = time.perf_counter()
@@ -152,11 +159,11 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
                     d = jax.random.randint(k2, (cfg.demo_batch,), 0, pool[1].shape[0])
                     anchor, anchor_ok = jax.tree.map(lambda x: x[d], pool[0]), pool[1][d]
                 vs, m = update(vs, (batch, anchor), (jnp.ones((batch_size,), bool), anchor_ok), hp)
-                return vs, m["movement"]
+                return vs, (m["movement"], m["loss"])
 
             return jax.lax.scan(body, vs, jax.random.split(key, updates))
 
-        vs, moves = run(init(pi_ref), jax.random.key(seed + 1))
+        vs, (moves, losses) = run(init(pi_ref), jax.random.key(seed + 1))
         rows_out = {"trainable": part}
         new = np.asarray(greedy(vs.params))
         tr = lambda m: float(100 * np.mean(m[train]))  # noqa: E731
@@ -166,11 +173,17 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
             "train/oracle": tr(new == oracle),
             "train/old (where it differed)": float(100 * np.mean(new[differ] == old[differ])) if differ.any() else 0.0,
             "train/third": tr((new != oracle) & (new != old)),
+            "train/no command": tr(new < 0),  # (of the third: what it said is no command of the dictionary)
+            # (of the third: the oracle's skill on its block, another table region or destination)
+            "train/other place": tr((new != oracle) & (new != old) & same_place(table, new, oracle)),
             "held/oracle": float(100 * np.mean(new[held] == oracle[held])),
             "held/kept right": float(100 * np.mean(new[right_held] == oracle[right_held])) if right_held.any()
             else float("nan"),
             "held/oracle, lost episodes": float(100 * np.mean(new[lost_held] == oracle[lost_held])),
             "movement": float(np.asarray(moves)[-1]),
+            # the update's loss: the mean of its first and of its last tenth of updates
+            "loss first": float(np.mean(np.asarray(losses)[: max(updates // 10, 1)])),
+            "loss last": float(np.mean(np.asarray(losses)[-max(updates // 10, 1):])),
             "vqa id": vqa_id(vs.params),
         }
         print(f"{name}: " + ", ".join(f"{k} {v:.3g}" for k, v in rows[name].items() if k != "trainable")
@@ -185,6 +198,32 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     lines += [f"| {name} | " + " | ".join(f"{r[c]:.3g}" for c in cols) + " |" for name, r in rows.items()]
     print("\n" + "\n".join(lines), flush=True)
     return {"start": start, "settings": rows, "train_states": int(train.sum()), "held_states": int(held.sum())}
+
+
+def same_place(table: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """bool[N]: commands `a` and `b` (dictionary ids, -1 none) differ and are the same skill on the same block, with
+    another second argument (a table region, a destination)."""
+    ra, rb = table[np.maximum(a, 0)], table[np.maximum(b, 0)]
+    return (a >= 0) & (b >= 0) & (a != b) & (ra[:, 0] == rb[:, 0]) & (ra[:, 1] == rb[:, 1])
+
+
+def disagreements(table: np.ndarray, old: np.ndarray, oracle: np.ndarray) -> dict:
+    """What pi_ref's command is where it differs from the oracle's, in % of those states: the same skill on the same
+    block with another second argument (a table region or destination: often as good, the oracle's choice among
+    equals), a pick of another block, another skill, or no command. `table`: the dictionary's int32[A, 3] rows
+    (kind, a, b)."""
+    from emac_jax.envs.tabletop import skills
+
+    d = old != oracle
+    if not d.any():
+        return {}
+    o, a = table[oracle[d]], table[np.maximum(old[d], 0)]
+    none = old[d] < 0
+    same = same_place(table, old[d], oracle[d])
+    pick = ~none & ~same & (o[:, 0] == skills.K["pick"]) & (a[:, 0] == skills.K["pick"])
+    other = ~none & ~same & ~pick
+    return {"same skill and block, other place": 100 * same.mean(), "another block picked": 100 * pick.mean(),
+            "another skill": 100 * other.mean(), "no command": 100 * none.mean()}
 
 
 def pick_settings(settings: str, fit_only: int = 0) -> list:

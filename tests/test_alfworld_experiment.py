@@ -218,8 +218,11 @@ def test_alfworld_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
         seen["sets"] = {k: alfworld.task_types(g) for k, g in games.evals.items()}
         res = [{f"{k}/{col}": (10.0 if p == "pi_ref" else float(p)) for k in games.evals for col in alfworld.COLUMNS}
                for p in ps]
-        for r in res:
+        for r, p in zip(res, ps):
             r.update({f"{k}/{col}/steps": 30.0 for k in games.evals for col in alfworld.COLUMNS})
+            # each game's outcome (6 per set), for the paired difference: pi_ref wins 1, every other agent 4
+            r.update({f"{k}/avg/won": [0, 0, 0, 0, 0, 1] if p == "pi_ref" else [1, 1, 1, 0, 0, 1]
+                      for k in games.evals})
         return res, {"Pick": (np.zeros((3, 64, 64, 3), np.uint8), np.array([True, True, False]))}
 
     def text_expert_trials(c, envs, models, lm, games, *, trials, text_noise=None, lora_steps=0, lora_lr=0.0,
@@ -252,6 +255,12 @@ def test_alfworld_main_glue_with_a_stubbed_pipeline(tmp_path, monkeypatch):
     assert "| text-only expert M_l (stage A) (ours) | 5.0 |" in table
     assert "| BC-only VLM (pi_ref) (ours) | 10.0 |" in table
     assert "generated games" in table and f"ours here are on {split}" in table or split == "valid_unseen"
+    # the paired difference to the BC-only VLM, game by game, for every VLM row (not the text-only expert)
+    diff = data["difference_to_pi_ref"]
+    assert set(diff) == {"EMAC+", "EMAC+ w/ CE loss", "EMAC+ w/o LLM re-planning"}
+    m, lo, hi, n = diff["EMAC+"][f"{split}/avg"]
+    assert (m, n) == (50.0, 6) and lo <= m <= hi
+    assert "| EMAC+ | **+50.0 [" in table and "minus the BC-only VLM's, paired" in table
     # the robustness figure: the EMAC+ row's seed 0 and pi_ref under visual noise, the text expert under token
     # noise, at every rate, on the split's games only; the expert curve: 3 trials with the EMAC+ row's LoRA steps
     rates = cfg.eval.noise_rates

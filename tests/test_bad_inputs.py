@@ -62,6 +62,8 @@ CLI = [
                                                     r"of <world>/ base-model folders"),
     # stage B
     (T, "--config.stage_b.align_fresh=-4", r"config.stage_b.align_fresh=-4: must be an int >= 0"),
+    (T, "--config.stage_b.align_fresh=8", r"config.stage_b.align_fresh=8: adds fresh scenes beside a pool's: set "
+                                          r"--config.stage_b.align_pool"),
     (T, "--config.stage_b.batch_size=0", r"config.stage_b.batch_size=0: must be an int >= 1"),
     (T, "--config.stage_b.learning_rate=inf", r"config.stage_b.learning_rate=inf: must be a finite number > 0"),
     (T, "--config.stage_b.vqa_steps=-1", r"config.stage_b.vqa_steps=-1: must be an int >= 0"),

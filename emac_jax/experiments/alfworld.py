@@ -198,6 +198,7 @@ def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bo
                             frames[ty] = (np.asarray(t.obs.image[j]), np.asarray(t.live[j]))
             res = per_type(types, np.concatenate(won), np.concatenate(steps))
             out[i].update({f"{name}/{k}": v for k, v in res.items()})
+            out[i][f"{name}/avg/won"] = np.concatenate(won).astype(int).tolist()  # per game, for the paired diff
     bar.close()
     return (out, frames) if keep_frames else out
 
@@ -434,7 +435,7 @@ def check(config) -> None:
 
 
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
-    from emac_jax.experiments import evaluation, harness, members, pipeline
+    from emac_jax.experiments import evaluation, harness, members, pipeline, report
     from emac_jax.experiments.configs.alfworld import eval_split
 
     check(config)  # before anything compiles
@@ -464,8 +465,14 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
         rob = robustness(config, envs, models, agents, lm_params, games)
     if config.eval.expert_trials:
         curve = expert_curve(config, envs, models, lm_params, games, history, members)
+    # the paired difference of every VLM row to the BC start, game by game (every agent played the same games)
+    cols = [f"{name}/avg" for name in games.evals]
+    diffs = report.difference_rows(evaluation.outcomes_by_row(results, cols), ROW_NAMES["pi_ref"], cols)
+    diffs = {r: d for r, d in diffs.items() if d}  # (the text-only expert plays no paired VLM episode)
     wall = time.perf_counter() - t_start
-    text = _tables(results, games.evals, split) + (
+    text = _tables(results, games.evals, split) + "\n\n" + report.difference_table(
+        diffs, cols, list(games.evals), base=ROW_NAMES["pi_ref"],
+        title="ALFWorld: success minus the BC-only VLM's, paired (all task types)") + (
         f"\n\nOurs: mean ± 95% CI over {config.seeds} seed(s) (preset {config.preset}); EMAC+ trained on "
         f"{len(games.train)} {config.data.train_split} games; every evaluation game once, greedy, "
         f"{config.env.max_steps} commands at most. The paper's rows are its Table 1 (on ALFWorld's "
@@ -474,6 +481,7 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     extra = _noise_outputs(workdir, rob, curve)
     text += f"\n\n{extra}" if extra else ""
     data = {"config": cfg_dict, "labels": labels, "results": results, "eval_split": split,
+            "difference_to_pi_ref": diffs,
             "games": {k: len(v) for k, v in games.paths.items()}, "robustness": rob, "expert_curve": curve}
     gifs = {f"episode_{ty.lower()}": fr for ty, fr in frames.items()} if config.eval.gif else {}
     harness.write_outputs(workdir, text, data, history, labels, gifs=gifs, title="ALFWorld: EMAC+ training")

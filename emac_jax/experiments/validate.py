@@ -98,6 +98,9 @@ def check_scene_code(config) -> None:
                    ("stage_c.align_weight", c.get("align_weight", 0.0))):
         if v and not on:
             raise _bad(key, v, "reads the scene code: set --config.stage_a.scene_prefix=True too (or 0)")
+    if b.get("align_fresh", 0) and not b.get("align_pool", 0):
+        raise _bad("stage_b.align_fresh", b.get("align_fresh"), "adds fresh scenes beside a pool's: set "
+                   "--config.stage_b.align_pool too (with align_pool=0 every alignment step's scenes are fresh)")
     if on and not a.get("agent_rows", True):
         raise _bad("stage_a.scene_prefix", on, "puts the scene code in the agent rows: needs stage_a.agent_rows=True")
 
