@@ -5,6 +5,7 @@ losing what pi_ref already did right?
     python experiments/update_control.py --workdir runs/rt1_tamp --states 32 --updates 64
     python experiments/update_control.py --workdir runs/rt1_tamp --updates 300 --fit_only 1   # can CE fit the batch?
     python experiments/update_control.py --workdir runs/rt1_tamp --states 256 --settings 5,10,11,13  # larger learners
+    python experiments/update_control.py --workdir runs/rt1_tamp --settings none --perturb 0.01,0.03  # no learning
 
 pi_ref (the run's stage C) acts greedily in `--states` fresh TAMP scenes for an episode each; every live step is a
 state, labelled by the privileged scripted expert (the oracle). The steps of the first half of the scenes are the
@@ -15,11 +16,13 @@ DPO or CE, the NLL mix, stage C's demonstrations replayed, the trust region) tak
 on the training batch, then pi_theta decodes greedily on every state again. Printed per setting: on the training
 states, where the greedy command now goes (the oracle's, pi_ref's old one when it differed, a third command); on
 the held-out states, the agreement with the oracle and how much of pi_ref's correct behaviour survives (of the
-held-out states where pi_ref chose the oracle's command, the fraction still chosen); and the projection's
-relative movement, and the mean VQA accuracy in distribution (the evaluation's held-out questions) after the updates:
-what acting costs seeing (the settings "VQA kept" replay `VQA_REPLAY` answers on new scenes among the
-demonstrations, `--config.emac.vqa_replay`). Pass the same `--config.*` overrides as the run whose stages you read
-(a missing stage is built).
+held-out states where pi_ref chose the oracle's command, the fraction still chosen); the projection's relative
+movement, the update's loss (its first and last tenth of updates), and the mean VQA accuracy in distribution (the
+evaluation's held-out questions) after the updates: what acting costs seeing (the settings "VQA kept" replay
+`VQA_REPLAY` answers on new scenes among the demonstrations, `--config.emac.vqa_replay`). `--perturb` moves pi_ref's
+projection in a random direction by each relative norm instead (no learning): what a move of an update's size does
+to the greedy commands by itself. Pass the same `--config.*` overrides as the run whose stages you read (a missing
+stage is built).
 """
 
 from __future__ import annotations
@@ -32,9 +35,12 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import optax  # noqa: E402
 
 # VQA answers on new scenes among the replayed demonstrations, where a setting keeps VQA (`pipeline.replay_pool`)
 VQA_REPLAY = 256
+# the projection and the VLM's LM's transformer layers (a regex of `optim.trainable_mask`; the method never trains them)
+LM_LAYERS = r"^(projection|lm/layers)/"
 # (name, emac config overrides on top of the paper's plain update `PLAIN`, the trainable part: a name of
 # `nn.vlm.TRAINABLE_PARTS`): the paper's plain update (lr 1e-3, plain DPO), the anchors one at a time, the bounded
 # update (lr 3e-4, NLL, demonstrations, trust region), CE (DAgger on the oracle's labels); then larger learners than
@@ -70,6 +76,10 @@ SETTINGS = (
     ("ce lr 3e-4", dict(loss="ce", learning_rate=3e-4), "projection"),
     ("ce lr 1e-4", dict(loss="ce", learning_rate=1e-4), "projection"),
     ("ce lr 3e-5", dict(loss="ce", learning_rate=3e-5), "projection"),
+    # the learner at the decision: the projection and the frozen LM's transformer layers (not its embeddings or head)
+    ("ce lr 1e-4, projection + LM layers trainable (diagnostic)", dict(loss="ce", learning_rate=1e-4), LM_LAYERS),
+    ("ce lr 1e-4 + demos & vqa, projection + LM layers trainable (diagnostic)",
+     dict(loss="ce", learning_rate=1e-4, demo_batch=16, vqa_replay=VQA_REPLAY), LM_LAYERS),
 )
 
 
@@ -80,10 +90,12 @@ def states_of(traj):
 
 
 def main(config, workdir, resume: bool = False, *, states: int = 32, updates: int = 64, batch_size: int = 16,
-         seed: int = 5, fit_only: int = 0, settings: str = "", pairs: str = "all") -> dict:
+         seed: int = 5, fit_only: int = 0, settings: str = "", pairs: str = "all", perturb: str = "") -> dict:
     from emac_jax.agents import policy as pol
     from emac_jax.experiments import evaluation, harness, members, pipeline
     from emac_jax.experiments.configs.rt1_tamp import PLAIN
+    from emac_jax.nn.vlm import PROJECTION
+    from emac_jax.optim import combine, partition
     from emac_jax.train import rollout as ro
     from emac_jax.train.emac import Hyper, make_policy_update
 
@@ -125,7 +137,6 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
 
     assert np.array_equal(np.asarray(greedy(pi_ref)), old), "greedy decoding of pi_ref is not the rollout's"
     idx_train = np.flatnonzero(train & (~won if pairs == "failed" else True))
-    right_held = held & (old == oracle)
     lost_held = held & ~won
     print(f"{int(train.sum())} training states, {int(held.sum())} held out; pi_ref agrees with the oracle on "
           f"{100 * np.mean(old[train] == oracle[train]):.1f}% / {100 * np.mean(old[held] == oracle[held]):.1f}%; "
@@ -164,22 +175,9 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
             return jax.lax.scan(body, vs, jax.random.split(key, updates))
 
         vs, (moves, losses) = run(init(pi_ref), jax.random.key(seed + 1))
-        rows_out = {"trainable": part}
         new = np.asarray(greedy(vs.params))
-        tr = lambda m: float(100 * np.mean(m[train]))  # noqa: E731
-        differ = train & (old != oracle)
         rows[name] = {
-            **rows_out,
-            "train/oracle": tr(new == oracle),
-            "train/old (where it differed)": float(100 * np.mean(new[differ] == old[differ])) if differ.any() else 0.0,
-            "train/third": tr((new != oracle) & (new != old)),
-            "train/no command": tr(new < 0),  # (of the third: what it said is no command of the dictionary)
-            # (of the third: the oracle's skill on its block, another table region or destination)
-            "train/other place": tr((new != oracle) & (new != old) & same_place(table, new, oracle)),
-            "held/oracle": float(100 * np.mean(new[held] == oracle[held])),
-            "held/kept right": float(100 * np.mean(new[right_held] == oracle[right_held])) if right_held.any()
-            else float("nan"),
-            "held/oracle, lost episodes": float(100 * np.mean(new[lost_held] == oracle[lost_held])),
+            "trainable": part, **agreement(new, old, oracle, train, held, won, table),
             "movement": float(np.asarray(moves)[-1]),
             # the update's loss: the mean of its first and of its last tenth of updates
             "loss first": float(np.mean(np.asarray(losses)[: max(updates // 10, 1)])),
@@ -188,6 +186,18 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
         }
         print(f"{name}: " + ", ".join(f"{k} {v:.3g}" for k, v in rows[name].items() if k != "trainable")
               + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
+    # random directions: pi_ref's projection moved by Gaussian noise of each relative norm (no learning): how many
+    # greedy commands a move of that size changes by itself
+    for eps in [float(e) for e in perturb.split(",") if e.strip()]:
+        proj, frozen = partition(pi_ref, PROJECTION)
+        leaves, tree = jax.tree.flatten(proj)
+        keys = jax.random.split(jax.random.key(seed + 7), len(leaves))
+        noise = jax.tree.unflatten(tree, [jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
+        scale = eps * optax.tree.norm(proj) / optax.tree.norm(noise)
+        new = np.asarray(greedy(combine(jax.tree.map(lambda x, n: x + scale * n, proj, noise), frozen)))
+        name = f"random direction, movement {eps:g}"
+        rows[name] = {"trainable": PROJECTION, **agreement(new, old, oracle, train, held, won, table), "movement": eps}
+        print(f"{name}: " + ", ".join(f"{k} {v:.3g}" for k, v in rows[name].items() if k != "trainable"), flush=True)
     start = {"train/oracle": float(100 * np.mean(old[train] == oracle[train])),
              "held/oracle": float(100 * np.mean(old[held] == oracle[held])),
              "held/oracle, lost episodes": float(100 * np.mean(old[lost_held] == oracle[lost_held])),
@@ -195,9 +205,25 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     cols = [k for k in next(iter(rows.values())) if k != "trainable"]
     lines = ["| setting | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols),
              "| pi_ref (start) | " + " | ".join(f"{start[c]:.1f}" if c in start else "-" for c in cols) + " |"]
-    lines += [f"| {name} | " + " | ".join(f"{r[c]:.3g}" for c in cols) + " |" for name, r in rows.items()]
+    lines += [f"| {name} | " + " | ".join(f"{r[c]:.3g}" if c in r else "-" for c in cols) + " |"
+              for name, r in rows.items()]
     print("\n" + "\n".join(lines), flush=True)
     return {"start": start, "settings": rows, "train_states": int(train.sum()), "held_states": int(held.sum())}
+
+
+def agreement(new, old, oracle, train, held, won, table) -> dict:
+    """Where the greedy commands `new` go, in %: on the training states (the oracle's, pi_ref's old one where it
+    differed, a third command, of which no command at all or the oracle's skill elsewhere), on the held-out ones
+    (the oracle's; of those pi_ref had right, still right; on the states of episodes pi_ref lost: `won` False)."""
+    tr = lambda m: float(100 * np.mean(m[train]))  # noqa: E731
+    pct = lambda m, where: float(100 * np.mean(m[where])) if where.any() else float("nan")  # noqa: E731
+    third = (new != oracle) & (new != old)
+    return {"train/oracle": tr(new == oracle),
+            "train/old (where it differed)": pct(new == old, train & (old != oracle)),
+            "train/third": tr(third), "train/no command": tr(new < 0),
+            "train/other place": tr(third & same_place(table, new, oracle)),
+            "held/oracle": pct(new == oracle, held), "held/kept right": pct(new == oracle, held & (old == oracle)),
+            "held/oracle, lost episodes": pct(new == oracle, held & ~won)}
 
 
 def same_place(table: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -228,7 +254,9 @@ def disagreements(table: np.ndarray, old: np.ndarray, oracle: np.ndarray) -> dic
 
 def pick_settings(settings: str, fit_only: int = 0) -> list:
     """The `SETTINGS` a run measures: `settings` a comma-separated list of their indices ("": all); `fit_only`: only
-    plain CE (can the batch be fit at all, by each trainable part?)."""
+    plain CE (can the batch be fit at all, by each trainable part?); "none": no setting (with --perturb)."""
+    if settings.strip() == "none":
+        return []
     if settings.strip():
         try:
             idx = [int(i) for i in settings.split(",")]
@@ -252,9 +280,12 @@ def cli(argv=None) -> dict:
                           "updates": (64, "minibatch updates per setting"),
                           "batch_size": (16, "pairs per minibatch"), "seed": (5, "the scenes' key"),
                           "fit_only": (0, "1: only plain CE, with each trainable part (can the batch be fit at all?)"),
-                          "settings": ("", "comma-separated indices of the settings to run ('': all)"),
+                          "settings": ("", "comma-separated indices of the settings to run ('': all; 'none')"),
                           "pairs": ("all", "the training states: 'all', or only those of episodes pi_ref lost "
-                                           "('failed', EMMA's; as --config.emac.pairs)")},
+                                           "('failed', EMMA's; as --config.emac.pairs)"),
+                          "perturb": ("", "comma-separated relative norms: pi_ref's projection moved in a random "
+                                          "direction by each, no learning (how many greedy commands a move of that "
+                                          "size changes by itself)")},
                    runs=False)
 
 
