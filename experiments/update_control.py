@@ -39,8 +39,8 @@ import optax  # noqa: E402
 
 # VQA answers on new scenes among the replayed demonstrations, where a setting keeps VQA (`pipeline.replay_pool`)
 VQA_REPLAY = 256
-# the projection and the VLM's LM's transformer layers (a regex of `optim.trainable_mask`; the method never trains them)
-LM_LAYERS = r"^(projection|lm/layers)/"
+# the projection and the VLM's LM's transformer layers (`nn.vlm.PARTS`; the method never trains them)
+LM_LAYERS = "projection+lm"
 # (name, emac config overrides on top of the paper's plain update `PLAIN`, the trainable part: a name of
 # `nn.vlm.TRAINABLE_PARTS`): the paper's plain update (lr 1e-3, plain DPO), the anchors one at a time, the bounded
 # update (lr 3e-4, NLL, demonstrations, trust region), CE (DAgger on the oracle's labels); then larger learners than

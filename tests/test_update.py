@@ -143,6 +143,15 @@ def test_the_trainable_part_is_what_moves(tiny):
     changed = {k for k in before if not np.array_equal(before[k], after[k])}
     assert changed and all(k.startswith(("projection/", top)) for k in changed), sorted(changed)[:5]
     assert any(k.startswith(top) for k in changed) and any(k.startswith("projection/") for k in changed), changed
+    # "projection+lm": the projection and the LM's layers (not its embeddings or head, nor the vision side)
+    cfg = emac.emac_config(iterations=1, epochs=1, num_batches=1, batch_size=4, learning_rate=0.05, warmup_steps=0,
+                           trainable="projection+lm")
+    init, update = emac.make_policy_update(cfg, model)
+    vs, _ = jax.jit(update)(init(params), (pairs, None), (valid, None), emac.Hyper.from_config(cfg))
+    after = flat(vs.params)
+    changed = {k for k in before if not np.array_equal(before[k], after[k])}
+    assert all(k.startswith(("projection/", "lm/layers/")) for k in changed), sorted(changed)[:5]
+    assert any(k.startswith("lm/layers/") for k in changed) and any(k.startswith("projection/") for k in changed)
     with pytest.raises(ValueError, match=r"trainable='vit' must be one of \('projection'"):
         emac.validate_config(emac.emac_config(trainable="vit"))
 

@@ -28,8 +28,10 @@ __all__ = ["VLM", "init_vlm", "vlm_sequence_logprobs", "vlm_prefill", "vlm_gener
 
 PROJECTION = r"^projection/"  # the regex of the trainable part (emac_jax.optim.trainable_mask)
 # the VLM's parts that a stage or the interactive update may train, by name (regexes of `optim.trainable_mask`)
+# ("projection+lm": the projection and the LM's transformer layers, not its embeddings or head: a learner at the
+# decision, which the paper never trains; experiments/results/rt1_tamp.md, Run 22)
 PARTS = {"projection": PROJECTION, "projection+qformer": r"^(projection|qformer)/",
-         "vision": r"^(vit|qformer|projection)/"}
+         "vision": r"^(vit|qformer|projection)/", "projection+lm": r"^(projection|lm/layers)/"}
 # ... and the names `trainable_regex` resolves ("qformer_top": the projection and the Q-Former's last layer)
 TRAINABLE_PARTS = (*PARTS, "qformer_top")
 

@@ -51,8 +51,9 @@ def emac_config(**overrides) -> ml_collections.ConfigDict:
       track_ref: also decode pi_ref's action at every step of the rollout (metrics actions/pi_ref, actions/third).
       learning_rate, warmup_steps, weight_decay: the projection's AdamW.
       trainable: what pi_theta trains (`nn.vlm.TRAINABLE_PARTS`): "projection" (the paper: only the linear
-        projection), or a larger learner, "qformer_top" (the projection and the Q-Former's last layer) or
-        "projection+qformer"; the trust region then bounds all of it.
+        projection), or a larger learner, "qformer_top" (the projection and the Q-Former's last layer),
+        "projection+qformer", or "projection+lm" (the projection and the VLM's LM layers); the trust region then
+        bounds all of it.
       history_len: past actions in the agent's prompt.
       replan, expert_finetune: the ablation switches above. lora_rank, lora_alpha, lora_targets, lora_lr,
       lora_warmup_steps, lora_steps (fine-tune steps per iteration on the iteration's verified replans).
