@@ -85,7 +85,7 @@ CLI = [
     (T, "--config.emac.pairs=bogus", r"emac config: pairs='bogus' must be one of \('all', 'failed'\)"),
     (T, "--config.emac.teacher=bogus", r"emac config: teacher='bogus' must be one of \('lm', 'oracle', 'random'\)"),
     (T, "--config.emac.trainable=lm", r"emac config: trainable='lm' must be one of \('projection', "
-                                      r"'projection\+qformer', 'vision', 'qformer_top'\)"),
+                                      r"'projection\+qformer', 'vision', 'projection\+lm', 'qformer_top'\)"),
     (T, "--config.emac.trust_region=-1", r"emac config: trust_region=-1.0 must be a finite number >= 0"),
     (T, "--config.emac.batch_size=0", r"emac config: batch_size=0 must be a positive int"),
     (T, "--config.emac.label_smoothing=0.9", r"emac config: label_smoothing=0.9 must be in \[0, 0.5\)"),
