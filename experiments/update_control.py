@@ -145,7 +145,6 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
             raise AssertionError("greedy decoding of pi_ref is not the rollout's on more than 2% of the states")
         old = again
     idx_train = np.flatnonzero(train & (~won if pairs == "failed" else True))
-    lost_held = held & ~won
     print(f"{int(train.sum())} training states, {int(held.sum())} held out; pi_ref agrees with the oracle on "
           f"{100 * np.mean(old[train] == oracle[train]):.1f}% / {100 * np.mean(old[held] == oracle[held]):.1f}%; "
           f"pi_ref won {100 * np.mean(np.asarray(full.won)):.1f}% of the scenes, and "
@@ -196,19 +195,19 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
               + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
     # random directions: pi_ref's projection moved by Gaussian noise of each relative norm (no learning): how many
     # greedy commands a move of that size changes by itself
+    proj, frozen = partition(pi_ref, PROJECTION)  # (one direction, scaled to each norm)
+    leaves, tree = jax.tree.flatten(proj)
+    keys = jax.random.split(jax.random.key(seed + 7), len(leaves))
+    noise = jax.tree.unflatten(tree, [jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
+    unit = optax.tree.norm(proj) / optax.tree.norm(noise)
     for eps in [float(e) for e in perturb.split(",") if e.strip()]:
-        proj, frozen = partition(pi_ref, PROJECTION)
-        leaves, tree = jax.tree.flatten(proj)
-        keys = jax.random.split(jax.random.key(seed + 7), len(leaves))
-        noise = jax.tree.unflatten(tree, [jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
-        scale = eps * optax.tree.norm(proj) / optax.tree.norm(noise)
+        scale = eps * unit
         new = np.asarray(greedy(combine(jax.tree.map(lambda x, n: x + scale * n, proj, noise), frozen)))
         name = f"random direction, movement {eps:g}"
         rows[name] = {"trainable": PROJECTION, **agreement(new, old, oracle, train, held, won, table), "movement": eps}
         print(f"{name}: " + ", ".join(f"{k} {v:.3g}" for k, v in rows[name].items() if k != "trainable"), flush=True)
-    start = {"train/oracle": float(100 * np.mean(old[train] == oracle[train])),
-             "held/oracle": float(100 * np.mean(old[held] == oracle[held])),
-             "held/oracle, lost episodes": float(100 * np.mean(old[lost_held] == oracle[lost_held])),
+    at_start = agreement(old, old, oracle, train, held, won, table)
+    start = {**{k: at_start[k] for k in ("train/oracle", "held/oracle", "held/oracle, lost episodes")},
              "vqa id": vqa_id(pi_ref)}
     cols = [k for k in next(iter(rows.values())) if k != "trainable"]
     lines = ["| setting | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols),

@@ -196,9 +196,9 @@ def evaluate(config, envs, models, params_list, games: Games, *, keep_frames: bo
                         ty = types[c * size + j]
                         if ty not in frames:
                             frames[ty] = (np.asarray(t.obs.image[j]), np.asarray(t.live[j]))
-            res = per_type(types, np.concatenate(won), np.concatenate(steps))
-            out[i].update({f"{name}/{k}": v for k, v in res.items()})
-            out[i][f"{name}/avg/won"] = np.concatenate(won).astype(int).tolist()  # per game, for the paired diff
+            won = np.concatenate(won)
+            out[i].update({f"{name}/{k}": v for k, v in per_type(types, won, np.concatenate(steps)).items()})
+            out[i][f"{name}/avg/won"] = won.astype(int).tolist()  # per game, for the paired difference
     bar.close()
     return (out, frames) if keep_frames else out
 
@@ -468,7 +468,6 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     # the paired difference of every VLM row to the BC start, game by game (every agent played the same games)
     cols = [f"{name}/avg" for name in games.evals]
     diffs = report.difference_rows(evaluation.outcomes_by_row(results, cols), ROW_NAMES["pi_ref"], cols)
-    diffs = {r: d for r, d in diffs.items() if d}  # (the text-only expert plays no paired VLM episode)
     wall = time.perf_counter() - t_start
     text = _tables(results, games.evals, split) + "\n\n" + report.difference_table(
         diffs, cols, list(games.evals), base=ROW_NAMES["pi_ref"],

@@ -67,14 +67,17 @@ def paired_difference(agent: Sequence[Sequence[float]], base: Sequence[float], *
 
 def difference_rows(outcomes: dict[str, list[dict]], base: str, columns: Sequence[str]) -> dict[str, dict]:
     """{row: {column: paired_difference(...)}} of every row but `base` against `base`, from
-    {row: [one {column: 0/1 outcomes per episode} per seed]}; columns missing from a row are left out."""
+    {row: [one {column: 0/1 outcomes per episode} per seed]}; columns missing from a row are left out, and a row
+    with none of them (one that played no paired episode, e.g. a text-only agent) too."""
     ref = outcomes[base][0]
     out = {}
     for row, runs in outcomes.items():
         if row == base:
             continue
-        out[row] = {c: paired_difference([r[c] for r in runs], ref[c]) for c in columns
-                    if c in ref and all(c in r for r in runs)}
+        cells = {c: paired_difference([r[c] for r in runs], ref[c]) for c in columns
+                 if c in ref and all(c in r for r in runs)}
+        if cells:
+            out[row] = cells
     return out
 
 
