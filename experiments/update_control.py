@@ -80,6 +80,8 @@ SETTINGS = (
     ("ce lr 1e-4, projection + LM layers trainable (diagnostic)", dict(loss="ce", learning_rate=1e-4), LM_LAYERS),
     ("ce lr 1e-4 + demos & vqa, projection + LM layers trainable (diagnostic)",
      dict(loss="ce", learning_rate=1e-4, demo_batch=16, vqa_replay=VQA_REPLAY), LM_LAYERS),
+    ("dpo lr 1e-4 + nll 1 + demos & vqa, projection + LM layers trainable (diagnostic)",
+     dict(learning_rate=1e-4, nll_weight=1.0, demo_batch=16, vqa_replay=VQA_REPLAY), LM_LAYERS),
 )
 
 

@@ -229,6 +229,17 @@ def test_evaluation_gives_every_task_family_as_many_episodes():
     assert evaluation.eval_families(manip_configs.get_config("cpu"), 0) is None  # one family: resets draw as elsewhere
 
 
+def test_every_row_a_config_can_name_has_a_table_label():
+    """`--config.rows` takes any row of `members.ROWS` ("ce" among them): each experiment's labels name them all and
+    the BC start, so no run fails at its table after its training and evaluation."""
+    from emac_jax.experiments import alfworld, members
+
+    for mod in (rt1_tamp, rt1_planning, rt1_manipulation, alfworld):
+        names = mod.ROW_NAMES
+        assert set(members.ROWS) | {"pi_ref"} <= set(names), (mod.__name__, set(members.ROWS) - set(names))
+        assert len(set(names.values())) == len(names), mod.__name__  # one label, one row
+
+
 @pytest.mark.parametrize("preset", manip_configs.PRESETS)
 def test_rt1_manipulation_config_is_the_manipulation_scene(preset):
     c = manip_configs.get_config(preset)
