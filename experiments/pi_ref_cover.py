@@ -26,8 +26,7 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
     from emac_jax.train import rollout as ro
 
     del resume
-    pipeline.compilation_cache()
-    pipeline.matmul_precision()  # full float32 on an accelerator, as the experiments
+    pipeline.jax_setup()  # the compilation cache; full float32 on an accelerator, as the experiments
     envs, models, _, pi_ref = harness.build_pipeline(config, workdir)
     senv, steps = envs.train, config.env.max_skill_steps
     traj = ro.rollout(senv, models.vlm, envs.spec, pi_ref, jax.random.key(seed), jnp.int32(ro.MODES["policy"]),

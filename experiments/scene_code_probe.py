@@ -37,8 +37,7 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
     from emac_jax.train.stages import nearest_tokens
 
     del resume
-    pipeline.compilation_cache()
-    pipeline.matmul_precision()  # full float32 on an accelerator, as the experiments
+    pipeline.jax_setup()  # the compilation cache; full float32 on an accelerator, as the experiments
     envs, models, _, pi_ref = harness.build_pipeline(config, workdir)
     if realign:  # the vision side aligned again with the code (pipeline.scene_alignment) before the probe
         with config.unlocked():

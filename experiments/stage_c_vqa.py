@@ -26,7 +26,7 @@ def main(config, workdir, resume: bool = False, *, replays: int = 16) -> dict:
     import jax
 
     del resume
-    pipeline.compilation_cache()
+    pipeline.jax_setup()  # the compilation cache; full float32 on an accelerator, as the experiments
     envs = pipeline.make_envs(config)
     models = pipeline.build_models(config, envs)
     _, vlm_lm, _ = pipeline.build_lms(config, envs, models, workdir)

@@ -30,7 +30,7 @@ def main(config, workdir, resume: bool = False, *, episodes: int = 64, seed: int
     from emac_jax.experiments import pipeline
 
     del resume  # the command line's; nothing here to continue
-    pipeline.compilation_cache()
+    pipeline.jax_setup()  # the compilation cache; full float32 on an accelerator, as the experiments
     envs = pipeline.make_envs(config)
     models = pipeline.build_models(config, envs)
     lm, _, _ = pipeline.build_lms(config, envs, models, workdir)  # the expert

@@ -105,8 +105,7 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     chosen = pick_settings(settings, fit_only)
     if pairs not in ("all", "failed"):
         raise ValueError(f"update_control: --pairs={pairs!r} must be 'all' or 'failed'.")
-    pipeline.compilation_cache()
-    pipeline.matmul_precision()  # full float32 on an accelerator, as the experiments
+    pipeline.jax_setup()  # the compilation cache; full float32 on an accelerator, as the experiments
     envs, models, _, pi_ref = harness.build_pipeline(config, workdir)
     steps = config.env.max_skill_steps
     full = ro.rollout(envs.train, models.vlm, envs.spec, pi_ref, jax.random.key(seed),

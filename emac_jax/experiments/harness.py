@@ -22,9 +22,9 @@ from emac_jax.experiments import base_models
 from emac_jax.experiments.ahead import CompileAhead
 from emac_jax.experiments.evaluation import eval_families, evaluate, results_by_row
 from emac_jax.experiments.members import emac_cfg, loss_of, members_program, params_of, row_loss, row_members, run_rows
-from emac_jax.experiments.pipeline import (Envs, Models, build_lms, build_models, build_vision, compilation_cache,
-                                           domain_of, expert_kwargs, expert_rows, make_envs, matmul_precision,
-                                           rollout_job, vqa_families, vqa_job)
+from emac_jax.experiments.pipeline import (Envs, Models, build_lms, build_models, build_vision, domain_of,
+                                           expert_kwargs, expert_rows, jax_setup, make_envs, rollout_job,
+                                           vqa_families, vqa_job)
 from emac_jax.experiments.validate import check_experiment, check_workdir
 from emac_jax.nn import init_vlm
 from emac_jax.train import rollout as ro
@@ -68,8 +68,7 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
 
     check_config(config, check)
     check_workdir(workdir)
-    compilation_cache()
-    precision = matmul_precision()
+    precision = jax_setup()
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     saved = workdir / "config.json"

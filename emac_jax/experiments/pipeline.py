@@ -153,6 +153,13 @@ def matmul_precision() -> str:
     return "highest"
 
 
+def jax_setup() -> str:
+    """What every experiment and script turns on before it builds anything: the persistent compilation cache
+    (`compilation_cache`) and the experiments' matmul precision (`matmul_precision`, whose value it returns)."""
+    compilation_cache()
+    return matmul_precision()
+
+
 def agent_rows_spec(config, envs: Envs):
     """The VLM agent's `PolicySpec` when stage A's corpus holds agent rows (`config.stage_a.agent_rows`, default
     True: the frozen LM inside the VLM then knows the agent's prompt, `<act>` -> a command, before stage C), else
