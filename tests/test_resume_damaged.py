@@ -1,5 +1,6 @@
 """Resume from damaged checkpoints: a damaged latest step is skipped for the newest intact one (with a warning naming
-it), found before anything is built; no intact step is a clear error; a true config mismatch is still named."""
+it), found before anything is built; no intact step is a clear error; a true config mismatch is still named. A resume
+over other base models than the run's (another `$EMAC_JAX_PRETRAINED`) is refused, naming both and the fix."""
 
 import logging
 import os
@@ -175,6 +176,52 @@ def test_resume_checks_the_emac_runs_before_any_stage_is_built(tmp_path, caplog,
                        r"--overwrite in place of --resume starts its EMAC\+ runs again, keeping the cached stages"):
         rt1_tamp.main(config, tmp_path, True)
     assert len(built) == 1  # refused before building
+
+
+def test_resume_over_other_base_models_is_refused(tmp_path, monkeypatch, caplog):
+    """harness.start_run records the shipped base models a run starts over (`base_models.json`: the folder and its
+    card's sha256); a --resume that would load another card (here `$EMAC_JAX_PRETRAINED` changed: `base_models.ROOT`)
+    is refused before anything is built, naming both and the fix. The same card from another folder resumes; a run
+    made before the record is warned about and recorded; a scratch run records nothing."""
+    import json
+
+    from emac_jax.experiments import base_models, harness
+    from emac_jax.experiments.configs import rt1_tamp as configs
+
+    monkeypatch.setenv("EMAC_JAX_CACHE", "0")
+    ours, other = tmp_path / "ours", tmp_path / "other"
+    shutil.copytree(base_models.PACKAGE_ROOT / "tamp", ours / "tamp")
+    shutil.copytree(base_models.PACKAGE_ROOT / "tamp", other / "tamp")
+    card = json.loads((other / "tamp" / "card.json").read_text())
+    (other / "tamp" / "card.json").write_text(json.dumps({**card, "commit": "0" * 40}, indent=1) + "\n")
+    monkeypatch.setattr(base_models, "ROOT", ours)
+    config = configs.get_config("cpu")
+    assert config.base == "shipped"
+    run, record = tmp_path / "run", tmp_path / "run" / "base_models.json"
+    harness.start_run("rt1_tamp", config, run, False)
+    recorded = json.loads(record.read_text())
+    assert recorded == {"tamp": {"folder": str((ours / "tamp").resolve()),
+                                 "card_sha256": base_models.sha256(ours / "tamp" / "card.json")}}
+    harness.start_run("rt1_tamp", config, run, True)  # the same base models
+    monkeypatch.setattr(base_models, "ROOT", other)
+    with pytest.raises(ValueError, match=rf"other base models of tamp .*{re.escape(str(ours / 'tamp'))}.*"
+                       rf"{re.escape(str(other / 'tamp'))}.*set EMAC_JAX_PRETRAINED={re.escape(str(ours))} .*"
+                       r"start a new --workdir \(or --overwrite"):
+        harness.start_run("rt1_tamp", config, run, True)
+    assert json.loads(record.read_text()) == recorded  # (nothing written)
+    monkeypatch.setattr(base_models, "ROOT", base_models.PACKAGE_ROOT)  # the same card, shipped: resumes
+    harness.start_run("rt1_tamp", config, run, True)
+    monkeypatch.setattr(base_models, "ROOT", other)
+    with pytest.raises(ValueError, match="unset EMAC_JAX_PRETRAINED"):
+        harness.start_run("rt1_tamp", config, run, True)
+    record.unlink()  # a run made before the record: warned, then recorded
+    with caplog.at_level(logging.WARNING, logger="emac_jax.experiments"):
+        harness.start_run("rt1_tamp", config, run, True)
+    assert "records no base models" in caplog.text
+    assert json.loads(record.read_text())["tamp"]["folder"] == str((other / "tamp").resolve())
+    config.base = "scratch"
+    harness.start_run("rt1_tamp", config, tmp_path / "scratch", False)
+    assert not (tmp_path / "scratch" / "base_models.json").exists()
 
 
 def test_a_cached_stage_with_no_intact_checkpoint_is_trained_again(tmp_path, caplog):

@@ -12,7 +12,8 @@ bfloat16. Loading checks, before anything is built, every file's sha256 against 
 fingerprint (the models' configs, the scene layout and the prompt formats) against the one the weights were trained
 with: a damaged file or another config raises `CheckpointError` naming the file or the keys, and the fix.
 `EMAC_JAX_PRETRAINED=<folder>` reads the `<world>/` folders from another place (your own `pretrain` outputs; the
-test suite points it at an empty folder).
+test suite points it at an empty folder). A run directory records the folder and the card's sha256 it started over
+(`base_models.json`): a `--resume` that would load another card is refused (`harness.check_base_models`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ BASES = ("shipped", "scratch")
 PACKAGE_ROOT = pathlib.Path(__file__).resolve().parents[1] / "pretrained"
 ROOT = pathlib.Path(os.environ.get("EMAC_JAX_PRETRAINED") or PACKAGE_ROOT)
 CARD = "card.json"
+# what a run directory records of the base models it was started over (`identity`; `harness.start_run`)
+RECORD = "base_models.json"
 PARTS = ("expert", "vlm")
 # the config keys the shipped weights fix (their values are the card's `arch`; the presets take them by default)
 ARCH_KEYS = ("model.vision", "model.lm", "env.image_size")
@@ -104,6 +107,19 @@ def sha256(path: pathlib.Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def identity(configs) -> dict:
+    """`{world: {"folder", "card_sha256"}}` of the shipped base models `configs` load (scratch ones: none), as a run
+    directory records them (`RECORD`): the config does not fix them (`$EMAC_JAX_PRETRAINED` picks the folder), so a
+    `--resume` over other ones would continue checkpoints trained over another base. The card holds every file's
+    sha256 (checked at loading): hashing it alone names them all, cheaply."""
+    out = {}
+    for c in configs:
+        if base_of(c) == "shipped":
+            folder = shipped_dir(world_of(c)).resolve()
+            out[world_of(c)] = {"folder": str(folder), "card_sha256": sha256(folder / CARD)}
+    return out
 
 
 def verify(world: str, config, envs, models, root: pathlib.Path | None = None) -> dict:

@@ -61,9 +61,9 @@ def check_domain(name: str, config, domain: str) -> None:
 
 def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
     """Validates `config` (and every config in `check`, e.g. a sweep's groups: all before anything compiles), turns
-    on the compilation cache and writes `workdir/config.json` (refusing `--resume` into a run made with another
-    config; with `--resume`, checking the EMAC+ runs' checkpoints first: `check_checkpoints`). Returns the config as
-    a dict."""
+    on the compilation cache and writes `workdir/config.json` and `workdir/base_models.json` (refusing `--resume`
+    into a run made with another config or over other base models, `check_base_models`; with `--resume`, checking
+    the EMAC+ runs' checkpoints first: `check_checkpoints`). Returns the config as a dict."""
     import json
 
     check_config(config, check)
@@ -80,12 +80,54 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
                          differing_keys(config, json.loads(saved.read_text())))
         raise ValueError(f"{workdir} was run with another config ({saved}: {diff}); resume with the run's own config "
                          "(the command line's --resume loads it) or pick a new --workdir.")
+    bases = check_base_models(name, workdir, (config,) if check is None else tuple(check), resume)
     if resume:
         check_checkpoints(name, workdir)
     saved.write_text(json.dumps(cfg_dict, indent=1) + "\n")
+    record = workdir / base_models.RECORD
+    if bases:
+        record.write_text(json.dumps(bases, indent=1) + "\n")
+    else:  # (scratch: a record left by a shipped run's --overwrite goes)
+        record.unlink(missing_ok=True)
     log.info("%s: preset %s, devices %s, matmul precision %s, run directory %s", name, config.preset, jax.devices(),
              precision, workdir)
     return cfg_dict
+
+
+def check_base_models(name: str, workdir, configs, resume: bool) -> dict:
+    """The shipped base models `configs` load (`base_models.identity`); on `--resume`, checked against the ones the
+    run was started over (`workdir/base_models.json`). The folder is no config key: a resume with another (or no)
+    `$EMAC_JAX_PRETRAINED` passed the config check and silently continued checkpoints trained over another base. A
+    ValueError names both cards and the fix; a run made before the record existed is warned about (and recorded)."""
+    import json
+
+    bases = base_models.identity(configs)
+    record = pathlib.Path(workdir) / base_models.RECORD
+    if not resume or not bases:
+        return bases
+    try:
+        ran = json.loads(record.read_text()) if record.is_file() else None
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        ran = None
+    if not isinstance(ran, dict):
+        if (pathlib.Path(workdir) / "config.json").exists():
+            log.warning("%s: %s records no base models (a run made before the record, or a damaged one): resuming "
+                        "over %s, which cannot be checked against the ones the run was started over", name, record,
+                        ", ".join(f"{w} ({b['folder']})" for w, b in bases.items()))
+        return bases
+    for world, now in bases.items():
+        was = ran.get(world)
+        if not isinstance(was, dict) or was.get("card_sha256") == now["card_sha256"]:
+            continue  # (a world the run did not record: its config differed, refused before this)
+        old = pathlib.Path(str(was.get("folder", "?")))
+        fix = ("unset EMAC_JAX_PRETRAINED (the run used the package's own)" if old.parent == base_models.PACKAGE_ROOT
+               else f"set EMAC_JAX_PRETRAINED={old.parent} (the folder the run used)")
+        raise ValueError(f"{name}: {workdir} was run over other base models of {world} ({record}: card "
+                         f"{old / base_models.CARD}, sha256 {str(was.get('card_sha256'))[:16]}...) than would be "
+                         f"loaded now ({now['folder']}/{base_models.CARD}, sha256 {now['card_sha256'][:16]}...): its "
+                         f"checkpoints were trained over those. To resume, {fix}; or start a new --workdir (or "
+                         "--overwrite: its EMAC+ runs start again).")
+    return bases
 
 
 def check_checkpoints(name: str, workdir) -> None:
