@@ -214,6 +214,13 @@ def test_resume_over_other_base_models_is_refused(tmp_path, monkeypatch, caplog)
     monkeypatch.setattr(base_models, "ROOT", other)
     with pytest.raises(ValueError, match="unset EMAC_JAX_PRETRAINED"):
         harness.start_run("rt1_tamp", config, run, True)
+    # the package's own card changed since the run (a new shipped version): the fix is the run's checkout
+    pkg = {"tamp": {"folder": str((base_models.PACKAGE_ROOT / "tamp").resolve()), "card_sha256": "0" * 64}}
+    record.write_text(json.dumps(pkg))
+    monkeypatch.setattr(base_models, "ROOT", base_models.PACKAGE_ROOT)
+    with pytest.raises(ValueError, match="check out the commit whose emac_jax/pretrained/ the run used"):
+        harness.start_run("rt1_tamp", config, run, True)
+    monkeypatch.setattr(base_models, "ROOT", other)
     record.unlink()  # a run made before the record: warned, then recorded
     with caplog.at_level(logging.WARNING, logger="emac_jax.experiments"):
         harness.start_run("rt1_tamp", config, run, True)

@@ -120,8 +120,14 @@ def check_base_models(name: str, workdir, configs, resume: bool) -> dict:
         if not isinstance(was, dict) or was.get("card_sha256") == now["card_sha256"]:
             continue  # (a world the run did not record: its config differed, refused before this)
         old = pathlib.Path(str(was.get("folder", "?")))
-        fix = ("unset EMAC_JAX_PRETRAINED (the run used the package's own)" if old.parent == base_models.PACKAGE_ROOT
-               else f"set EMAC_JAX_PRETRAINED={old.parent} (the folder the run used)")
+        pkg = base_models.PACKAGE_ROOT.resolve()
+        if old.parent == pkg and pathlib.Path(now["folder"]).parent == pkg:
+            fix = ("check out the commit whose emac_jax/pretrained/ the run used (the package's base models have a "
+                   "new version since)")
+        elif old.parent == pkg:
+            fix = "unset EMAC_JAX_PRETRAINED (the run used the package's own)"
+        else:
+            fix = f"set EMAC_JAX_PRETRAINED={old.parent} (the folder the run used)"
         raise ValueError(f"{name}: {workdir} was run over other base models of {world} ({record}: card "
                          f"{old / base_models.CARD}, sha256 {str(was.get('card_sha256'))[:16]}...) than would be "
                          f"loaded now ({now['folder']}/{base_models.CARD}, sha256 {now['card_sha256'][:16]}...): its "

@@ -18,15 +18,18 @@ from emac_jax.experiments.configs import (  # noqa: F401 (PRESETS: re-exported)
     DPO_OPTIONS, PRESETS, UPDATE_OPTIONS, base_config)
 
 
-# The interactive update of the main job, chosen on the fixed batch of `experiments/update_control.py` over the shipped
-# base models (results/rt1_tamp.md, Run 18: 64 updates with a perfect teacher): the paper's plain DPO at lr 1e-3 sent
-# 81% of the training states to a third command, kept 6% of the held-out states pi_ref had right and took the VQA
-# accuracy from 80.6% to 41.6%; this update (lr 3e-4, the chosen command's NLL, stage C's demonstrations and VQA
-# answers on new scenes replayed in every minibatch, a 5% trust region on the projection) kept 87.5% and 78.4%.
-# The paper's update: --config.emac.learning_rate=1e-3 --config.emac.nll_weight=0 --config.emac.demo_batch=0
-# --config.emac.trust_region=0 --config.emac.vqa_replay=0 (what rt1_planning and rt1_manipulation run: `PLAIN`).
-BOUNDED = dict(learning_rate=3e-4, nll_weight=1.0, demo_batch=16, trust_region=0.05, vqa_replay=256)
-PLAIN = dict(learning_rate=1e-3, nll_weight=0.0, demo_batch=0, trust_region=0.0, vqa_replay=0)
+# The interactive update of the main job, chosen by measurement (results/rt1_tamp.md): the paper's plain DPO on the
+# projection alone at lr 1e-3 sent most states to a third command and lost 24-29 points of p1 / p2 (Run 22); bounded
+# (lr 3e-4, a 5% trust region) it stayed at its BC start, unable to fit the teacher's commands on its own states.
+# This update trains the VLM's LM layers with the projection (`nn.vlm.TRAINABLE_PARTS`) at lr 1e-4, with the chosen
+# command's NLL and stage C's demonstrations and VQA answers on new scenes replayed in every minibatch; on the gpu
+# preset (about 480 new states a seed per iteration) it beat the BC start by +8.9 / +10.9 points of p1 / p2 in
+# distribution with the LM teacher, 3 seeds, both 95% intervals above zero (Run 24). The paper's update:
+# --config.emac.learning_rate=1e-3 --config.emac.nll_weight=0 --config.emac.demo_batch=0
+# --config.emac.vqa_replay=0 --config.emac.trainable=projection (what rt1_planning and rt1_manipulation run: `PLAIN`).
+BOUNDED = dict(learning_rate=1e-4, nll_weight=1.0, demo_batch=16, trust_region=0.0, vqa_replay=256,
+               trainable="projection+lm")
+PLAIN = dict(learning_rate=1e-3, nll_weight=0.0, demo_batch=0, trust_region=0.0, vqa_replay=0, trainable="projection")
 
 
 def preset_arch(preset: str) -> dict:
@@ -118,11 +121,12 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                # stage_a.scene_prefix), weighted, on align_batch fresh scenes
                                                # after 0..align_skills random skills (0: off)
                                                align_weight=0.0, align_batch=64 if big else 16, align_skills=0))
-    # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys, with the bounded, anchored update (`BOUNDED`).
+    # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys, with the bounded, anchored update (`BOUNDED`); the gpu
+    # preset gathers 128 scenes a seed per iteration into a D of 8,192 states (Run 24; at 64 and 4,096 it was Run 22's).
     c.emac = ml_collections.ConfigDict({
-        **dict(iterations=10 if big else 3, num_envs=64 if big else 4, epochs=2, batch_size=64 if big else 16,
-               num_batches=4, buffer_capacity=4096 if big else 512, beta=0.1, warmup_steps=2, history_len=2,
-               lora_steps=4, lora_lr=1e-3),
+        **dict(iterations=10 if big else 3, num_envs=128 if big else 4, epochs=2, batch_size=64 if big else 16,
+               num_batches=8 if big else 4, buffer_capacity=8192 if big else 512, beta=0.1, warmup_steps=2,
+               history_len=2, lora_steps=4, lora_lr=1e-3),
         **DPO_OPTIONS, **UPDATE_OPTIONS, **BOUNDED,
     })
     # Evaluation: rounds x num_envs fresh scenes per distribution, the planning families (p1, p2) in turn (as many
