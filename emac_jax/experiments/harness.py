@@ -35,10 +35,15 @@ from emac_jax.train.emac import validate_config
 log = logging.getLogger("emac_jax.experiments")
 
 
+def run_configs(config, check=None) -> tuple:
+    """The configs a run builds from: `config`, or every config in `check` (e.g. a sweep's groups)."""
+    return (config,) if check is None else tuple(check)
+
+
 def check_config(config, check=None) -> None:
     """Raises a ValueError naming the bad key for `config` (and every config in `check`, e.g. a sweep's groups).
     Cheap: builds nothing. The command line calls it before `--overwrite` deletes anything."""
-    for c in (config,) if check is None else tuple(check):
+    for c in run_configs(config, check):
         check_experiment(c)
         validate_config(emac_cfg(c))
         expert_kwargs(c)
@@ -80,7 +85,7 @@ def start_run(name: str, config, workdir, resume: bool, *, check=None) -> dict:
                          differing_keys(config, json.loads(saved.read_text())))
         raise ValueError(f"{workdir} was run with another config ({saved}: {diff}); resume with the run's own config "
                          "(the command line's --resume loads it) or pick a new --workdir.")
-    bases = check_base_models(name, workdir, (config,) if check is None else tuple(check), resume)
+    bases = check_base_models(name, workdir, run_configs(config, check), resume)
     if resume:
         check_checkpoints(name, workdir)
     saved.write_text(json.dumps(cfg_dict, indent=1) + "\n")
