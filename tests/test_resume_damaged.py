@@ -254,3 +254,20 @@ def test_a_cached_stage_with_no_intact_checkpoint_is_trained_again(tmp_path, cap
     assert (directory / "checkpoints.damaged").is_dir()
     _same(again, out)
     assert go()[2]  # and cached again
+
+
+def test_emac_finished_reads_the_runs_last_checkpoint(tmp_path):
+    """`harness.emac_finished`, which keeps a `--resume` that only evaluates from compiling the EMAC+ step ahead:
+    true only when the run's checkpoints reach the config's iterations."""
+    from emac_jax.experiments import harness
+
+    config = ml_collections.ConfigDict({"emac": {"iterations": 3}})
+    assert not harness.emac_finished(config, None)
+    assert not harness.emac_finished(config, tmp_path)  # no run yet
+    _write(tmp_path / "emac" / "checkpoints", steps=(1, 2))
+    assert not harness.emac_finished(config, tmp_path)
+    _write(tmp_path / "emac" / "checkpoints", steps=(3,))
+    assert harness.emac_finished(config, tmp_path)
+    assert not harness.emac_finished(config, tmp_path, "emac_ce")
+    config.emac.iterations = 5  # a resume that extends the run compiles its step
+    assert not harness.emac_finished(config, tmp_path)

@@ -165,7 +165,7 @@ def build_pipeline(config, workdir):
              config.model.vision, config.model.lm)
     envs = make_envs(config)
     models = build_models(config, envs)
-    compile_ahead(config, envs, models)
+    compile_ahead(config, envs, models, workdir=workdir)
     lm_params, vlm_lm, a_metrics = build_lms(config, envs, models, workdir)
     log.info("stage A done: %s", a_metrics)
     pi_ref, v_metrics = build_vision(config, envs, models, vlm_lm, workdir)
@@ -173,13 +173,14 @@ def build_pipeline(config, workdir):
     return envs, models, lm_params, pi_ref
 
 
-def compile_ahead(config, envs: Envs, models: Models, emac: bool = True) -> CompileAhead:
+def compile_ahead(config, envs: Envs, models: Models, emac: bool = True, workdir=None) -> CompileAhead:
     """Queues the compilation of the programs stages B, C, EMAC+ and the evaluation will run, in the order they are
     needed, on a background thread (`ahead.CompileAhead`): they compile while stage A runs. The stages wait for
     their program's job before its first call, which then loads it from the persistent compilation cache (the
     EMAC+ step: calls the job's executable). Only with `config.compile_ahead` (the configs' default: more than 2
     cores) and the cache on (`EMAC_JAX_CACHE=0` turns both off). `emac=False` leaves out the EMAC+ step (the
-    pretrain command runs none)."""
+    pretrain command runs none), as does a `workdir` whose EMAC+ run has all its iterations (a `--resume` that only
+    evaluates: compiling the step it never runs cost a resumed gpu-preset run 3 of its 6 minutes)."""
     models.ahead.close()
     models.ahead = ahead = CompileAhead.start(bool(config.get("compile_ahead", False)))
     if not ahead.enabled:
@@ -207,7 +208,7 @@ def compile_ahead(config, envs: Envs, models: Models, emac: bool = True) -> Comp
         jstep, make_state = members_program(config, envs, models, lm, vlm, members, loss=loss)
         return jstep.lower(jax.eval_shape(make_state, lm, vlm), key).compile()
 
-    if emac:
+    if emac and not emac_finished(config, workdir, "emac" if loss == "dpo" else f"emac_{loss}"):
         ahead.submit("emac", emac_job, key=(config_to_dict(config), members, loss))
     if questions and vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene) not in ahead:
         ahead.submit(vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene),
@@ -221,6 +222,15 @@ def compile_ahead(config, envs: Envs, models: Models, emac: bool = True) -> Comp
             ahead.submit(vqa_job("ood", ev.vqa_scenes, ev.vqa_per_scene),
                          lambda: vqa.compile_vqa_dataset(envs.ood, ev.vqa_scenes, ev.vqa_per_scene))
     return ahead
+
+
+def emac_finished(config, workdir, subdir: str = "emac") -> bool:
+    """Whether `workdir/subdir` holds an EMAC+ run checkpointed after all of `config.emac.iterations`."""
+    if workdir is None or not (pathlib.Path(workdir) / subdir / "checkpoints").is_dir():
+        return False
+    with Checkpointer(pathlib.Path(workdir) / subdir / "checkpoints") as ckpt:
+        last = ckpt.latest_step()
+    return last is not None and last >= config.emac.iterations
 
 
 def close_ahead(models: Models) -> None:
