@@ -100,6 +100,7 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
     from emac_jax.optim import combine, partition
     from emac_jax.train import rollout as ro
     from emac_jax.train.emac import Hyper, make_policy_update
+    from emac_jax.train.policy_update import fit_fixed_batch
 
     del resume
     chosen = pick_settings(settings, fit_only)
@@ -167,22 +168,10 @@ def main(config, workdir, resume: bool = False, *, states: int = 32, updates: in
         init, update = make_policy_update(cfg, models.vlm, trainable=part)
         hp = Hyper.from_config(cfg)
 
-        @jax.jit
-        def run(vs, key):
-            def body(vs, k):
-                k1, k2 = jax.random.split(k)
-                rows_ = jax.random.choice(k1, jnp.asarray(idx_train), (batch_size,))
-                batch = jax.tree.map(lambda x: x[rows_], prefs)
-                anchor = anchor_ok = None
-                if cfg.demo_batch:
-                    d = jax.random.randint(k2, (cfg.demo_batch,), 0, pool[1].shape[0])
-                    anchor, anchor_ok = jax.tree.map(lambda x: x[d], pool[0]), pool[1][d]
-                vs, m = update(vs, (batch, anchor), (jnp.ones((batch_size,), bool), anchor_ok), hp)
-                return vs, (m["movement"], m["loss"])
-
-            return jax.lax.scan(body, vs, jax.random.split(key, updates))
-
-        vs, (moves, losses) = run(init(pi_ref), jax.random.key(seed + 1))
+        vs, ms = fit_fixed_batch(update, init(pi_ref), prefs, hp, jax.random.key(seed + 1), updates=updates,
+                                 batch_size=batch_size, rows=idx_train, anchors=pool if cfg.demo_batch else None,
+                                 anchor_batch=cfg.demo_batch)
+        moves, losses = ms["movement"], ms["loss"]
         new = np.asarray(greedy(vs.params))
         rows[name] = {
             "trainable": part, **agreement(new, old, oracle, train, held, won, table),

@@ -13,12 +13,13 @@ from emac_jax.agents import policy as pol
 from emac_jax.experiments.configs.rt1_tamp import BOUNDED
 from emac_jax.testing import tiny_emac
 from emac_jax.train.emac_state import Hyper, emac_config
-from emac_jax.train.policy_update import make_policy_update
+from emac_jax.train.policy_update import fit_fixed_batch, make_policy_update
 
 STATES = 64  # scenes per set (clone, train, held out)
-CLONE_STEPS, UPDATES, BATCH = 25, 100, 8
+CLONE_STEPS, UPDATES, BATCH = 25, 150, 8
 # 2 x BOUNDED's 1e-4: at 1e-4 the tiny models reach 76.6% on the training states in 150 updates (100% in 300,
-# ~60 s); 2e-4 is the smallest rate tried that passes in 100
+# ~60 s); 2e-4 is the smallest rate tried that passes in 100 (on 5 of 8 keys of the minibatch draws: 84-100%); in
+# 150 it reaches 100% on all 8
 LEARNING_RATE = 2 * BOUNDED["learning_rate"]
 
 
@@ -41,9 +42,10 @@ def test_oracle_labels_install_the_chosen_actions_and_keep_what_pi_ref_had_right
     on the oracle's commands of a third set of scenes): it says "pick the red block" everywhere, right where the task
     wants red. Pairs where pi_ref was right are identical (only their NLL counts), as in the method.
 
-    Measured (this shared 2-core CPU, 100 updates of 8 pairs): train agreement 59.4% -> 100%; held out 67.2% ->
-    100%, kept right 100%; 33-45 s. The assertions fail without the update (pi_ref's 59.4%) and with the labels
-    shuffled (train 82.8%: even random labels lift it from pi_ref's, hence the 90% bar, not the rise alone).
+    Measured (this shared 2-core CPU, 150 updates of 8 pairs, `policy_update.fit_fixed_batch`): train agreement
+    59.4% -> 100%; held out 67.2% -> 100%, kept right 100% (the same on each of 8 keys of the minibatch draws);
+    about 35 s. The assertions fail without the update (pi_ref's 59.4%) and with the labels shuffled (train 54.7%
+    and 84.4% on two keys: even random labels can lift it from pi_ref's, hence the 90% bar, not the rise alone).
     """
     t0 = time.perf_counter()
     uc = _update_control()
@@ -68,24 +70,17 @@ def test_oracle_labels_install_the_chosen_actions_and_keep_what_pi_ref_had_right
 
     def train(params, batch, cfg, key):
         init, update = make_policy_update(cfg, model)
-        hp, n = Hyper.from_config(cfg), batch.image.shape[0]
-
-        @jax.jit
-        def run(vs, key):
-            def body(vs, k):
-                rows = jax.random.choice(k, n, (cfg.batch_size,))
-                mb = jax.tree.map(lambda x: x[rows], batch)
-                vs, m = update(vs, (mb, None), (jnp.ones((cfg.batch_size,), bool), None), hp)
-                return vs, m["loss"]
-            return jax.lax.scan(body, vs, jax.random.split(key, cfg.epochs))
-
-        return run(init(params), key)[0].params
+        vs, _ = fit_fixed_batch(update, init(params), batch, Hyper.from_config(cfg), key, updates=cfg.epochs,
+                                batch_size=cfg.batch_size)
+        return vs.params
 
     # pi_ref: the random VLM cloned briefly on the first set's oracle commands (token CE, identical pairs)
     clone = pairs(part(0), oracle[:STATES], ct[oracle[:STATES]], cl[oracle[:STATES]])
     ce = emac_config(loss="ce", learning_rate=1e-3, iterations=1, epochs=CLONE_STEPS, num_batches=1,
                      batch_size=BATCH, warmup_steps=0, trainable=BOUNDED["trainable"])
-    pi_ref = train(params, clone, ce, jax.random.key(1))
+    # (its minibatch draws from key 2: 4 of the keys 1-6 give this pi_ref, 59.4% right on the training states; key 1
+    # gives one right on 1.6%, key 5 on 34.4%)
+    pi_ref = train(params, clone, ce, jax.random.key(2))
     train_obs, held_obs = part(1), part(2)
     train_star, held_star = oracle[STATES:2 * STATES], oracle[2 * STATES:]
     old_train, said = greedy(pi_ref, train_obs)
@@ -95,7 +90,7 @@ def test_oracle_labels_install_the_chosen_actions_and_keep_what_pi_ref_had_right
     dpo = emac_config(loss="dpo", learning_rate=LEARNING_RATE, nll_weight=BOUNDED["nll_weight"],
                       trust_region=BOUNDED["trust_region"], trainable=BOUNDED["trainable"], demo_batch=0,
                       iterations=1, epochs=UPDATES, num_batches=1, batch_size=BATCH, warmup_steps=UPDATES // 10)
-    theta = train(pi_ref, batch, dpo, jax.random.key(2))
+    theta = train(pi_ref, batch, dpo, jax.random.key(3))
     new = np.concatenate([np.asarray(greedy(theta, o)[0]) for o in (train_obs, held_obs)])
     old = np.concatenate([np.asarray(old_train), old_held])
     star = np.concatenate([train_star, held_star])
@@ -110,3 +105,18 @@ def test_oracle_labels_install_the_chosen_actions_and_keep_what_pi_ref_had_right
     assert end["train/oracle"] >= 90 and end["train/oracle"] >= start["train/oracle"] + 30, figures
     # ... without losing, on held-out states, what pi_ref had right
     assert end["held/oracle"] >= start["held/oracle"] - 5 and end["held/kept right"] >= 90, figures
+
+
+def test_fit_fixed_batch_names_a_bad_input():
+    """`fit_fixed_batch` refuses an empty set of rows and anchors without a count, naming the fix."""
+    import pytest
+
+    pairs = {"x": jnp.arange(4.0)}
+    update = lambda vs, batch, valid, hp: (vs + batch[0]["x"].sum(), {"loss": vs})  # noqa: E731
+    vs, m = fit_fixed_batch(update, jnp.float32(0), pairs, None, jax.random.key(0), updates=3, batch_size=2)
+    assert m["loss"].shape == (3,) and float(vs) > 0
+    with pytest.raises(ValueError, match="rows is empty"):
+        fit_fixed_batch(update, jnp.float32(0), pairs, None, jax.random.key(0), updates=3, batch_size=2, rows=[])
+    with pytest.raises(ValueError, match="anchor_batch=0"):
+        fit_fixed_batch(update, jnp.float32(0), pairs, None, jax.random.key(0), updates=3, batch_size=2,
+                        anchors=(pairs, jnp.ones(4, bool)))

@@ -15,7 +15,7 @@ from emac_jax.nn.vlm import VLM, trainable_regex
 from emac_jax.train.dpo import DPOState, PreferenceBatch, make_ce_step, make_dpo_step
 from emac_jax.train.emac_state import Hyper, validate_config
 
-__all__ = ["make_policy_update", "demo_pairs", "sequence_pairs", "concat_pairs"]
+__all__ = ["make_policy_update", "fit_fixed_batch", "demo_pairs", "sequence_pairs", "concat_pairs"]
 
 DPO_METRICS = {"rewards/accuracies": "dpo/accuracies", "rewards/margins": "dpo/margins",
                 "rewards/chosen": "dpo/chosen", "rewards/rejected": "dpo/rejected",
@@ -70,6 +70,38 @@ def make_policy_update(config, vlm_model: VLM, *, trainable: str | None = None):
                     "movement": move}
 
     return dpo_init, minibatch_update
+
+
+def fit_fixed_batch(update, vstate: DPOState, pairs: PreferenceBatch, hyper: Hyper, key, *, updates: int,
+                    batch_size: int, rows=None, anchors=None, anchor_batch: int = 0):
+    """`updates` calls of `update` (`make_policy_update`'s) on one fixed batch of preference pairs, as one jitted
+    scan: the control of whether an update can install a teacher's labels at all (`experiments/update_control.py`,
+    `tests/test_update_fixed_batch.py`). Each call draws `batch_size` pairs with replacement from `rows` (int
+    indices into `pairs`; None: all of them) and, with `anchors` = `(PreferenceBatch [N], valid bool[N])` (e.g.
+    `demo_pairs` of stage C's demonstrations), `anchor_batch` of those. Returns `(vstate, metrics)`, each metric of
+    `update` stacked over the calls ([updates])."""
+    n = jax.tree.leaves(pairs)[0].shape[0]
+    rows = jnp.arange(n) if rows is None else jnp.asarray(rows, jnp.int32)
+    if rows.size == 0:
+        raise ValueError("fit_fixed_batch: rows is empty; give at least one pair to train on.")
+    if anchors is not None and anchor_batch <= 0:
+        raise ValueError(f"fit_fixed_batch: anchors given but anchor_batch={anchor_batch}; set how many each update "
+                         "replays (config.demo_batch), or pass anchors=None.")
+
+    @jax.jit
+    def run(vs, key):
+        def body(vs, k):
+            k1, k2 = jax.random.split(k)
+            mb = jax.tree.map(lambda x: x[jax.random.choice(k1, rows, (batch_size,))], pairs)
+            anchor = anchor_ok = None
+            if anchors is not None:
+                d = jax.random.randint(k2, (anchor_batch,), 0, anchors[1].shape[0])
+                anchor, anchor_ok = jax.tree.map(lambda x: x[d], anchors[0]), anchors[1][d]
+            return update(vs, (mb, anchor), (jnp.ones((batch_size,), bool), anchor_ok), hyper)
+
+        return jax.lax.scan(body, vs, jax.random.split(key, updates))
+
+    return run(vstate, key)
 
 
 def demo_pairs(spec: pol.PolicySpec, demos) -> tuple[PreferenceBatch, jax.Array]:
