@@ -123,10 +123,10 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                align_weight=0.0, align_batch=64 if big else 16, align_skills=0))
     # EMAC+ (Algorithm 1): `emac_jax.train.emac.emac_config` keys, with the bounded, anchored update (`BOUNDED`); the gpu
     # preset gathers 128 scenes a seed per iteration into a D of 8,192 states (Run 24; at 64 and 4,096 it was Run 22's).
-    # The CPU default: 6 iterations of 16 scenes, about 360 states a seed, 8 minibatches of 32 pairs per epoch (with
+    # The CPU default: 5 iterations of 16 scenes, about 300 states a seed, 8 minibatches of 32 pairs per epoch (with
     # 3 iterations of 4 scenes, 36-54 states, even a perfect teacher moved nothing: results/rt1_tamp.md, Runs 25-27).
     c.emac = ml_collections.ConfigDict({
-        **dict(iterations=10 if big else 6, num_envs=128 if big else 16, epochs=2, batch_size=64 if big else 32,
+        **dict(iterations=10 if big else 5, num_envs=128 if big else 16, epochs=2, batch_size=64 if big else 32,
                num_batches=8, buffer_capacity=8192 if big else 512, beta=0.1, warmup_steps=2,
                history_len=2, lora_steps=4, lora_lr=1e-3),
         **DPO_OPTIONS, **UPDATE_OPTIONS, **BOUNDED,
