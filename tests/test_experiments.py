@@ -492,13 +492,13 @@ def test_a_resumed_run_reports_every_iteration(tmp_path, monkeypatch):
     models = types.SimpleNamespace(ahead=CompileAhead(enabled=False))  # nothing compiled ahead
     members = [dict(label="emac", row="emac", seed=s, hyper={}) for s in range(2)]
     cfg = configs.get_config("cpu")
+    cfg.emac.iterations = 3  # (not the default's: this run's)
     with pytest.raises(KeyboardInterrupt):
         ms.run_members(cfg, None, models, None, None, tmp_path, members)
     kill_at[0] = -1
     state, cont = ms.run_members(cfg, None, models, None, None, tmp_path, members, resume=True)  # runs iteration 2
     _, again = ms.run_members(cfg, None, models, None, None, tmp_path, members, resume=True)  # nothing left to run
     np.testing.assert_array_equal(state, [3, 3])
-    assert cfg.emac.iterations == 3
     assert [h["iteration"] for h in cont] == [h["iteration"] for h in again] == [0, 1, 2]
     assert [h["success"] for h in cont] == [h["success"] for h in again] == [[0.1, 0.1], [0.2, 0.2], [0.3, 0.3]]
     assert again == cont
