@@ -504,6 +504,19 @@ def test_a_resumed_run_reports_every_iteration(tmp_path, monkeypatch):
     assert again == cont
 
 
+def test_each_loss_group_of_emac_has_its_folder():
+    """`members.loss_subdir`, the folder run_rows writes each loss's EMAC+ program to (and the compile-ahead's
+    check of a finished run reads): "emac" when the rows share one loss, "emac_ce" for the CE rows beside DPO's."""
+    from emac_jax.experiments import members as ms
+
+    cfg = configs.get_config("cpu")
+    assert ms.loss_subdir(cfg, "dpo") == "emac"
+    cfg.rows = ("ce",)
+    assert ms.loss_subdir(cfg, "ce") == "emac"
+    cfg.rows = ("emac", "ce")
+    assert (ms.loss_subdir(cfg, "dpo"), ms.loss_subdir(cfg, "ce")) == ("emac", "emac_ce")
+
+
 def test_the_experiments_run_full_float32_matmuls_on_an_accelerator(monkeypatch):
     """pipeline.matmul_precision: "highest" on a GPU/TPU unless JAX_DEFAULT_MATMUL_PRECISION says otherwise; the
     CPU keeps JAX's default (its float32 matmuls are full precision)."""

@@ -8,6 +8,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from emac_jax.agents import policy as pol
 from emac_jax.experiments.configs.rt1_tamp import BOUNDED
@@ -109,8 +110,6 @@ def test_oracle_labels_install_the_chosen_actions_and_keep_what_pi_ref_had_right
 
 def test_fit_fixed_batch_names_a_bad_input():
     """`fit_fixed_batch` refuses an empty set of rows and anchors without a count, naming the fix."""
-    import pytest
-
     pairs = {"x": jnp.arange(4.0)}
     update = lambda vs, batch, valid, hp: (vs + batch[0]["x"].sum(), {"loss": vs})  # noqa: E731
     vs, m = fit_fixed_batch(update, jnp.float32(0), pairs, None, jax.random.key(0), updates=3, batch_size=2)

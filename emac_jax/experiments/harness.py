@@ -21,7 +21,8 @@ from emac_jax.agents import vqa
 from emac_jax.experiments import base_models
 from emac_jax.experiments.ahead import CompileAhead
 from emac_jax.experiments.evaluation import eval_families, evaluate, results_by_row
-from emac_jax.experiments.members import emac_cfg, loss_of, members_program, params_of, row_loss, row_members, run_rows
+from emac_jax.experiments.members import (emac_cfg, loss_of, loss_subdir, members_program, params_of, row_loss,
+                                          row_members, run_rows)
 from emac_jax.experiments.pipeline import (Envs, Models, build_lms, build_models, build_vision, domain_of,
                                            expert_kwargs, expert_rows, jax_setup, make_envs, rollout_job,
                                            vqa_families, vqa_job)
@@ -208,7 +209,7 @@ def compile_ahead(config, envs: Envs, models: Models, emac: bool = True, workdir
         jstep, make_state = members_program(config, envs, models, lm, vlm, members, loss=loss)
         return jstep.lower(jax.eval_shape(make_state, lm, vlm), key).compile()
 
-    if emac and not emac_finished(config, workdir, "emac" if loss == "dpo" else f"emac_{loss}"):
+    if emac and not emac_finished(config, workdir, loss_subdir(config, loss)):
         ahead.submit("emac", emac_job, key=(config_to_dict(config), members, loss))
     if questions and vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene) not in ahead:
         ahead.submit(vqa_job("id", ev.vqa_scenes, ev.vqa_per_scene),
@@ -226,9 +227,10 @@ def compile_ahead(config, envs: Envs, models: Models, emac: bool = True, workdir
 
 def emac_finished(config, workdir, subdir: str = "emac") -> bool:
     """Whether `workdir/subdir` holds an EMAC+ run checkpointed after all of `config.emac.iterations`."""
-    if workdir is None or not (pathlib.Path(workdir) / subdir / "checkpoints").is_dir():
+    directory = None if workdir is None else pathlib.Path(workdir) / subdir / "checkpoints"
+    if directory is None or not directory.is_dir():
         return False
-    with Checkpointer(pathlib.Path(workdir) / subdir / "checkpoints") as ckpt:
+    with Checkpointer(directory) as ckpt:
         last = ckpt.latest_step()
     return last is not None and last >= config.emac.iterations
 

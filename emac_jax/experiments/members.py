@@ -83,6 +83,13 @@ def member_key_index(member: dict) -> int:
     return int(member["seed"]) * len(ROWS) + list(ROWS).index(member["row"])
 
 
+def loss_subdir(config, loss: str) -> str:
+    """The folder of `workdir` that `run_rows` gives the EMAC+ program of `loss`: "emac" when every row trains with
+    one loss, else "emac" for DPO's and "emac_<loss>" for the others'."""
+    several = len({row_loss(config, m["row"]) for m in row_members(config)}) > 1
+    return f"emac_{loss}" if several and loss != "dpo" else "emac"
+
+
 def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, resume: bool = False):
     """EMAC+ for every row x seed, one vmapped program per loss (`ROWS[row]["loss"]`: DPO unless "ce"); returns
     (stacked EmacState [R * S] in row order, history, labels)."""
@@ -96,7 +103,7 @@ def run_rows(config, envs: Envs, models: Models, lm_params, pi_ref, workdir, *, 
     for loss in losses:
         group = [m for m in members if row_loss(config, m["row"]) == loss]
         st, hist = run_members(config, envs, models, lm_params, pi_ref, workdir, group, resume=resume, loss=loss,
-                               subdir="emac" if loss == "dpo" else f"emac_{loss}")
+                               subdir=loss_subdir(config, loss))
         states.append(st)
         histories.append(hist)
         order += group
