@@ -158,6 +158,36 @@ def test_one_compiled_rollout_serves_other_starting_layouts(setup):
         R.rollout(env, model, spec, params, key, mode, init_env=other, **kw)
 
 
+def test_run_episodes_gives_each_episode_the_rollouts_outcome_and_frames(setup):
+    """The evaluation's work queue (`run_episodes`, 3 slots over 12 episodes) against `rollout`'s batches of 4 from
+    the same resets: the expert's and the greedy policy's episodes end as they do there, with the same steps and
+    the recorded episodes' frames."""
+    env, model, params, spec = setup
+    keys = [jax.random.key(k) for k in (5, 6, 7)]
+    fams = [jnp.asarray([1, 0, 1, 0], jnp.int32)] * 3
+    pool = R.reset_pool(env, keys, fams, num_envs=NUM_ENVS)
+    assert pool.obs.image.shape[0] == 12
+    for mode in ("expert", "policy"):
+        ref = [R.rollout(env, model, spec, params, k, jnp.int32(R.MODES[mode]), num_envs=NUM_ENVS,
+                         num_steps=NUM_STEPS, families=f) for k, f in zip(keys, fams)]
+        won = np.concatenate([np.asarray(t.won) for t in ref])
+        steps = np.concatenate([np.asarray(t.steps) for t in ref])
+        eps = R.run_episodes(env, model, spec, params, pool, jax.random.key(0), R.MODES[mode], slots=3,
+                             num_steps=NUM_STEPS, record=2)
+        np.testing.assert_array_equal(np.asarray(eps.won), won)
+        np.testing.assert_array_equal(np.asarray(eps.steps), steps)
+        np.testing.assert_array_equal(np.asarray(eps.live), np.asarray(ref[0].live[:2]))
+        for j in range(2):
+            n = min(int(steps[j]) + 1, NUM_STEPS)  # the frames before each step, then the end's
+            np.testing.assert_array_equal(np.asarray(eps.image[j, :n]), np.asarray(ref[0].obs.image[j, :n]))
+        if mode == "expert":  # the episodes end at different steps (else the queue has nothing to schedule)
+            assert won.any() and len(set(steps.tolist())) > 1, steps
+    for bad, match in ((dict(slots=0), "slots must be an int >= 1"), (dict(record=13), r"record must be .* N=12")):
+        kw = dict(slots=3, num_steps=NUM_STEPS) | bad
+        with pytest.raises(ValueError, match=match):
+            R.run_episodes(env, model, spec, params, pool, jax.random.key(0), 1, **kw)
+
+
 def test_bc_step_donated_equals_undonated_and_does_not_retrace(setup, demos):
     env, model, params, spec = setup
     tx = optim.adamw(1e-2, 10, 0)  # no warm-up: the first step moves the weights

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from emac_jax.agents import vqa
-from emac_jax.experiments.pipeline import FAMILY_NAMES, Envs, Models, domain_of, rollout_job, vqa_families, vqa_job
+from emac_jax.experiments.pipeline import FAMILY_NAMES, Envs, Models, domain_of, episodes_job, vqa_families, vqa_job
 from emac_jax.train import rollout as ro
 
 def task_families(senv, obs_task: jax.Array) -> np.ndarray:
@@ -32,6 +32,12 @@ def eval_families(config, round_: int) -> jax.Array | None:
         return None
     e = config.eval.num_envs
     return jnp.asarray((np.arange(e) + round_ * e) % n, jnp.int32)
+
+
+def eval_record(config) -> int:
+    """How many of the evaluation's first episodes `evaluate` records frames of: one per task family (they take
+    turns), for the GIFs of one episode a family."""
+    return min(len(FAMILY_NAMES[domain_of(config)]), config.eval.rounds * config.eval.num_envs)
 
 
 def _splits(envs: Envs) -> tuple:
@@ -78,28 +84,25 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
     domain = domain_of(config)
     fams = vqa_families(config)
     splits = _splits(envs)
-    bar = tqdm(total=len(splits) * len(params_list) * ev.rounds, desc="evaluation", unit="rollout",
-               dynamic_ncols=True)
+    bar = tqdm(total=len(splits) * len(params_list), desc="evaluation", unit="agent", dynamic_ncols=True)
     for split, senv in splits:
-        bar.set_postfix(split=split)
+        bar.set_postfix(split=split, episodes=ev.rounds * ev.num_envs)
         vbatch = _vqa_batch(config, models, split, senv) if fams else None
-        models.ahead.wait(rollout_job(ev.num_envs, config.env.max_skill_steps))
+        models.ahead.wait(episodes_job(ev.rounds * ev.num_envs, ev.num_envs, config.env.max_skill_steps))
         models.ahead.wait(f"reset {split}")
+        # the rounds' scenes (`rollout`'s resets under each round's key), made once for every agent; the ood scenes
+        # differ only in layout, so they start from senv's resets and run in envs.train's compiled program
+        keys = [jax.random.key(config.seed + 41 + r) for r in range(ev.rounds)]
+        rows = [eval_families(config, r) for r in range(ev.rounds)]
+        pool = ro.reset_pool(senv, keys, None if rows[0] is None else rows, num_envs=ev.num_envs)
+        fam = task_families(senv, np.asarray(pool.obs.task))
+        record = eval_record(config)
         for i, p in enumerate(params_list):
-            fam, won = [], []
-            # several fresh batches through envs.train's compiled rollout (the one stages B, C use); the ood
-            # scenes differ only in layout, so they start from senv's resets (init_env) in that same rollout
-            for r in range(ev.rounds):
-                t = ro.rollout(envs.train, models.vlm, envs.spec, p, jax.random.key(config.seed + 41 + r),
-                               jnp.int32(ro.MODES["policy"]), num_envs=ev.num_envs,
-                               num_steps=config.env.max_skill_steps, init_env=senv,
-                               families=eval_families(config, r))
-                bar.update(1)
-                fam.append(task_families(senv, np.asarray(t.obs.task[:, 0])))
-                won.append(np.asarray(t.won))
-                if r == 0:
-                    first, fam0, won0 = t, fam[0], won[0]
-            fam, won = np.concatenate(fam), np.concatenate(won)
+            eps = ro.run_episodes(envs.train, models.vlm, envs.spec, p, pool, jax.random.key(config.seed + 41),
+                                  ro.MODES["policy"], slots=ev.num_envs, num_steps=config.env.max_skill_steps,
+                                  record=record)
+            won = np.asarray(eps.won)
+            bar.update(1)
             for f, name in enumerate(FAMILY_NAMES[domain]):
                 m = fam == f
                 out[i][f"{split}/{name}"] = float(100 * won[m].mean()) if m.any() else float("nan")
@@ -109,11 +112,8 @@ def evaluate(config, envs: Envs, models: Models, params_list, *, keep_frames: bo
             for k, v in acc.items():
                 out[i][f"{split}/{k}"] = float(100 * v)
             if keep_frames and i == 0 and split == "id":
-                for f in range(len(FAMILY_NAMES[domain])):
-                    idx = np.flatnonzero(fam0 == f)
-                    if idx.size:
-                        j = int(idx[0])
-                        frames[f] = (np.asarray(first.obs.image[j]), np.asarray(first.live[j]), bool(won0[j]))
+                for j in range(record):
+                    frames.setdefault(int(fam[j]), (np.asarray(eps.image[j]), np.asarray(eps.live[j]), bool(won[j])))
     bar.close()
     return (out, frames) if keep_frames else out
 

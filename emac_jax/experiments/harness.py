@@ -20,11 +20,11 @@ import jax.numpy as jnp
 from emac_jax.agents import vqa
 from emac_jax.experiments import base_models
 from emac_jax.experiments.ahead import CompileAhead
-from emac_jax.experiments.evaluation import eval_families, evaluate, results_by_row
+from emac_jax.experiments.evaluation import eval_families, eval_record, evaluate, results_by_row
 from emac_jax.experiments.members import (emac_cfg, loss_of, loss_subdir, members_program, params_of, row_loss,
                                           row_members, run_rows)
 from emac_jax.experiments.pipeline import (Envs, Models, build_lms, build_models, build_vision, domain_of,
-                                           expert_kwargs, expert_rows, jax_setup, make_envs, rollout_job,
+                                           episodes_job, expert_kwargs, expert_rows, jax_setup, make_envs, rollout_job,
                                            vqa_families, vqa_job)
 from emac_jax.experiments.validate import check_experiment, check_workdir
 from emac_jax.nn import init_vlm
@@ -190,11 +190,13 @@ def compile_ahead(config, envs: Envs, models: Models, emac: bool = True, workdir
     lm = jax.eval_shape(lambda k: models.lm.init(k, jnp.ones((1, 8), jnp.int32))["params"], key)
     vlm = jax.eval_shape(lambda k, p: stages.with_lm_params(init_vlm(models.vlm_config, k)[1], p), key, lm)
     b, c, ev = config.stage_b, config.stage_c, config.eval
-    shapes = dict.fromkeys([(b.num_envs, b.num_steps), (c.num_envs, c.num_steps),
-                            (ev.num_envs, config.env.max_skill_steps)])
-    for n, t in shapes:
+    for n, t in dict.fromkeys([(b.num_envs, b.num_steps), (c.num_envs, c.num_steps)]):
         ahead.submit(rollout_job(n, t), lambda n=n, t=t: ro.compile_rollout(
             envs.train, models.vlm, envs.spec, vlm, num_envs=n, num_steps=t))
+    episodes, t = ev.rounds * ev.num_envs, config.env.max_skill_steps
+    ahead.submit(episodes_job(episodes, ev.num_envs, t), lambda: ro.compile_episodes(
+        envs.train, models.vlm, envs.spec, vlm, episodes=episodes, slots=ev.num_envs, num_steps=t,
+        record=eval_record(config)))
     questions = bool(vqa_families(config))
     if questions and not b.get("vqa_fresh", False):  # a fixed pool of stage B's questions (fresh: in its step)
         ahead.submit(vqa_job("id", b.vqa_scenes, b.vqa_per_scene),

@@ -22,8 +22,8 @@ from emac_jax.envs.core import Observation
 from emac_jax.envs.noise import noisy_image
 from emac_jax.nn.vlm import VLM
 
-__all__ = ["MODES", "Trajectory", "rollout", "compile_rollout", "compile_reset", "collect_captions", "collect_demos",
-           "evaluate_policy"]
+__all__ = ["MODES", "Trajectory", "rollout", "compile_rollout", "compile_reset", "reset_pool", "Episodes", "run_episodes",
+           "compile_episodes", "collect_captions", "collect_demos", "evaluate_policy"]
 
 MODES = {"random": 0, "expert": 1, "policy": 2}
 
@@ -145,13 +145,9 @@ def _reset_batch(env, key, families=None, *, num_envs: int):
     return jax.vmap(env.reset)(keys, families)
 
 
-@functools.partial(jax.jit, static_argnames=("env", "model", "spec", "num_steps", "greedy", "fallback"))
-def _rollout_from(env, model: VLM, spec: pol.PolicySpec, params, state, k_run, mode, noise_rate, *,
-                  num_steps: int, greedy: bool, fallback: str) -> Trajectory:
-    expert = env.expert_action
-    num_envs = jax.tree.leaves(state)[0].shape[0]
-    h, k = spec.history_len, spec.action_len
-    table_fn = env.command_table
+def _agent(model: VLM, spec: pol.PolicySpec, params, mode, noise_rate, *, greedy: bool, fallback: str):
+    """The acting policy of one environment chosen by the traced `mode` (0 random, 1 expert, 2 pi_theta):
+    `agent(state, hist, hlen, key, tokens, lens, a_exp) -> (command id, the tokens it said)`."""
 
     def agent(s, hist, hlen, key, tokens, lens, a_exp):
         k_pol, k_rand = jax.random.split(key)
@@ -172,6 +168,19 @@ def _rollout_from(env, model: VLM, spec: pol.PolicySpec, params, state, k_run, m
                            fallback=fallback)
 
         return jax.lax.switch(jnp.clip(mode, 0, 2), [random_, expert_, policy_], None)
+
+    return agent
+
+
+@functools.partial(jax.jit, static_argnames=("env", "model", "spec", "num_steps", "greedy", "fallback"))
+def _rollout_from(env, model: VLM, spec: pol.PolicySpec, params, state, k_run, mode, noise_rate, *,
+                  num_steps: int, greedy: bool, fallback: str) -> Trajectory:
+    expert = env.expert_action
+    num_envs = jax.tree.leaves(state)[0].shape[0]
+    h, k = spec.history_len, spec.action_len
+    table_fn = env.command_table
+
+    agent = _agent(model, spec, params, mode, noise_rate, greedy=greedy, fallback=fallback)
 
     def one_step(s, hist, hlen, won, nsteps, key):
         tokens, lens = table_fn(s)
@@ -198,6 +207,113 @@ def _rollout_from(env, model: VLM, spec: pol.PolicySpec, params, state, k_run, m
     (_, _, _, won, nsteps), out = jax.lax.scan(body, init, jax.random.split(k_run, num_steps))
     out = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)
     return Trajectory(**out, won=won, steps=nsteps)
+
+
+def reset_pool(env, keys, families=None, *, num_envs: int):
+    """The start states of several batches of episodes, one after the other (leading axis len(keys) * num_envs):
+    batch r is `rollout`'s resets under `keys[r]` (the key `rollout` is given; with `families[r]`,
+    int32[num_envs], its task families). `run_episodes` plays them; every agent given the same pool meets the same
+    scenes and tasks, the scenes `rollout` would reset to with these keys."""
+    if families is not None and len(families) != len(keys):
+        raise ValueError(f"reset_pool: {len(keys)} keys but {len(families)} rows of families (one per key).")
+    batches = [_reset_batch(env, jax.random.split(k)[0], None if families is None else jnp.asarray(f, jnp.int32),
+                            num_envs=num_envs) for k, f in zip(keys, families or [None] * len(keys))]
+    return jax.tree.map(lambda *x: jnp.concatenate(x), *batches)
+
+
+@struct.dataclass
+class Episodes:
+    """What `run_episodes` returns: won bool[N], steps int32[N] (steps taken until the end), and the frames of the
+    first R episodes: image uint8[R, T, S, S, 3] (before each step, then the end's; what `Trajectory.obs.image`
+    holds up to the step after the last live one) and live bool[R, T]."""
+
+    won: jax.Array
+    steps: jax.Array
+    image: jax.Array
+    live: jax.Array
+
+
+def run_episodes(env, model: VLM, spec: pol.PolicySpec, params, init_state, key, mode, *, slots: int,
+                 num_steps: int, greedy: bool = True, fallback: str = "invalid", record: int = 0) -> Episodes:
+    """Plays every start state of `init_state` (leading axis N) to its end on `slots` vmapped environments, each
+    slot taking the next waiting episode as soon as its own ends (a work queue inside one `lax.while_loop`): the
+    outcomes `rollout` records (an `Episodes`), without its per-step records but the frames of the first `record`
+    episodes.
+
+    `rollout` steps every environment of a batch until the batch's longest episode ends (`num_steps` when any
+    fails); here the slots run the episodes' own lengths, about 40% fewer environment steps on the TAMP evaluation.
+    With a greedy policy or the expert (`mode` 1 or 2) each episode's outcome is what `rollout` gives from the same
+    start state; the per-step keys of sampling or random play differ. `env` as in `rollout`; N >= 1.
+    """
+    n = int(jax.tree.leaves(init_state)[0].shape[0])
+    if not isinstance(record, int) or not 0 <= record <= n:
+        raise ValueError(f"run_episodes: record must be an int in [0, N={n}] (got {record!r}).")
+    if not isinstance(slots, int) or slots < 1:
+        raise ValueError(f"run_episodes: slots must be an int >= 1 (got {slots!r}).")
+    if not isinstance(num_steps, int) or num_steps < 1:
+        raise ValueError(f"run_episodes: num_steps must be an int >= 1 (got {num_steps!r}).")
+    return _episodes_from(env, model, spec, params, init_state, key, jnp.asarray(mode, jnp.int32),
+                          slots=min(slots, n), num_steps=num_steps, greedy=greedy, fallback=fallback, record=record)
+
+
+def compile_episodes(env, model: VLM, spec: pol.PolicySpec, params, *, episodes: int, slots: int, num_steps: int,
+                     greedy: bool = True, fallback: str = "invalid", record: int = 0) -> None:
+    """Compiles `run_episodes`' program for a pool of `episodes` start states of `env` without running it (`params`
+    may be abstract), for the compile-ahead worker (`experiments.ahead`)."""
+    one = jax.eval_shape(lambda k: _reset_batch(env, k, num_envs=1), jax.random.key(0))
+    pool = jax.tree.map(lambda x: jax.ShapeDtypeStruct((episodes,) + x.shape[1:], x.dtype), one)
+    _episodes_from.lower(env, model, spec, params, pool, jax.random.key(0), jnp.int32(2),
+                         slots=min(slots, episodes), num_steps=num_steps, greedy=greedy, fallback=fallback,
+                         record=record).compile()
+
+
+@functools.partial(jax.jit, static_argnames=("env", "model", "spec", "slots", "num_steps", "greedy", "fallback",
+                                             "record"))
+def _episodes_from(env, model: VLM, spec: pol.PolicySpec, params, pool, key, mode, *, slots: int, num_steps: int,
+                   greedy: bool, fallback: str, record: int) -> Episodes:
+    n = jax.tree.leaves(pool)[0].shape[0]
+    h, k = spec.history_len, spec.action_len
+    agent = _agent(model, spec, params, mode, None, greedy=greedy, fallback=fallback)
+
+    def one_step(s, hist, hlen, key):
+        tokens, lens = env.command_table(s)
+        a, said = agent(s, hist, hlen, key, tokens, lens, env.expert_action(s))
+        nxt = env.step(s, pol.env_action(a, s.obs.admissible))
+        new_hist, new_hlen = pol.push_history(hist, hlen, said)
+        return nxt, new_hist, new_hlen, env.won(nxt), nxt.done > 0
+
+    def body(c):
+        s, hist, hlen, ep, won, steps, taken, out_won, out_steps, t, frames, live = c
+        rec = jnp.where((ep >= 0) & (ep < record), ep, record)  # the recorded episodes' rows (record: dropped)
+        frames = frames.at[rec, steps].set(s.obs.image, mode="drop")
+        live = live.at[rec, steps].set(True, mode="drop")
+        s, hist, hlen, won_now, ended = jax.vmap(one_step)(s, hist, hlen,
+                                                           jax.random.split(jax.random.fold_in(key, t), slots))
+        active = ep >= 0
+        won, steps = won | won_now, steps + 1
+        # an episode also ends at num_steps (the rollout's horizon), whatever the environment's own limit
+        fin = active & (ended | (steps >= num_steps))
+        at = jnp.where(fin, ep, n)  # n: out of range, dropped
+        out_won = out_won.at[at].set(won, mode="drop")
+        out_steps = out_steps.at[at].set(steps, mode="drop")
+        frames = frames.at[jnp.where(fin, rec, record), steps].set(s.obs.image, mode="drop")  # the end's frame
+        nxt_ep = taken + jnp.cumsum(fin) - 1  # the finished slots take the next waiting episodes, in slot order
+        fresh = fin & (nxt_ep < n)
+        start = jax.tree.map(lambda x: x[jnp.clip(nxt_ep, 0, n - 1)], pool)
+        s = jax.tree.map(lambda a, b: jnp.where(fresh.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), start, s)
+        zero = lambda x: jnp.where(fin.reshape((-1,) + (1,) * (x.ndim - 1)), jnp.zeros_like(x), x)  # noqa: E731
+        ep = jnp.where(fin, jnp.where(fresh, nxt_ep, -1), ep)
+        return (s, zero(hist), zero(hlen), ep, zero(won), zero(steps), taken + fin.sum(), out_won, out_steps, t + 1,
+                frames, live)
+
+    first = jnp.arange(slots)
+    init = (jax.tree.map(lambda x: x[first], pool), jnp.zeros((slots, h, k), jnp.int32),
+            jnp.zeros((slots,), jnp.int32), first.astype(jnp.int32), jnp.zeros((slots,), bool),
+            jnp.zeros((slots,), jnp.int32), jnp.int32(slots), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32),
+            jnp.int32(0), jnp.zeros((record, num_steps) + pool.obs.image.shape[1:], pool.obs.image.dtype),
+            jnp.zeros((record, num_steps), bool))
+    out = jax.lax.while_loop(lambda c: jnp.any(c[3] >= 0), body, init)
+    return Episodes(won=out[7], steps=out[8], image=out[10], live=out[11])
 
 
 def collect_captions(env, model, spec, params, key, *, num_envs: int, num_steps: int):
