@@ -133,7 +133,8 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     })
     # Evaluation: rounds x num_envs fresh scenes per distribution, the planning families (p1, p2) in turn (as many
     # episodes of each: evaluation.eval_families); VQA questions per family. The CPU default: 64 episodes per family
-    # and distribution (one episode: 1.6 points; 16 rounds of stage C's 8 scenes, one compiled rollout).
+    # and distribution (one episode: 1.6 points; 16 rounds of 8 scenes, played on 8 slots of one compiled work queue,
+    # rollout.run_episodes).
     # (vqa_scenes: as stage B's, or both >= 256, so that both share one compiled question sampler: vqa_dataset
     # samples in chunks of min(256, scenes))
     c.eval = ml_collections.ConfigDict(dict(num_envs=64 if big else 8, rounds=4 if big else 16,
