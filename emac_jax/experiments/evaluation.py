@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from emac_jax.agents import vqa
-from emac_jax.experiments.pipeline import FAMILY_NAMES, Envs, Models, domain_of, episodes_job, vqa_families, vqa_job
+from emac_jax.experiments.pipeline import FAMILY_NAMES, Envs, Models, domain_of, vqa_families, vqa_job
 from emac_jax.train import rollout as ro
 
 def task_families(senv, obs_task: jax.Array) -> np.ndarray:
@@ -32,6 +32,11 @@ def eval_families(config, round_: int) -> jax.Array | None:
         return None
     e = config.eval.num_envs
     return jnp.asarray((np.arange(e) + round_ * e) % n, jnp.int32)
+
+
+def episodes_job(episodes: int, slots: int, num_steps: int) -> str:
+    """The name of the compile-ahead job of `rollout.run_episodes` (the evaluation's program) of this size."""
+    return f"episodes {episodes} on {slots}x{num_steps}"
 
 
 def eval_record(config) -> int:

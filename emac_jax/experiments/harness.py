@@ -20,11 +20,11 @@ import jax.numpy as jnp
 from emac_jax.agents import vqa
 from emac_jax.experiments import base_models
 from emac_jax.experiments.ahead import CompileAhead
-from emac_jax.experiments.evaluation import eval_families, eval_record, evaluate, results_by_row
+from emac_jax.experiments.evaluation import episodes_job, eval_families, eval_record, evaluate, results_by_row
 from emac_jax.experiments.members import (emac_cfg, loss_of, loss_subdir, members_program, params_of, row_loss,
                                           row_members, run_rows)
 from emac_jax.experiments.pipeline import (Envs, Models, build_lms, build_models, build_vision, domain_of,
-                                           episodes_job, expert_kwargs, expert_rows, jax_setup, make_envs, rollout_job,
+                                           expert_kwargs, expert_rows, jax_setup, make_envs, rollout_job,
                                            vqa_families, vqa_job)
 from emac_jax.experiments.validate import check_experiment, check_workdir
 from emac_jax.nn import init_vlm

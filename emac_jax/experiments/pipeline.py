@@ -491,11 +491,6 @@ def rollout_job(num_envs: int, num_steps: int) -> str:
     return f"rollout {num_envs}x{num_steps}"
 
 
-def episodes_job(episodes: int, slots: int, num_steps: int) -> str:
-    """The name of the compile-ahead job of `rollout.run_episodes` (the evaluation's program) of this size."""
-    return f"episodes {episodes} on {slots}x{num_steps}"
-
-
 def vqa_job(split: str, scenes: int, per_scene: int) -> str:
     """The name of the compile-ahead job of a VQA data set of this size."""
     return f"vqa {split} {min(256, scenes)}x{per_scene}"
