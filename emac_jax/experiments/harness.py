@@ -229,8 +229,10 @@ def compile_ahead(config, envs: Envs, models: Models, emac: bool = True, workdir
 
 def emac_finished(config, workdir, subdir: str = "emac") -> bool:
     """Whether `workdir/subdir` holds an EMAC+ run checkpointed after all of `config.emac.iterations`."""
-    directory = None if workdir is None else pathlib.Path(workdir) / subdir / "checkpoints"
-    if directory is None or not directory.is_dir():
+    if workdir is None:
+        return False
+    directory = pathlib.Path(workdir) / subdir / "checkpoints"
+    if not directory.is_dir():
         return False
     with Checkpointer(directory) as ckpt:
         last = ckpt.latest_step()

@@ -22,8 +22,8 @@ from emac_jax.envs.core import Observation
 from emac_jax.envs.noise import noisy_image
 from emac_jax.nn.vlm import VLM
 
-__all__ = ["MODES", "Trajectory", "rollout", "compile_rollout", "compile_reset", "reset_pool", "Episodes", "run_episodes",
-           "compile_episodes", "collect_captions", "collect_demos", "evaluate_policy"]
+__all__ = ["MODES", "Trajectory", "rollout", "compile_rollout", "compile_reset", "reset_pool", "Episodes",
+           "run_episodes", "compile_episodes", "collect_captions", "collect_demos", "evaluate_policy"]
 
 MODES = {"random": 0, "expert": 1, "policy": 2}
 
@@ -172,23 +172,27 @@ def _agent(model: VLM, spec: pol.PolicySpec, params, mode, noise_rate, *, greedy
     return agent
 
 
+def _act_step(env, agent, s, hist, hlen, key):
+    """One environment's step under `agent` (`_agent`): `(next state, new history, new history_len, (command
+    tokens, their lengths, the expert's id, the agent's id, the tokens it said))`, what both programs play."""
+    tokens, lens = env.command_table(s)
+    a_exp = env.expert_action(s)
+    a, said = agent(s, hist, hlen, key, tokens, lens, a_exp)
+    nxt = env.step(s, pol.env_action(a, s.obs.admissible))
+    new_hist, new_hlen = pol.push_history(hist, hlen, said)
+    return nxt, new_hist, new_hlen, (tokens, lens, a_exp, a, said)
+
+
 @functools.partial(jax.jit, static_argnames=("env", "model", "spec", "num_steps", "greedy", "fallback"))
 def _rollout_from(env, model: VLM, spec: pol.PolicySpec, params, state, k_run, mode, noise_rate, *,
                   num_steps: int, greedy: bool, fallback: str) -> Trajectory:
-    expert = env.expert_action
     num_envs = jax.tree.leaves(state)[0].shape[0]
     h, k = spec.history_len, spec.action_len
-    table_fn = env.command_table
-
     agent = _agent(model, spec, params, mode, noise_rate, greedy=greedy, fallback=fallback)
 
     def one_step(s, hist, hlen, won, nsteps, key):
-        tokens, lens = table_fn(s)
-        a_exp = expert(s)
-        a, said = agent(s, hist, hlen, key, tokens, lens, a_exp)
         live = s.done == 0
-        nxt = env.step(s, pol.env_action(a, s.obs.admissible))
-        new_hist, new_hlen = pol.push_history(hist, hlen, said)
+        nxt, new_hist, new_hlen, (tokens, lens, a_exp, a, said) = _act_step(env, agent, s, hist, hlen, key)
         keep = lambda n, o: jnp.where(live, n, o)  # noqa: E731
         out = dict(obs=s.obs, history=hist, history_len=hlen, expert_action=a_exp, expert_tokens=tokens[a_exp],
                    expert_len=lens[a_exp], action=a, action_tokens=said, live=live)
@@ -241,7 +245,8 @@ def run_episodes(env, model: VLM, spec: pol.PolicySpec, params, init_state, key,
     episodes.
 
     `rollout` steps every environment of a batch until the batch's longest episode ends (`num_steps` when any
-    fails); here the slots run the episodes' own lengths, about 40% fewer environment steps on the TAMP evaluation.
+    fails); here the slots run the episodes' own lengths: on the CPU default's TAMP scenes 208 environment steps
+    of 288 out of distribution (48 episodes of pi_ref), 87 of 144 in distribution (24).
     With a greedy policy or the expert (`mode` 1 or 2) each episode's outcome is what `rollout` gives from the same
     start state; the per-step keys of sampling or random play differ. `env` as in `rollout`; N >= 1.
     """
@@ -276,20 +281,17 @@ def _episodes_from(env, model: VLM, spec: pol.PolicySpec, params, pool, key, mod
     agent = _agent(model, spec, params, mode, None, greedy=greedy, fallback=fallback)
 
     def one_step(s, hist, hlen, key):
-        tokens, lens = env.command_table(s)
-        a, said = agent(s, hist, hlen, key, tokens, lens, env.expert_action(s))
-        nxt = env.step(s, pol.env_action(a, s.obs.admissible))
-        new_hist, new_hlen = pol.push_history(hist, hlen, said)
+        nxt, new_hist, new_hlen, _ = _act_step(env, agent, s, hist, hlen, key)
         return nxt, new_hist, new_hlen, env.won(nxt), nxt.done > 0
 
     def body(c):
         s, hist, hlen, ep, won, steps, taken, out_won, out_steps, t, frames, live = c
-        rec = jnp.where((ep >= 0) & (ep < record), ep, record)  # the recorded episodes' rows (record: dropped)
+        active = ep >= 0
+        rec = jnp.where(active & (ep < record), ep, record)  # the recorded episodes' rows (record: dropped)
         frames = frames.at[rec, steps].set(s.obs.image, mode="drop")
         live = live.at[rec, steps].set(True, mode="drop")
         s, hist, hlen, won_now, ended = jax.vmap(one_step)(s, hist, hlen,
                                                            jax.random.split(jax.random.fold_in(key, t), slots))
-        active = ep >= 0
         won, steps = won | won_now, steps + 1
         # an episode also ends at num_steps (the rollout's horizon), whatever the environment's own limit
         fin = active & (ended | (steps >= num_steps))
