@@ -284,6 +284,13 @@ def test_retrospect_finds_failure_replans_and_verifies(setup, starts, tuned):
     mem = ex.push_retrospection(spec.memory(4), jnp.array([0, 1]), both)
     assert np.asarray(mem.count).tolist() == [1, 0, 0, 0]
     assert np.asarray(ex.retro_batch(both).weight).tolist() == [1, 0]
+    # a won episode's replan is not executed (steps 0, never verified); vmapped beside the failed one (the
+    # execution's while_loop then runs to the longer lane), the failed one gives what it gives alone
+    pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), traj, traj.replace(success=jnp.bool_(True)))
+    rv = jax.jit(jax.vmap(lambda t: ex.retrospect(model, params, adapters, spec, world, env.step, t, None,
+                                                  jax.random.key(0))))(pair)
+    assert np.asarray(rv.steps).tolist() == [len(plan), 0] and np.asarray(rv.verified).tolist() == [True, False]
+    assert np.array_equal(np.asarray(rv.plan[0]), np.asarray(r.plan)) and not np.asarray(rv.plan[1]).any()
 
 
 def _replays_to_a_win(world, env, state, plan_tokens, n_steps):

@@ -222,8 +222,9 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
                traj: Trajectory, memory_entries, key, *, commands_fn: Callable | None = None,
                beam_size: int = 1) -> Retrospection:
     """Finds the first failing step of `traj`, replans from there with the environment's feedback in the prompt,
-    executes the replan from the state after the failing step (`env_step`, lax.scan) and verifies it
-    (`spec.replan_closed`, `spec.replan_samples`: how, and how many tries)."""
+    executes the replan from the state after the failing step (`env_step`, `_execute`) and verifies it
+    (`spec.replan_closed`, `spec.replan_samples`: how, and how many tries). A won episode's replan is not executed
+    (its retrospection is never verified: steps 0, no executed commands)."""
     t_max = traj.actions.shape[0]
     bad = traj.live & ~traj.ok
     if spec.fail_on_cycle:
@@ -248,7 +249,8 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
         replan = _generate(model, params, adapters, spec, prompt, n, key, beam_size=beam, temperature=temperature,
                            max_new=spec.plan_len)
         return (replan,) + _execute(model, params, adapters, spec, world, env_step, s_after, replan, k, hist_after,
-                                    memory_entries, jax.random.fold_in(key, 1), temperature, commands_fn)
+                                    memory_entries, jax.random.fold_in(key, 1), temperature, commands_fn,
+                                    going=~traj.success)
 
     replan, won, used, rows, lens = attempt(key, 0.0, beam_size)
     if spec.replan_samples > 1:  # more tries, sampled; the first that verifies is kept (else the greedy one)
@@ -269,15 +271,19 @@ def retrospect(model: DecoderLM, params, adapters, spec: ExpertSpec, world: tw.T
 
 
 def _execute(model, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env_step, state0, replan, k: int,
-             hist0, memory_entries, key, temperature: float, commands_fn):
-    """Executes a replan from `state0` for `spec.replan_steps` steps at most (see `ExpertSpec.replan_closed`).
-    Returns (won bool[], steps executed int32[], the executed commands' texts int32[S, K] and lengths int32[S],
-    0 after the last)."""
+             hist0, memory_entries, key, temperature: float, commands_fn, going=True):
+    """Executes a replan from `state0` for `spec.replan_steps` steps at most (see `ExpertSpec.replan_closed`); with
+    `going` False nothing runs. Returns (won bool[], steps executed int32[], the executed commands' texts
+    int32[S, K] and lengths int32[S], 0 after the last).
+
+    A `lax.while_loop` that ends once the replan has ended (won, or off its plan): vmapped over a batch's scenes it
+    stops with the batch's longest execution, not after `replan_steps` environment steps for every scene (the
+    tabletop's env step, physics, is most of a retrospection's time)."""
     S = spec.replan_steps
     seg_t, seg_n, present = tw.segments(spec.space, replan, S, k)
 
-    def body(carry, i):
-        state, won, on_plan, going, hist = carry
+    def body(carry):
+        i, state, won, on_plan, going, hist, rows, lens, used = carry
         ct_i, cl_i = world.commands() if commands_fn is None else commands_fn(state)
         act, ok = tw.match_command(seg_t[i], seg_n[i], ct_i, cl_i)
         if spec.replan_closed:  # the replan's steps while admissible, then the expert closed loop
@@ -292,14 +298,20 @@ def _execute(model, params, adapters, spec: ExpertSpec, world: tw.TextWorld, env
         nxt = env_step(state, act)
         state = select(go, nxt, state)
         won = won | (go & nxt.metrics[world.success_key].astype(bool))
-        row, n = jnp.where(go, ct_i[act], 0), jnp.where(go, cl_i[act], 0)
+        rows = rows.at[i].set(jnp.where(go, ct_i[act], 0))
+        lens = lens.at[i].set(jnp.where(go, cl_i[act], 0).astype(jnp.int32))
         if spec.replan_closed:  # only the closed-loop prompts read the history
             hist = select(go, push_history(*hist, ct_i[act]), hist)
-        return (state, won, on_plan, go, hist), (row, n, go)
+        return i + 1, state, won, on_plan, go, hist, rows, lens, used + go.astype(jnp.int32)
 
-    init = (state0, jnp.bool_(False), jnp.bool_(True), jnp.bool_(True), hist0)
-    (_, won, _, _, _), (rows, lens, went) = jax.lax.scan(body, init, jnp.arange(S))
-    return won, jnp.sum(went).astype(jnp.int32), rows, lens.astype(jnp.int32)
+    def cond(carry):
+        i, _, won, _, going = carry[:5]
+        return (i < S) & going & ~won
+
+    init = (jnp.int32(0), state0, jnp.bool_(False), jnp.bool_(True), jnp.asarray(going, bool), hist0,
+            jnp.zeros((S, k), jnp.int32), jnp.zeros((S,), jnp.int32), jnp.int32(0))
+    _, _, won, _, _, _, rows, lens, used = jax.lax.while_loop(cond, body, init)
+    return won, used, rows, lens
 
 
 def cycle_steps(traj: Trajectory) -> jax.Array:
