@@ -21,13 +21,13 @@ DISCRETE_METRICS = ("success", "steps", "invalid", "buffer/size", "replans/faile
 SETTINGS = {
     # the smallest: the tiny VLM, 2 blocks at 16 px, 2 environments x 2 skills (the tests)
     "tiny": dict(vision="tiny", blocks=2, image_size=16, num_envs=2, horizon=2, batch_size=4, num_batches=2,
-                 skill=dict(travel=4, descend=2, grip=1, lift=2, settle=1), max_skill_steps=2),
+                 skill=dict(settle=1), max_skill_steps=2),
     # quick: as tiny with 16 environments x 3 skills (experiments/benchmarks/emac_step.py --quick)
     "quick": dict(vision="tiny", blocks=2, image_size=16, num_envs=16, horizon=3, batch_size=16, num_batches=2,
-                  skill=dict(travel=4, descend=2, grip=1, lift=2, settle=1), max_skill_steps=3),
+                  skill=dict(settle=1), max_skill_steps=3),
     # small: the small VLM, 3 blocks at 64 px, 16 environments x 4 skills
     "small": dict(vision="small", blocks=3, image_size=64, num_envs=16, horizon=4, batch_size=16, num_batches=4,
-                  skill=dict(travel=6, descend=3, grip=2, lift=3, settle=2), max_skill_steps=4),
+                  skill=dict(settle=2), max_skill_steps=4),
 }
 
 

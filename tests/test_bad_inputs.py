@@ -37,7 +37,7 @@ CLI = [
     (T, "--config.env.ood_objects=(9,3)", r"config.env.ood_objects=\(9, 3\): must be \(min, max\) objects"),
     (T, "--config.env.stack_prob=2.0", r"config.env.stack_prob=2.0: must be a rate in \[0, 1\]"),
     (T, "--config.env.max_skill_steps=0", r"config.env.max_skill_steps=0: must be an int >= 1"),
-    (T, "--config.env.travel=-1", r"config.env.travel=-1: must be an int >= 0"),
+    (T, "--config.env.settle=-1", r"config.env.settle=-1: must be an int >= 0"),
     (T, "--config.env.domain=push", r"--config.env.domain names no key of the config; the keys of env: "),
     # model
     (T, "--config.model.vision=huge", r"config.model.vision='huge': must be one of tiny, small, paper"),

@@ -86,7 +86,7 @@ def make_env(config, objects, render: bool = True):
     return make_skill_env(
         domain_of(config), num_objects=e.num_objects, min_objects=objects[0], max_objects=objects[1],
         stack_prob=e.stack_prob, image_size=e.image_size, max_skill_steps=e.max_skill_steps, render=render,
-        skill=dict(travel=e.travel, descend=e.descend, grip=e.grip, lift=e.lift, settle=e.settle))
+        skill=dict(settle=e.settle))
 
 
 def make_envs(config) -> Envs:

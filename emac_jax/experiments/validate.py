@@ -19,7 +19,7 @@ __all__ = ["check_experiment", "check_scene_code", "check_workdir", "memory_esti
 COUNTS = ("steps", "batch_size", "num_envs", "num_steps", "rounds", "max_skill_steps", "max_steps", "num_objects",
           "image_size", "replan_samples", "replan_steps", "seeds", "expert_episodes", "chunk", "align_batch")
 # ints >= 0 (the VQA sizes: 0 where a world has no questions)
-NON_NEGATIVE = ("warmup_steps", "seed", "travel", "descend", "grip", "lift", "settle", "vqa_scenes", "vqa_per_scene",
+NON_NEGATIVE = ("warmup_steps", "seed", "settle", "vqa_scenes", "vqa_per_scene",
                 "vqa_steps", "vqa_batch_size", "vqa_replay", "vlm_steps", "vqa_rows", "align_steps", "align_pool",
                 "align_skills", "align_fresh")
 WEIGHTS = ("align_weight",)  # finite >= 0

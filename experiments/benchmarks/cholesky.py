@@ -1,12 +1,16 @@
-"""The CPU lowering of MJX's batched Cholesky (`emac_jax.compat`): the TAMP skill env's step and the main job's
-evaluation of its BC start, with jaxlib's batched LAPACK lowering and with one LAPACK call per matrix.
+"""The CPU lowering of MJX's batched Cholesky (`emac_jax.compat`): jaxlib's batched LAPACK call against one LAPACK
+call per matrix, on the TAMP skill env's step and on the main job's evaluation of its BC start.
 
-    python experiments/benchmarks/cholesky.py            # both lowerings, each in its own process
-    python experiments/benchmarks/cholesky.py --quick    # the env step only
+    python experiments/benchmarks/cholesky.py                       # env steps and evaluations (~15 min here)
+    python experiments/benchmarks/cholesky.py --quick               # the env steps only
+    python experiments/benchmarks/cholesky.py --slots 8,16 --json out.json
 
-Prints, per lowering, the seconds of one skill step of 8, 16 and 48 vmapped environments (best of 3, compiled first)
-and, without --quick, of pi_ref's 128 in-distribution evaluation episodes (the second of two calls), with its
-success: the two lowerings must give the same outcomes.
+Both lowerings are compiled in one process (the lowering is chosen when a program is compiled, so each program is
+compiled once under each) and then timed in interleaved rounds (A, B, A, B, ...), so that a machine whose speed
+drifts moves both alike. Prints, per lowering, the seconds of one skill step of each `--lanes` count of vmapped
+environments and, without --quick, of pi_ref's in-distribution evaluation (the CPU default's 128 episodes) on each
+`--slots` count of work-queue slots, with its success: both lowerings must give the same outcomes. Each figure is
+the best of `--rounds` rounds.
 """
 
 from __future__ import annotations
@@ -14,12 +18,30 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
 import time
 
 
-def measure(quick: bool) -> dict:
+def _lowerings():
+    """{name: function that registers that CPU lowering of cholesky_p}."""
+    from jax._src.interpreters import mlir
+    from jax._src.lax import linalg
+
+    from emac_jax import compat
+
+    return {"batched (jaxlib)": lambda: mlir.register_lowering(linalg.cholesky_p, linalg._cholesky_cpu_lowering,
+                                                              platform="cpu"),
+            "per matrix (emac_jax.compat)": compat.per_matrix_cholesky}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="the env steps only")
+    ap.add_argument("--lanes", default="8,16,48", help="vmapped environments of the env-step figures")
+    ap.add_argument("--slots", default="8,16", help="work-queue slots of the evaluation figures")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--json", default="", help="also write the figures here")
+    args = ap.parse_args()
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -31,58 +53,56 @@ def measure(quick: bool) -> dict:
 
     c = get_config("cpu")
     envs, models, _, pi_ref = harness.build_pipeline(c, os.environ.get("CHOLESKY_WORKDIR", "/tmp/cholesky_bench"))
-    env, out = envs.train, {}
-    for b in (8, 16, 48):
+    env = envs.train
+    step = jax.jit(lambda s: jax.vmap(env.step)(s, jnp.zeros((s.done.shape[0],), jnp.int32)))
+    jobs = {}  # (figure name, lowering) -> (compiled program, its arguments)
+    for b in [int(x) for x in args.lanes.split(",")]:
         s = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), b))
-        step = jax.jit(lambda s: jax.vmap(env.step)(s, jnp.zeros((s.done.shape[0],), jnp.int32)))
-        jax.block_until_ready(step(s))
-        ts = []
-        for _ in range(3):
-            t = time.perf_counter()
-            jax.block_until_ready(step(s))
-            ts.append(time.perf_counter() - t)
-        out[f"step_{b}_s"] = min(ts)
-    if not quick:
+        texts = []
+        for name, install in _lowerings().items():
+            install()
+            jax.clear_caches()  # (a program lowered under the other rule would be reused)
+            low = step.lower(s)
+            texts.append(low.as_text())
+            jobs[(f"step x{b}", name)] = (low.compile(), (s,))
+        assert texts[0] != texts[1], "both lowerings gave one program"
+    if not args.quick:
         keys = [jax.random.key(c.seed + 41 + r) for r in range(c.eval.rounds)]
         pool = ro.reset_pool(env, keys, [ev.eval_families(c, r) for r in range(c.eval.rounds)],
                              num_envs=c.eval.num_envs)
-        for _ in range(2):
+        n = int(pool.done.shape[0])
+        for slots in [int(x) for x in args.slots.split(",")]:
+            kw = dict(slots=min(slots, n), num_steps=c.env.max_skill_steps, greedy=True, fallback="invalid",
+                      record=0)
+            dyn = (pi_ref, pool, jax.random.key(c.seed + 41), jnp.int32(ro.MODES["policy"]))
+            for name, install in _lowerings().items():
+                install()
+                jax.clear_caches()
+                prog = ro._episodes_from.lower(env, models.vlm, envs.spec, *dyn, **kw).compile()
+                jobs[(f"pi_ref's {n} id episodes on {slots} slots", name)] = (prog, dyn)
+    _lowerings()["per matrix (emac_jax.compat)"]()  # as emac_jax leaves it
+    times, won = {}, {}
+    for _ in range(args.rounds):
+        for job, (prog, a) in jobs.items():
             t = time.perf_counter()
-            eps = ro.run_episodes(env, models.vlm, envs.spec, pi_ref, pool, jax.random.key(c.seed + 41),
-                                  ro.MODES["policy"], slots=c.eval.num_envs, num_steps=c.env.max_skill_steps)
-            won = np.asarray(eps.won)
-            out["eval_id_s"] = time.perf_counter() - t
-        out["eval_id_success"] = float(won.mean())
-        out["eval_id_won"] = won.astype(int).tolist()
-    return out
-
-
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="the env step only")
-    ap.add_argument("--json", default="", help="also write the figures here")
-    ap.add_argument("--child", default="", help=argparse.SUPPRESS)
-    args = ap.parse_args()
-    if args.child:
-        print(json.dumps(measure(args.quick)), flush=True)
-        return
-    results = {}
-    for name, batched in (("batched (jaxlib)", "1"), ("per matrix (emac_jax.compat)", "")):
-        env = dict(os.environ, EMAC_JAX_BATCHED_CHOLESKY=batched, JAX_PLATFORMS="cpu")
-        cmd = [sys.executable, __file__, "--child", name] + (["--quick"] if args.quick else [])
-        done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
-        results[name] = json.loads(done.stdout.strip().splitlines()[-1])
-        r = results[name]
-        line = ", ".join(f"step x{b} {r[f'step_{b}_s'] * 1e3:.0f} ms" for b in (8, 16, 48))
-        if "eval_id_s" in r:
-            line += f"; pi_ref's 128 id episodes {r['eval_id_s']:.1f} s (success {100 * r['eval_id_success']:.1f}%)"
-        print(f"{name}: {line}", flush=True)
-    a, b = results.values()
-    if "eval_id_won" in a:
-        print("outcomes equal:", a["eval_id_won"] == b["eval_id_won"])
+            out = jax.block_until_ready(prog(*a))
+            times.setdefault(job, []).append(time.perf_counter() - t)
+            if hasattr(out, "won"):
+                won[job] = np.asarray(out.won).astype(int).tolist()
+    figures = {}
+    for (fig, name), ts in times.items():
+        figures.setdefault(fig, {})[name] = {"best_s": min(ts), "all_s": ts}
+        if (fig, name) in won:
+            figures[fig][name]["success"] = float(np.mean(won[(fig, name)]))
+            figures[fig][name]["won"] = won[(fig, name)]
+    for fig, by in figures.items():
+        (na, a), (nb, b) = by.items()
+        same = "" if "won" not in a else f"; outcomes equal: {a['won'] == b['won']} (success {100 * a['success']:.1f}%)"
+        print(f"{fig}: {na} {a['best_s']:.3f} s, {nb} {b['best_s']:.3f} s ({b['best_s'] / a['best_s']:.2f}x){same}",
+              flush=True)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(results, f, indent=1)
+            json.dump(figures, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ import jax
 import numpy as np
 
 from emac_jax.envs.alfworld.data import data_root
+from emac_jax.envs.tabletop.skills import SKILL_STEPS
 from emac_jax.experiments.pipeline import matmul_precision
 from emac_jax.testing import ALFWORLD_IMAGE_SIZE, DISCRETE_METRICS, SETTINGS, tiny_emac
 from emac_jax.train.emac import make_emac
@@ -141,7 +142,8 @@ def main(argv=None):
     precision = matmul_precision()  # the experiments' policy: full float32 on a GPU
     cfg, senv, kw = tiny_emac(name, domain=args.domain, iterations=8, buffer_capacity=256,
                               num_envs=setting["num_envs"])
-    physics_per_skill = 0 if alf else sum(setting["skill"].values())
+    # MJX steps per skill: the controller's control steps, each n_substeps physics steps
+    physics_per_skill = 0 if alf else (SKILL_STEPS + senv.config.skill.settle) * senv.config.n_substeps
     scene = (f"the ALFWorld twin, {len(senv.games)} valid_seen games at {ALFWORLD_IMAGE_SIZE} px" if alf else
              f"{args.domain}, {setting['blocks']} blocks at {setting['image_size']} px")
     init, fused = make_emac(cfg, senv, **kw)

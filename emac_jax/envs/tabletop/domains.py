@@ -105,12 +105,10 @@ def default_config(domain: str) -> ml_collections.ConfigDict:
     cfg.reward = ml_collections.ConfigDict(
         dict(reach=1.0, push=1.0 if push else 0.0, lift=0.0 if push else 1.0, success=1.0)
     )
+    # (the segments of each skill kind, in control steps, are fixed in `skills`: SKILL_STEPS = 96 in all; shorter
+    # ones broke the scripted expert's stacking, results/rt1_tamp.md, Run 30)
     cfg.skill = ml_collections.ConfigDict(
         dict(
-            travel=24,  # control steps to move above a place
-            descend=12,  # to go down to grasp / release height
-            grip=4,  # to close or open the gripper
-            lift=12,  # to go back up
             hover=0.08,  # travel height above the table, m
             noise=0.004,  # std of the target noise of each waypoint, m (makes skills fail now and then)
             settle=10,  # control steps of rest after the skill, before success is judged

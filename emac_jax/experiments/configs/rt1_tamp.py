@@ -52,8 +52,7 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
     c.env = ml_collections.ConfigDict(dict(
         num_objects=8, id_objects=(3, 5), ood_objects=(6, 8), stack_prob=0.4,
         image_size=0,  # (set with the models below)
-        max_skill_steps=6, travel=16 if not big else 24, descend=8 if not big else 12, grip=3 if not big else 4,
-        lift=8 if not big else 12, settle=6 if not big else 10,
+        max_skill_steps=6, settle=6 if not big else 10,  # control steps of rest after each skill's 96
     ))
     # The models: the VLM's vision side by preset; the LM (the expert M_l and the VLM's frozen LM) from stage A.
     # ("paper": the paper's ViT-L/14 at 224 px and BERT-base Q-Former; the LM stays a small one trained here, since no
