@@ -9,7 +9,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import emac_jax.envs.tabletop  # noqa: E402,F401  (installs emac_jax.compat)
 from emac_jax import compat  # noqa: E402
 
 
