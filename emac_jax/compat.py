@@ -8,9 +8,10 @@ imported (where Brax users import our envs), a no-op where the library already w
 * The CPU lowering of a batched Cholesky factorisation (`lax.linalg.cholesky`, which MJX's Newton solver calls on
   every physics step, batched by `vmap` over the scenes): jaxlib hands the whole batch to one LAPACK potrf call that
   splits it over a thread pool; `install()` lowers it as a `lax.map` of one potrf per matrix instead. The factors
-  are LAPACK's either way (the same bits); on the TAMP scenes of this project's 2-core CPU it made a skill step of 16
-  scenes 16% faster and the CPU default's evaluation of pi_ref (128 episodes on 8 slots) 29% faster, with every
-  episode ending alike (`experiments/benchmarks/cholesky.py`). Set `EMAC_JAX_BATCHED_CHOLESKY=1` before importing
+  are LAPACK's either way (the same bits); on this project's 2-core CPU, both timed in one process in interleaved
+  rounds, the CPU default's evaluation of pi_ref (128 TAMP episodes on 8 slots) took 50.9 s against 58.3 s, every
+  episode ending alike, and a skill step of 8-48 scenes was within the rounds' spread
+  (`experiments/benchmarks/cholesky.py`). Set `EMAC_JAX_BATCHED_CHOLESKY=1` before importing
   to keep jaxlib's lowering. Other platforms (GPU, TPU) are untouched.
 """
 

@@ -25,7 +25,8 @@ def test_batched_cholesky_is_one_lapack_call_per_matrix():
     out = np.asarray(chol(x))
     one = np.stack([np.asarray(chol(m)) for m in x.reshape(-1, 7, 7)]).reshape(x.shape)  # unbatched: jaxlib's
     np.testing.assert_array_equal(out, one)
-    assert np.isnan(out[1, 0][np.tril_indices(7)]).all() and not np.isnan(np.delete(out.reshape(-1, 7, 7), 2, axis=0)).any()
+    assert np.isnan(out[1, 0][np.tril_indices(7)]).all()
+    assert not np.isnan(np.delete(out.reshape(-1, 7, 7), 2, axis=0)).any()
     ok = np.delete(x.reshape(-1, 7, 7), 2, axis=0)
     np.testing.assert_allclose(np.delete(out.reshape(-1, 7, 7), 2, axis=0), np.linalg.cholesky(ok), rtol=1e-5,
                                atol=1e-5)
