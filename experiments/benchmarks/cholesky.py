@@ -1,7 +1,7 @@
 """The CPU lowering of MJX's batched Cholesky (`emac_jax.compat`): jaxlib's batched LAPACK call against one LAPACK
 call per matrix, on the TAMP skill env's step and on the main job's evaluation of its BC start.
 
-    python experiments/benchmarks/cholesky.py                       # env steps and evaluations (27 min here at --lanes 8,16,32,48)
+    python experiments/benchmarks/cholesky.py    # env steps and evaluations (27 min here at --lanes 8,16,32,48)
     python experiments/benchmarks/cholesky.py --quick               # the env steps only
     python experiments/benchmarks/cholesky.py --slots 8,16 --json out.json
 
