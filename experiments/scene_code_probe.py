@@ -72,7 +72,7 @@ def main(config, workdir, resume: bool = False, *, scenes: int = 128, seed: int 
                    "support": jnp.sum((read[:, 1::2] == code[:, 1::2]) & (code[:, ::2] > 0))
                    / jnp.maximum(jnp.sum(code[:, ::2] > 0), 1)}
             n, c = qs.candidates.shape[1:3]
-            seq = jax.vmap(jax.vmap(jax.vmap(vqa._sequence, (None, None, None, 0, 0)), (None, 0, 0, 0, 0)),
+            seq = jax.vmap(jax.vmap(jax.vmap(vqa.vqa_sequence, (None, None, None, 0, 0)), (None, 0, 0, 0, 0)),
                            (None, 0, 0, 0, 0))
             qt, qa, qr = seq(space, qs.tokens, qs.length, qs.candidates, qs.candidate_len)
             hist = jnp.zeros((spec.history_len, spec.action_len), jnp.int32)

@@ -123,3 +123,49 @@ def test_a_stage_step_with_the_alignment_as_its_anchor_moves_the_visual_tokens_o
     after = float(stages.align_loss(model, optim.combine(state.trainable, frozen), image, code)[0])
     assert float(metrics["anchor"]) == pytest.approx(float(metrics["loss"]))  # no cloning term: all weights 0
     assert after < 0.5 * before, (before, after)
+
+
+def test_code_vqa_rows_answer_after_the_code_and_an_lm_trained_on_them_answers_better(prefixed):
+    """`scene_code.code_vqa_rows`: each row is the scene's code, then `<bos> <task> question <act>`, then the scored
+    answer and `<eos>` (only those scored); a tiny LM trained 300 steps on fresh rows (16 reset scenes x 4
+    questions a step) answers held-out scenes' q1 (left / centre / right) from the code far above its start
+    (measured on this CPU: 20.9% -> 65.7%; q3 45.8% -> 81.4%), scored by `code_vqa_accuracy`."""
+    import optax
+
+    from emac_jax import optim
+    from emac_jax.experiments.scene_code import code_vqa_accuracy, code_vqa_rows
+    from emac_jax.losses import token_cross_entropy
+    from emac_jax.nn import DecoderLM
+    from emac_jax.train.pretrain_lm import expert_lm_config
+
+    senv, world, *_ = prefixed
+    width, q = 48, text.scene_code_len(senv.info)
+    t, a, m = jax.jit(lambda k: code_vqa_rows(senv, world.space, width, k, 2, 4, 0))(jax.random.key(0))
+    assert t.shape == (8, width)
+    colours = {text.tok(o.colour) for o in senv.info.spec.objects}
+    for i in range(8):
+        row, att, mask = np.asarray(t[i]), np.asarray(a[i]), np.asarray(m[i])
+        assert set(row[:q:2].tolist()) == colours and att[:q].all() and not mask[:q].any()
+        n = int(att.sum())
+        prompt, answer = world.decode(row[q:n][~mask[q:n]]), world.decode(row[mask])
+        if mask.any():
+            assert prompt.startswith("<bos> <task> ") and prompt.endswith("<act>") and answer.endswith("<eos>")
+    lm = DecoderLM(expert_lm_config(world.space, "tiny"))
+    params = lm.init(jax.random.key(1), jnp.ones((1, width), jnp.int32))["params"]
+    held = jax.random.key(5)
+    before = code_vqa_accuracy(lm, params, senv, world.space, width, held, scenes=64)
+    tx = optim.adamw(3e-3, 300, 30, weight_decay=0.0, clip_norm=1.0)
+
+    @jax.jit
+    def step(p, o, k):
+        tk, at, mk = code_vqa_rows(senv, world.space, width, k, 16, 4, 0)
+        loss = lambda p: token_cross_entropy(lm.apply({"params": p}, tk, at)[0], tk, mk, shift=True)  # noqa: E731
+        g = jax.grad(loss)(p)
+        u, o = tx.update(g, o, p)
+        return optax.apply_updates(p, u), o
+
+    opt = tx.init(params)
+    for i in range(300):
+        params, opt = step(params, opt, jax.random.fold_in(jax.random.key(2), i))
+    after = code_vqa_accuracy(lm, params, senv, world.space, width, held, scenes=64)
+    assert after["q1"] > before["q1"] + 25 and after["q1"] > 50, (before, after)

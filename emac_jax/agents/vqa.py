@@ -44,7 +44,7 @@ from emac_jax.envs.tabletop import text
 from emac_jax.nn.vlm import VLM, vlm_sequence_logprobs
 
 __all__ = ["FAMILIES", "DOMAIN_FAMILIES", "TEMPLATES", "YES", "NO", "NUMBERS", "Questions", "VQABatch", "VQASpec",
-           "vqa_spec", "vqa_families", "sample_questions", "vqa_prompt", "vqa_example", "vqa_examples",
+           "vqa_spec", "vqa_families", "sample_questions", "vqa_prompt", "vqa_sequence", "vqa_example", "vqa_examples",
            "candidate_scores", "answer", "accuracy_by_family", "batch_accuracy", "vqa_batch", "vqa_accuracy",
            "vqa_dataset", "compile_vqa_dataset", "decode_questions"]
 
@@ -73,8 +73,9 @@ def vqa_prompt(space: TokenSpace, tokens: jax.Array, length: jax.Array, *, left_
     return toks, attn
 
 
-def _sequence(space: TokenSpace, q_tokens, q_len, a_tokens, a_len):
-    """Right-padded [<bos> <task> q <act> a <eos>] of T = Lq + La + 4: (tokens, attention, response)."""
+def vqa_sequence(space: TokenSpace, q_tokens, q_len, a_tokens, a_len):
+    """One question's scored sequence, right-padded `[<bos> <task> q <act> a <eos>]` of T = Lq + La + 4:
+    (tokens int32[T], attention bool[T], response bool[T], True on the answer and its `<eos>`)."""
     t = q_tokens.shape[0] + a_tokens.shape[0] + 4
     pieces = [(space.ids("<bos>", "<task>"), None), (q_tokens, q_len), (space.ids("<act>"), None),
               (a_tokens, a_len), (space.ids("<eos>"), None)]
@@ -95,7 +96,7 @@ def vqa_example(space: TokenSpace, image: jax.Array, questions: Questions, *, an
         raise ValueError(f"vqa_example: `questions.tokens` has shape {questions.tokens.shape}; expected one "
                          "question int32[Lq] (vmap over questions, or use vqa_examples for a VQABatch).")
     k = questions.label if answer_index is None else jnp.asarray(answer_index, jnp.int32)
-    toks, attn, resp = _sequence(space, questions.tokens, questions.length, questions.candidates[k],
+    toks, attn, resp = vqa_sequence(space, questions.tokens, questions.length, questions.candidates[k],
                                  questions.candidate_len[k])
     return SequenceExample(image=image, tokens=toks, attention=attn, response=resp)
 
@@ -131,7 +132,7 @@ def candidate_scores(model: VLM, params, space: TokenSpace, image: jax.Array, qu
         raise ValueError(f"{fn}: the VLM's lm.vocab_size={model.config.lm.vocab_size} < space.vocab_size="
                          f"{space.vocab_size}; set the preset's lm vocab_size to the TokenSpace's.")
     n, c, _ = questions.candidates.shape
-    seq = jax.vmap(jax.vmap(lambda qt, ql, ct, cl: _sequence(space, qt, ql, ct, cl), (None, None, 0, 0)))
+    seq = jax.vmap(jax.vmap(lambda qt, ql, ct, cl: vqa_sequence(space, qt, ql, ct, cl), (None, None, 0, 0)))
     toks, attn, resp = seq(questions.tokens, questions.length, questions.candidates, questions.candidate_len)
     toks, attn, resp = (x.reshape((n * c,) + x.shape[2:]) for x in (toks, attn, resp))
     feats = model.apply({"params": params}, image[None], method=VLM.image_features)

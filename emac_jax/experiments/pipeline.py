@@ -32,6 +32,8 @@ from emac_jax.agents.corpus import VLM_KINDS, Corpus, skill_corpus
 from emac_jax.agents.textworld import TextWorld
 from emac_jax.envs.tabletop import make_skill_env
 from emac_jax.experiments import base_models
+from emac_jax.experiments.scene_code import (code_vqa_steps, code_vqa_tuning, fresh_scenes,  # noqa: F401
+                                             scene_alignment, scene_prefix)
 from emac_jax.experiments.validate import check_scene_code
 from emac_jax.experiments.ahead import CompileAhead
 from emac_jax.nn import DecoderLM, get_preset, init_vlm
@@ -194,9 +196,12 @@ def build_lms(config, envs: Envs, models: Models, workdir, **kw) -> tuple[Any, A
             raise ValueError(f"config.stage_a.init_from={src!r} reads one LM (the expert's, also the VLM's): it needs "
                              "stage_a.vlm_steps=0 and stage_a.expert_rows='all'.")
         expert, card = base_models.load_shipped(config, envs, models, root=pathlib.Path(src), parts=("expert",))
+        expert, m = _code_vqa(config, envs, models, expert, workdir, kw)
         return expert, expert, {"stage_a_from": str(src), "stage_a_commit": card.get("commit"),
-                                "corpus_rows": card.get("data", {}).get("stage_a_corpus_rows")}
+                                "corpus_rows": card.get("data", {}).get("stage_a_corpus_rows"), **m}
     lm, metrics = build_stage_a(config, envs, models, workdir, **kw)
+    lm, m = _code_vqa(config, envs, models, lm, workdir, kw)
+    metrics = {**metrics, **m}
     vlm_lm = lm
     vlm_steps = vlm_lm_steps(config)
     if vlm_steps:
@@ -208,6 +213,18 @@ def build_lms(config, envs: Envs, models: Models, workdir, **kw) -> tuple[Any, A
     return expert, vlm_lm, {**metrics, "expert_corpus_rows": m["corpus_rows"], "expert_stage_a_s": m["stage_a_s"]}
 
 
+def _code_vqa(config, envs: Envs, models: Models, lm, workdir, kw) -> tuple[Any, dict]:
+    """Stage A's LM after `scene_code.code_vqa_tuning` (when `stage_a.code_vqa_steps` > 0; the VLM's LM too)."""
+    if not code_vqa_steps(config):
+        return lm, {}
+    if vlm_lm_steps(config) or expert_rows(config) != "all":
+        raise ValueError("config.stage_a.code_vqa_steps tunes the one LM of the expert and the VLM: it needs "
+                         "stage_a.vlm_steps=0 and stage_a.expert_rows='all'.")
+    corpus = stage_a_corpus(config, envs, workdir, **{k: v for k, v in kw.items() if k in ("corpus_fn", "data_key")})
+    lm, m = code_vqa_tuning(config, envs, models, lm, corpus, workdir)
+    return lm, {f"stage_a_{k}": v for k, v in m.items()}
+
+
 def vlm_lm_steps(config) -> int:
     """`config.stage_a.vlm_steps` (default 0): 0, the VLM's frozen LM is stage A's LM; N > 0, a second LM trained N
     steps on the same corpus (every row; the warm-up cut to a tenth of N at most). A frozen LM trained long on a
@@ -216,104 +233,15 @@ def vlm_lm_steps(config) -> int:
     return int(config.stage_a.get("vlm_steps", 0))  # (an int >= 0: validate.check_experiment)
 
 
-def scene_prefix(config) -> bool:
-    """`config.stage_a.scene_prefix` (default False): stage A's agent rows (and its `vqa_rows` questions) read the
-    scene code (`envs.tabletop.text.scene_code`) where the VLM has its visual tokens, so the frozen LM inside the VLM
-    acts from the scene (without it, from the task alone); stage B's `align_steps` then teach each visual token its
-    code token's embedding (`scene_alignment`)."""
-    return bool(config.stage_a.get("scene_prefix", False))
-
-
-def fresh_scenes(envs: Envs, num_scenes: int, max_steps: int = 2):
-    """`draw(key) -> (image uint8[S, ...], code int32[S, 2 N], valid bool[S])`: `num_scenes` new in-distribution
-    scenes, each after 0 to `max_steps` (uniform) random admissible skills (so that held and moved blocks occur), with
-    their scene codes (jittable)."""
-    from emac_jax.envs.tabletop import text
-
-    senv = envs.train
-
-    def one(key):
-        k_keep, k_reset, *ks = jax.random.split(key, 2 + max_steps)
-        state = senv.reset(k_reset)
-        keep = jax.random.randint(k_keep, (), 0, max_steps + 1)
-        for i, k in enumerate(ks):
-            a = jax.random.categorical(k, jnp.where(state.obs.admissible, 0.0, -jnp.inf)).astype(jnp.int32)
-            nxt = senv.step(state, a)
-            state = jax.tree.map(lambda x, y: jnp.where(i < keep, x, y), nxt, state)  # noqa: B023
-        return state.obs.image, text.scene_code(state.pipeline_state, senv.info), jnp.bool_(True)
-
-    return lambda key: jax.vmap(one)(jax.random.split(key, num_scenes))
-
-
-def scene_alignment(config, envs: Envs, models: Models, params, workdir):
-    """Stage B's scene-code alignment (`stage_b.align_steps` > 0 with `scene_prefix`): the vision side learns to
-    write each visual token as the frozen LM's embedding of its scene-code token (`stages.align_loss`), on
-    `stage_b.align_batch` scenes per step (`fresh_scenes`, each after 0 to `stage_b.align_skills` random skills): new
-    ones in every step, or (`stage_b.align_pool` = N > 0) drawn from a pool of N made once (a skill's physics in every
-    step costs more than the step), with `stage_b.align_fresh` new reset scenes beside them in every step (cheap: no
-    skill; a pool alone is fit and read worse on new scenes, results/pretrain.md); `params` unchanged when off."""
-    b = config.stage_b
-    n = int(b.get("align_steps", 0))
-    if not n:
-        return params, {}
-    check_scene_code(config)  # (the code that stage A's rows read: stage_a.scene_prefix)
-    from emac_jax.envs.tabletop import text
-
-    q, width = models.vlm_config.qformer.num_queries, text.scene_code_len(envs.train.info)
-    if q != width:
-        raise ValueError(f"scene alignment: the VLM has {q} visual tokens (qformer.num_queries) but the scene code "
-                         f"is {width} tokens wide (2 per object, env.num_objects={envs.train.info.num_objects}); "
-                         "they must match.")
-    batch, pool = int(b.get("align_batch", b.batch_size)), int(b.get("align_pool", 0))
-    skills, n_fresh = int(b.get("align_skills", 2)), int(b.get("align_fresh", 0))
-    if pool:  # a fixed pool of scenes, drawn in chunks of at most 1,024 (one compile), sampled by every step
-        size = min(1024, pool)
-        fn = jax.jit(fresh_scenes(envs, size, skills))
-        chunks = [fn(jax.random.fold_in(jax.random.key(config.seed + 23), i)) for i in range(-(-pool // size))]
-        data = jax.tree.map(lambda *x: jnp.concatenate(x)[:pool], *chunks)
-
-        def draw_fn(d, key):
-            idx = jax.random.randint(key, (batch,), 0, pool)
-            return jax.tree.map(lambda x: x[idx], d)
-
-        if n_fresh:  # new reset scenes beside the pool's
-            pooled, extra = draw_fn, fresh_scenes(envs, n_fresh, 0)
-
-            def draw_fn(d, key):
-                k_idx, k_new = jax.random.split(key)
-                return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), pooled(d, k_idx), extra(k_new))
-    else:
-        data, fresh = None, fresh_scenes(envs, batch, skills)
-        draw_fn = lambda _, key: fresh(key)  # noqa: E731
-    tx = optim.adamw(b.learning_rate, n, max(1, n // 10), weight_decay=0.0, clip_norm=1.0)
-    init_fn, step_fn = stages.make_align_step(models.vlm, tx, draw_fn)
-    cfg = stages.stage_b_config(steps=n, batch_size=batch,
-                                learning_rate=b.learning_rate, warmup_steps=max(1, n // 10), seed=config.seed,
-                                ckpt_every=max(100, n // 10), log_every=max(10, n // 100))
-    parts = {"model": config_to_dict(models.vlm_config), "env": config_to_dict(envs.train.fingerprint()),
-             "params": stages.params_fingerprint(params), "pool": pool, "skills": skills,
-             **({"fresh": n_fresh} if pool and n_fresh else {})}
-    out, metrics, _, _ = stages.run_stage("stage_b_align", cfg, parts, init_fn, step_fn, params, data,
-                                          pathlib.Path(workdir) / "stages", True)
-    return out, metrics
-
-
-def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None, data_key=None,
-                  rows: str = "all", steps: int | None = None) -> tuple[Any, dict]:
-    """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training.
-
-    corpus_fn(key) -> Corpus builds another domain's corpus (default: the tabletop `skill_corpus` of config.env);
-    data_key: what else the corpus depends on (e.g. the game files), for its cache key. rows: "all" the corpus's
-    rows, "plan" all but its rows in the VLM's formats (`Corpus.kind` in `VLM_KINDS`; the same cached corpus).
-    steps: train this many steps instead of `config.stage_a.steps` (the warm-up cut to a tenth of them at most)."""
-    if rows not in EXPERT_ROWS:
-        raise ValueError(f"build_stage_a: rows={rows!r}; valid: {', '.join(map(repr, EXPERT_ROWS))}.")
+def stage_a_corpus(config, envs: Envs, workdir, *, corpus_fn=None, data_key=None) -> Corpus:
+    """Stage A's corpus (`build_stage_a`'s arguments), built once per config under `workdir/stages` and read back
+    after (one corpus for every LM trained on it: the expert's, the VLM's, the code-VQA tuning's replay)."""
     a = config.stage_a
-    t0 = time.perf_counter()
     agent = agent_rows_spec(config, envs)
     # the corpus does not depend on which of its rows the expert trains on (expert_rows) nor on the VLM's LM
     # (vlm_steps): one corpus for every LM
-    a_key = {k: v for k, v in config_to_dict(a).items() if k not in ("expert_rows", "vlm_steps", "init_from")}
+    a_key = {k: v for k, v in config_to_dict(a).items() if k not in ("expert_rows", "vlm_steps", "init_from")
+             and not k.startswith("code_vqa")}
     key = cache_key({"env": config_to_dict(config.env), "stage_a": a_key, "seed": config.seed,
                      "espec": config_to_dict(envs.espec.prompt_shapes()),
                      **({} if agent is None else {"agent": config_to_dict(agent)}),
@@ -333,6 +261,22 @@ def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None
         corpus = corpus_fn(jax.random.key(config.seed + 11))
         path.parent.mkdir(parents=True, exist_ok=True)
         corpus.save(path)
+    return corpus
+
+
+def build_stage_a(config, envs: Envs, models: Models, workdir, *, corpus_fn=None, data_key=None,
+                  rows: str = "all", steps: int | None = None) -> tuple[Any, dict]:
+    """The expert's prior: a corpus of the domain's scripted expert (with random detours), then causal-LM training.
+
+    corpus_fn(key) -> Corpus builds another domain's corpus (default: the tabletop `skill_corpus` of config.env);
+    data_key: what else the corpus depends on (e.g. the game files), for its cache key. rows: "all" the corpus's
+    rows, "plan" all but its rows in the VLM's formats (`Corpus.kind` in `VLM_KINDS`; the same cached corpus).
+    steps: train this many steps instead of `config.stage_a.steps` (the warm-up cut to a tenth of them at most)."""
+    if rows not in EXPERT_ROWS:
+        raise ValueError(f"build_stage_a: rows={rows!r}; valid: {', '.join(map(repr, EXPERT_ROWS))}.")
+    a = config.stage_a
+    t0 = time.perf_counter()
+    corpus = stage_a_corpus(config, envs, workdir, corpus_fn=corpus_fn, data_key=data_key)
     if rows == "plan":
         corpus = corpus.select(~np.isin(np.asarray(corpus.kind), VLM_KINDS))
     n = a.steps if steps is None else steps
@@ -420,6 +364,8 @@ def build_vision(config, envs: Envs, models: Models, lm_params, workdir, *,
         from emac_jax.hub import load_params
 
         params, sb_metrics = load_params(b.init_from, params), {}
+        if code_vqa_steps(config):  # the LM stage A tuned, in place of the one the folder holds
+            params = stages.with_lm_params(params, lm_params)
     else:
         models.ahead.wait(rollout_job(b.num_envs, b.num_steps))
         sb = stages.build_stage_b(envs.train, models.vlm, params, envs.spec,

@@ -69,6 +69,22 @@ def expert_success(config, envs, models, params, *, episodes: int, chunk: int, s
     return out
 
 
+def code_answers(config, envs, models, params, *, scenes: int = 256, seed: int = 73) -> dict:
+    """`{"<split>/<family>": %}`: the LM's answers to q1-q4 read from the true scene code of `scenes` new scenes per
+    distribution (`scene_code.code_vqa_accuracy`): what pi_ref answers if its vision writes the code exactly."""
+    from emac_jax.experiments import pipeline
+    from emac_jax.experiments.scene_code import code_vqa_accuracy
+
+    out = {}
+    for split, objects in (("id", config.env.id_objects), ("ood", config.env.get("ood_objects"))):
+        if objects:
+            senv = pipeline.make_env(config, tuple(objects), render=False)
+            acc = code_vqa_accuracy(models.lm, params, senv, envs.world.space, envs.espec.row_len,
+                                    jax.random.key(config.seed + seed + (split == "ood")), scenes=scenes)
+            out.update({f"{split}/{f}": v for f, v in acc.items()})
+    return out
+
+
 def _commit() -> str:
     try:
         root = pathlib.Path(__file__).resolve().parents[2]
@@ -141,7 +157,8 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
                  "stage_b_vqa_answers": (b.vqa_steps * b.vqa_batch_size) if fams else 0,
                  "stage_c_demo_steps": c.num_envs * c.num_steps,
                  "stage_c_vqa_answers": c.steps * c.get("vqa_replay", 0) if fams else 0},
-        "steps": {"stage_a": a.steps, "stage_b_captions": b.steps, "stage_b_vqa": b.vqa_steps if fams else 0,
+        "steps": {"stage_a": a.steps, "stage_a_code_vqa": a.get("code_vqa_steps", 0),
+                  "stage_b_captions": b.steps, "stage_b_vqa": b.vqa_steps if fams else 0,
                   "stage_c": c.steps},
         "params": {"expert": base_models.count_params(expert), "vlm": base_models.count_params(pi_ref)},
         # (a resumed run's last call: the stages it loaded from their checkpoints count only their loading)
@@ -162,6 +179,8 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
              m.expert_episodes)
     metrics = {"expert": expert_success(config, envs, models, expert, episodes=m.expert_episodes, chunk=m.chunk),
                "vlm": evaluation.evaluate(config, envs, models, [pi_ref])[0], "vlm_after_b": after_b}
+    if pipeline.scene_prefix(config) and fams:  # the expert's LM answering from the true scene code: the ceiling
+        metrics["expert"].update(code_answers(config, envs, models, expert))
     card["metrics"] = {who: {k: v for k, v in d.items() if not k.endswith("/won")} for who, d in metrics.items()}
     card = base_models.write_base(out, config, envs, models, expert, pi_ref, card=card)
     took = "this call" if resume else "trained"

@@ -17,14 +17,15 @@ __all__ = ["check_experiment", "check_scene_code", "check_workdir", "memory_esti
 
 # keys that count something (an int >= 1), wherever they appear
 COUNTS = ("steps", "batch_size", "num_envs", "num_steps", "rounds", "max_skill_steps", "max_steps", "num_objects",
-          "image_size", "replan_samples", "replan_steps", "seeds", "expert_episodes", "chunk", "align_batch")
+          "image_size", "replan_samples", "replan_steps", "seeds", "expert_episodes", "chunk", "align_batch",
+          "code_vqa_scenes")
 # ints >= 0 (the VQA sizes: 0 where a world has no questions)
 NON_NEGATIVE = ("warmup_steps", "seed", "settle", "vqa_scenes", "vqa_per_scene",
                 "vqa_steps", "vqa_batch_size", "vqa_replay", "vlm_steps", "vqa_rows", "align_steps", "align_pool",
-                "align_skills", "align_fresh")
+                "align_skills", "align_fresh", "code_vqa_steps", "code_vqa_replay", "code_vqa_skills")
 WEIGHTS = ("align_weight",)  # finite >= 0
 RATES = ("stack_prob", "epsilon")  # in [0, 1]
-LEARNING_RATES = ("learning_rate", "replan_temperature")  # finite > 0
+LEARNING_RATES = ("learning_rate", "replan_temperature", "code_vqa_lr")  # finite > 0
 # the largest value a key may take (beyond it no preset's run fits one machine, and a typo is likelier)
 LIMITS = {"num_envs": 1 << 16, "seeds": 256, "batch_size": 1 << 16, "image_size": 1024, "num_objects": 64,
           "steps": 10_000_000, "num_steps": 4096, "max_skill_steps": 4096, "max_steps": 4096}
@@ -94,7 +95,8 @@ def check_scene_code(config) -> None:
     on = a.get("scene_prefix", False)
     if not isinstance(on, bool):
         raise _bad("stage_a.scene_prefix", on, "must be True or False")
-    for key, v in (("stage_a.vqa_rows", a.get("vqa_rows", 0)), ("stage_b.align_steps", b.get("align_steps", 0)),
+    for key, v in (("stage_a.vqa_rows", a.get("vqa_rows", 0)), ("stage_a.code_vqa_steps", a.get("code_vqa_steps", 0)),
+                   ("stage_b.align_steps", b.get("align_steps", 0)),
                    ("stage_c.align_weight", c.get("align_weight", 0.0))):
         if v and not on:
             raise _bad(key, v, "reads the scene code: set --config.stage_a.scene_prefix=True too (or 0)")

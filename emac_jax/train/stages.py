@@ -50,7 +50,8 @@ from emac_jax.train.loop import run
 
 __all__ = ["TrainState", "StageResult", "with_lm_params", "stage_b_config", "stage_c_config", "make_step",
            "make_caption_step", "make_align_step", "align_loss", "nearest_tokens", "make_bc_step", "run_stage",
-           "build_stage_b", "build_stage_c", "demo_logprob", "caption_loss", "params_fingerprint", "TRAINABLE"]
+           "build_stage_b", "build_stage_c", "demo_logprob", "caption_loss", "params_fingerprint", "TRAINABLE",
+           "init_state", "apply_updates"]
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +141,7 @@ def _optimizer(cfg) -> optax.GradientTransformation:
 
 
 # -------------------------------------------------------------------------------------------- train steps
-def _init(tx):
+def init_state(tx):
     """A stage's `init(params, trainable) -> (TrainState, frozen)`."""
 
     def init(params, trainable: str):
@@ -151,7 +152,7 @@ def _init(tx):
     return init
 
 
-def _apply(tx, state: TrainState, grads) -> TrainState:
+def apply_updates(tx, state: TrainState, grads) -> TrainState:
     """The state after one optimizer step on `grads`."""
     updates, opt_state = tx.update(grads, state.opt_state, state.trainable)
     return state.replace(step=state.step + 1, trainable=optax.apply_updates(state.trainable, updates),
@@ -163,7 +164,7 @@ def make_step(model: VLM, tx, example_fn, anchor=None):
     token CE on the response tokens of `example_fn(data, key) -> SequenceExample` batch (with `weight` bool[B]),
     plus `anchor(params, key) -> float32[]` when given (e.g. a weighted `align_loss` on fresh scenes)."""
 
-    init = _init(tx)
+    init = init_state(tx)
 
     def step(state: TrainState, frozen, data, key):
         batch, weight = example_fn(data, jax.random.fold_in(key, state.step))
@@ -181,7 +182,7 @@ def make_step(model: VLM, tx, example_fn, anchor=None):
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "tokens": jnp.sum(mask)}
         if anchor is not None:
             metrics["anchor"] = extra
-        return _apply(tx, state, grads), metrics
+        return apply_updates(tx, state, grads), metrics
 
     return init, step
 
@@ -217,7 +218,7 @@ def make_align_step(model: VLM, tx, draw):
     """`(init, step)` as `make_step`'s, the loss `align_loss` on `draw(data, key) -> (image, code, valid)`: stage B's
     scene-code alignment (each visual token learns its code token's embedding, the LM frozen)."""
 
-    init = _init(tx)
+    init = init_state(tx)
 
     def step(state: TrainState, frozen, data, key):
         image, code, valid = draw(data, jax.random.fold_in(key, state.step))
@@ -226,7 +227,7 @@ def make_align_step(model: VLM, tx, draw):
             return align_loss(model, optim.combine(train, frozen), image, code, valid)
 
         (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable)
-        return _apply(tx, state, grads), {"loss": loss, "accuracy": acc, "grad_norm": optax.tree.norm(grads)}
+        return apply_updates(tx, state, grads), {"loss": loss, "accuracy": acc, "grad_norm": optax.tree.norm(grads)}
 
     return init, step
 

@@ -86,7 +86,14 @@ def get_config(preset: str = "cpu") -> ml_collections.ConfigDict:
                                                # a folder of <world>/ base-model folders (pretrain's --config.out
                                                # parent): stage A's LM read from its expert in place of training
                                                # ("": stage A runs; pipeline.build_lms)
-                                               init_from=""))
+                                               init_from="",
+                                               # code_vqa_steps: steps of embodied VQA read from the scene code of
+                                               # code_vqa_scenes new scenes (x 4 questions, after 0..code_vqa_skills
+                                               # random skills) beside code_vqa_replay corpus rows, the LM's input
+                                               # embeddings frozen, after stage A (scene_code.code_vqa_tuning; 0:
+                                               # none; needs scene_prefix)
+                                               code_vqa_steps=0, code_vqa_scenes=64, code_vqa_replay=64,
+                                               code_vqa_skills=2, code_vqa_lr=3e-4))
     # Stage B: alignment (captions) + embodied-VQA question-answer pairs, the vision side trains.
     # (stages B, C and the in-distribution evaluation share one compiled rollout: keep num_envs and num_steps equal)
     # vqa_fresh: every VQA step draws vqa_batch_size / vqa_per_scene new scenes inside the step (no pool to
