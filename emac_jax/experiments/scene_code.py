@@ -142,11 +142,11 @@ def code_vqa_rows(senv, space, row_len: int, key, num_scenes: int, per_scene: in
         code = text.scene_code(state.pipeline_state, senv.info)
         qs = sample_questions(senv, state, k_q, per_scene, families=vqa.DOMAIN_FAMILIES["tamp"])
 
-        def row(qt, ql, ct, cl, label):
-            t, a, r = vqa.vqa_sequence(space, qt, ql, ct[label], cl[label])
-            return prefixed_row(code, t, a, r, row_len)
+        def row(q):  # as stage A's `vqa_rows` (agents.corpus): the VLM's sequence after the code
+            ex_ = vqa.vqa_example(space, state.obs.image, q)
+            return prefixed_row(code, ex_.tokens, ex_.attention, ex_.response, row_len)
 
-        t, a, m = jax.vmap(row)(qs.tokens, qs.length, qs.candidates, qs.candidate_len, qs.label)
+        t, a, m = jax.vmap(row)(qs)
         return t, a, m & qs.valid[:, None]
 
     t, a, m = jax.vmap(one)(jax.random.split(key, num_scenes))
@@ -179,16 +179,12 @@ def code_vqa_accuracy(lm, params, senv, space, row_len: int, key, *, scenes: int
         t, a, r = (x.reshape(-1, row_len) for x in f(code, qs.tokens, qs.length, qs.candidates, qs.candidate_len))
         logits, _ = lm.apply({"params": p}, t, a)
         lp = sequence_logprobs(logits, t, r & a).reshape(qs.candidate_len.shape)
-        pred = jnp.argmax(jnp.where(qs.candidate_len > 0, lp, -jnp.inf), -1)
-        ok = (pred == qs.label) & qs.valid
-        return jnp.stack([jnp.sum(ok & (qs.family == vqa.FAMILIES.index(f))) for f in fams]), \
-            jnp.stack([jnp.sum(qs.valid & (qs.family == vqa.FAMILIES.index(f))) for f in fams])
+        return jnp.argmax(jnp.where(qs.candidate_len > 0, lp, -jnp.inf), -1), qs
 
-    hits, counts = np.zeros(len(fams)), np.zeros(len(fams))
-    for i in range(-(-scenes // chunk)):
-        h, c = jax.device_get(part(params, jax.random.fold_in(key, i)))
-        hits, counts = hits + h, counts + c
-    return {f: round(float(100.0 * h / c), 1) if c else float("nan") for f, h, c in zip(fams, hits, counts)}
+    parts = [part(params, jax.random.fold_in(key, i)) for i in range(-(-scenes // chunk))]
+    pred, qs = jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
+    acc = vqa.accuracy_by_family(pred, qs, fams)
+    return {f: round(100.0 * float(v), 1) for f, v in acc.items()}
 
 
 def code_vqa_steps(config) -> int:
