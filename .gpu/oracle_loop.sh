@@ -2,13 +2,17 @@
 # The closed loop with a perfect teacher on the device machine (the gpu preset, the shipped base models, 3 seeds,
 # EMAC+ rows only, 128 episodes per family): what an update installs in the agent, paired with its BC start.
 #   bash .gpu/oracle_loop.sh [seconds, default 560] [extra --config flags...]
+# TEACHER=lm (the LM expert), ROWS="'frozen_llm',", WORKDIR=runs/x pick another teacher, rows or run directory; the
+# same command again on the warm machine resumes the run (--resume).
 source .gpu/setup.sh
 secs=${1:-560}; shift
-timeout $secs python3 -m emac_jax.experiments.rt1_tamp --config.preset=gpu --workdir runs/oracle "--config.rows=('emac',)" \
-    --config.seeds=3 --config.emac.teacher=oracle --config.emac.track_ref=True --config.eval.gif=False "$@" \
+wd=${WORKDIR:-runs/oracle}; resume=""; [ -f $wd/config.json ] && resume="--resume"
+timeout $secs python3 -m emac_jax.experiments.rt1_tamp --config.preset=gpu --workdir $wd $resume \
+    "--config.rows=(${ROWS:-'emac',})" --config.seeds=3 --config.emac.teacher=${TEACHER:-oracle} \
+    --config.emac.track_ref=True --config.eval.gif=False "$@" \
     > $OUT/log.txt 2>&1
 echo "rc=$?" >> $OUT/log.txt
 tr '\r' '\n' < $OUT/log.txt | grep -v "it/s\]$" | grep -v -i "warn" | tail -c 14000 > $OUT/log_short.txt
-for f in table.md table.json emac_metrics.jsonl config.json; do cp runs/oracle/$f $OUT/ 2>/dev/null; done
-find runs/oracle -name "metrics.jsonl" | head -3 | while read f; do echo "== $f"; cat "$f"; done > $OUT/metrics_all.txt
+for f in table.md table.json emac_metrics.jsonl config.json; do cp $wd/$f $OUT/ 2>/dev/null; done
+find $wd -name "metrics.jsonl" | head -3 | while read f; do echo "== $f"; cat "$f"; done > $OUT/metrics_all.txt
 tail -c 5000 $OUT/log_short.txt

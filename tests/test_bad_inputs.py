@@ -82,7 +82,7 @@ CLI = [
     (T, "--config.emac.beta=-1", r"emac config: beta=-1.0 must be a finite number > 0"),
     (T, "--config.emac.beta=nan", r"emac config: beta=nan must be a finite number > 0"),
     (T, "--config.emac.dpo_loss_type=bogus", r"emac config: dpo_loss_type='bogus' must be one of \('sigmoid'"),
-    (T, "--config.emac.pairs=bogus", r"emac config: pairs='bogus' must be one of \('all', 'failed'\)"),
+    (T, "--config.emac.pairs=bogus", r"emac config: pairs='bogus' must be one of \('all', 'failed', 'own_won'\)"),
     (T, "--config.emac.teacher=bogus", r"emac config: teacher='bogus' must be one of \('lm', 'oracle', 'random'\)"),
     (T, "--config.emac.trainable=lm", r"emac config: trainable='lm' must be one of \('projection', "
                                       r"'projection\+qformer', 'vision', 'projection\+lm', 'qformer_top'\)"),

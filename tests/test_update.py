@@ -179,6 +179,43 @@ def test_the_oracle_teacher_labels_the_chosen_side(tiny):
         np.testing.assert_array_equal(said, np.append(np.asarray(ct[a])[: int(cl[a])], eos))
 
 
+def test_own_won_keeps_a_won_episodes_commands_and_the_teachers_elsewhere(tiny):
+    """pairs="own_won": a won episode's live steps enter D as identical pairs of the agent's own command (DPO masks
+    them, their NLL keeps what won), a failed episode's as the teacher labelled them; "failed" drops the won
+    episodes' steps, "all" keeps every live pair as it is."""
+    config, env, kw = tiny
+    held = {}
+    for mode in ("all", "failed", "own_won"):
+        cfg = _with(config, pairs=mode)
+        init, _, p = emac.build_emac(cfg, env, vlm=kw["vlm"], expert=kw["expert"], world=kw["world"],
+                                     expert_spec=kw.get("expert_spec"))
+        state = init(jax.random.key(0))
+        b, h = p.num_envs, p.horizon
+        data = state.buffer.data
+        t, vocab = data.chosen_tokens.shape[1], kw["world"].space.vocab_size
+        toks = jax.random.randint(jax.random.key(3), (b, h, t), 1, vocab)
+        att = jnp.broadcast_to(jnp.arange(t) < t - 1, (b, h, t))
+        resp = jnp.broadcast_to(jnp.arange(t) >= t - 4, (b, h, t)) & att
+        pair = PreferenceBatch(image=jnp.broadcast_to(data.image[0], (b, h) + data.image.shape[1:]),
+                               chosen_tokens=toks, chosen_attention=att, chosen_response=resp,
+                               rejected_tokens=(toks + 1) % vocab, rejected_attention=att, rejected_response=resp)
+        live = jnp.arange(h)[None, :] < (jnp.arange(b)[:, None] % h) + 1  # episode i lives (i mod h) + 1 steps
+        won = jnp.arange(b) % 2 == 0
+        out = jax.jit(p.aggregate)(state.buffer, won, {"pair": pair, "live": live})
+        n = int(out.size)
+        held[mode] = jax.tree.map(lambda x: np.asarray(x[:n]), out.data)
+        rows_won = np.repeat(np.asarray(won), h)[np.asarray(live).reshape(-1)]
+        assert n == (int(jnp.sum(live & ~won[:, None])) if mode == "failed" else int(jnp.sum(live))), mode
+    every = held["all"]
+    np.testing.assert_array_equal(held["failed"].chosen_tokens, every.chosen_tokens[~rows_won])
+    own = held["own_won"]
+    np.testing.assert_array_equal(own.rejected_tokens, every.rejected_tokens)
+    np.testing.assert_array_equal(own.chosen_tokens[rows_won], every.rejected_tokens[rows_won])
+    np.testing.assert_array_equal(own.chosen_tokens[~rows_won], every.chosen_tokens[~rows_won])
+    assert (own.chosen_tokens[rows_won] != every.chosen_tokens[rows_won]).all()
+    assert rows_won.any() and (~rows_won).any()
+
+
 def test_paired_difference():
     base = [0, 1, 0, 1, 0, 0, 1, 0]
     m, lo, hi, n = report.paired_difference([[1] * 8, [1] * 8], base)

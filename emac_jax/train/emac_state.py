@@ -26,8 +26,9 @@ LOSSES = ("dpo", "ce")
 # (a perfect teacher: the control that tells a learner that cannot learn from a teacher that cannot teach), or a
 # uniformly random admissible command (what the "abla" row's untrained expert amounts to, made explicit)
 TEACHERS = ("lm", "oracle", "random")
-# which steps' pairs go into D: every live step (DAgger), or only the steps of failed episodes (EMMA)
-PAIRS = ("all", "failed")
+# which steps' pairs go into D: every live step (DAgger), only the steps of failed episodes (EMMA), or those with
+# the steps of won episodes kept on the agent's own command (self-imitation: their NLL anchors what worked)
+PAIRS = ("all", "failed", "own_won")
 # the DPO step's metrics that the iteration reports, by the name it reports them under (zeros under loss="ce")
 
 def emac_config(**overrides) -> ml_collections.ConfigDict:
@@ -43,7 +44,10 @@ def emac_config(**overrides) -> ml_collections.ConfigDict:
         nll_weight: EMMA's mix of the chosen command's NLL into the loss).
       teacher: who labels the chosen side (`TEACHERS`): "lm" (M_l, the method), "oracle" (the world's privileged
         scripted expert: a perfect teacher), "random" (a random admissible command).
-      pairs: which steps go into D (`PAIRS`): "all" live steps, or only those of "failed" episodes (EMMA).
+      pairs: which steps go into D (`PAIRS`): "all" live steps, only those of "failed" episodes (EMMA), or
+        "own_won": the failed episodes' pairs, and every step of a won episode as an identical pair of the agent's
+        own command (DPO masks it; with nll_weight > 0 its NLL keeps the command that won, where "all" would push
+        the agent from it toward the teacher's choice among equals).
       demo_batch, demo_weight: rows of the demonstrations given to `make_emac` (stage C's, pi_ref's own data)
         replayed in every minibatch, their NLL weighted by demo_weight (0 rows: off).
       trust_region: the largest relative movement ||theta - theta_ref|| / ||theta_ref|| of the projection from
