@@ -1,4 +1,6 @@
 import os
+import shutil
+import tempfile
 
 import pytest
 
@@ -12,6 +14,15 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 # (`base_models.ROOT`, an empty folder, for this process and the commands it starts). The tests of the shipped
 # files read them from `base_models.PACKAGE_ROOT`.
 os.environ["EMAC_JAX_PRETRAINED"] = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_no_pretrained")
+
+# One persistent compilation cache for the whole run, shared by both xdist workers and the processes the tests start
+# (JAX reads JAX_COMPILATION_CACHE_DIR at start; the workers inherit it from the controller, which made the folder):
+# a program that several test files compile alike (the tiny EMAC+ step, the tiny pipelines' stages) compiles once.
+# It starts empty every run and goes at its end, so a run's time is a fresh machine's. `EMAC_TEST_XLA_CACHE=0` turns
+# it off; a folder already in JAX_COMPILATION_CACHE_DIR wins (and stays).
+TEST_CACHE = None
+if os.environ.get("EMAC_TEST_XLA_CACHE", "1") != "0" and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    TEST_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="emac_jax_test_xla_")
 
 # The suite is compile-bound (XLA's backend compile was 46% of the summed test time, tracing and lowering 20% more):
 # it compiles with LLVM's optimisations off. On this 2-core CPU the whole suite took 1,830 s this way against 2,450 s
@@ -52,6 +63,12 @@ LONGEST_FIRST = (
     "test_policy.py",
     "test_alfworld_pixels.py",
 )
+
+
+def pytest_unconfigure(config):
+    # the run's compilation cache goes with the run (by the controller, or a run without xdist; not by a worker)
+    if TEST_CACHE and not hasattr(config, "workerinput"):
+        shutil.rmtree(TEST_CACHE, ignore_errors=True)
 
 
 def pytest_configure(config):
