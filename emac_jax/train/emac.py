@@ -300,10 +300,10 @@ def build_emac(config, env, *, vlm, expert, world, expert_spec=None, demos=None)
     def aggregate(buffer, won, rec):
         pairs = rec["pair"]
         if cfg.pairs == "own_won":  # a won episode's steps: the agent's own command on both sides
-            own = lambda c, r: jnp.where(won.reshape(won.shape + (1,) * (c.ndim - 1)), r, c)  # noqa: E731
-            pairs = pairs.replace(chosen_tokens=own(pairs.chosen_tokens, pairs.rejected_tokens),
-                                  chosen_attention=own(pairs.chosen_attention, pairs.rejected_attention),
-                                  chosen_response=own(pairs.chosen_response, pairs.rejected_response))
+            t, a, r = select(won[:, None, None],  # leaves [b, horizon, T]
+                             (pairs.rejected_tokens, pairs.rejected_attention, pairs.rejected_response),
+                             (pairs.chosen_tokens, pairs.chosen_attention, pairs.chosen_response))
+            pairs = pairs.replace(chosen_tokens=t, chosen_attention=a, chosen_response=r)
         pairs = jax.tree.map(lambda x: x.reshape((b * horizon,) + x.shape[2:]), pairs)
         keep = rec["live"] & (~won[:, None] if cfg.pairs == "failed" else True)
         return buf.add(buffer, pairs, keep.reshape(-1))
