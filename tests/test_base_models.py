@@ -144,6 +144,60 @@ def test_pretrain_refuses_a_world_it_cannot_build():
     assert "Traceback" not in r.stderr
 
 
+def test_the_card_counts_a_stage_read_from_another_base_as_that_bases_data(tiny, tmp_path):
+    """`pretrain.lineage`, the card's `data` and `steps`: a stage read from another base (`stage_a.init_from`, and
+    `stage_b.init_from` a base's `vlm/`) counts that base's card's rows and steps, not this config's; the scene-code
+    alignment that ran over it counts this config's; a folder with no card gives None (unknown)."""
+    from emac_jax.experiments import pretrain
+
+    c, envs, models, expert, vlm = tiny
+    src = {"world": "tamp", "data": {"stage_a_corpus_rows": 99, "stage_b_caption_rows": 640,
+                                     "stage_b_vqa_answers": 7680, "stage_b_align_scenes": 1},
+           "steps": {"stage_a": 5, "stage_b_captions": 10, "stage_b_vqa": 30, "stage_b_align": 1}}
+    base_models.write_base(tmp_path / "tamp", c, envs, models, expert, vlm, card=src)
+    cfg = c.copy_and_resolve_references()
+    cfg.stage_b.align_steps, cfg.stage_b.align_batch = 7, 3
+    own = pretrain.lineage(cfg, "tamp", {"corpus_rows": 12})
+    assert own["data"]["stage_b_caption_rows"] == cfg.stage_b.steps * cfg.stage_b.batch_size != 640
+    assert own["data"]["stage_a_corpus_rows"] == 12 and own["steps"]["stage_b_captions"] == cfg.stage_b.steps
+    cfg.stage_a.init_from, cfg.stage_b.init_from = str(tmp_path), str(tmp_path / "tamp" / "vlm")
+    read = pretrain.lineage(cfg, "tamp", {})
+    assert read["data"]["stage_b_caption_rows"] == 640 and read["data"]["stage_b_vqa_answers"] == 7680
+    assert read["steps"]["stage_b_captions"] == 10 and read["steps"]["stage_b_vqa"] == 30
+    assert read["data"]["stage_b_align_scenes"] == 21 and read["steps"]["stage_b_align"] == 7
+    assert read["data"]["stage_a_corpus_rows"] == 99 and read["steps"]["stage_a"] == 5
+    cfg.stage_b.init_from = str(tmp_path / "probe")  # a folder of hub.save_params, no base card beside it
+    assert pretrain.lineage(cfg, "tamp", {})["data"]["stage_b_caption_rows"] is None
+
+
+def test_the_code_vqa_tuning_scores_once_and_a_resumed_call_reads_the_scores(tiny, tmp_path, monkeypatch):
+    """`scene_code.code_vqa_tuning` scores the LM before and after its steps once, kept beside the stage's
+    checkpoints: a later call (a resumed pretraining) reads both back instead of scoring again (the stage and the
+    scorer are fakes here: what is checked is what a call scores and returns)."""
+    from emac_jax.experiments import scene_code
+    from emac_jax.train import stages
+
+    c, envs, models, expert, _ = tiny
+    cfg = c.copy_and_resolve_references()
+    cfg.stage_a.scene_prefix, cfg.stage_a.code_vqa_steps = True, 3
+    scored = []
+
+    def score(lm, params, *a, **k):
+        scored.append(params["marker"])
+        return {"q1": 10.0 * (len(scored))}
+
+    monkeypatch.setattr(scene_code, "code_vqa_accuracy", score)
+    monkeypatch.setattr(stages, "run_stage", lambda name, cfg_, parts, *a: ({**a[2], "marker": "after"}, {}, False,
+                                                                             stages.stage_dir(name, cfg_, parts, a[4])))
+    corpus = type("C", (), {k: np.zeros((4, 8), np.int32) for k in ("tokens", "attention", "loss_mask")})()
+    params = {"marker": "before", "w": np.zeros(2, np.float32)}
+    for call in range(2):
+        out, m = scene_code.code_vqa_tuning(cfg, envs, models, params, corpus, tmp_path)
+        assert out["marker"] == "after" and m == {"code_q1 before": 10.0, "code_q1": 20.0}, (call, m)
+    assert scored == ["before", "after"]  # the second call scored nothing
+    assert len(list((tmp_path / "stages").glob("stage_a_code_vqa-*/code_vqa_scores.json"))) == 1
+
+
 def test_the_pretrained_folder_is_the_environments_and_the_suite_reads_none(written):
     """`$EMAC_JAX_PRETRAINED` names where base models are read from (here the suite's empty folder, so its tiny
     configs train from nothing); a process given another folder reads that one's card."""

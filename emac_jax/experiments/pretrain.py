@@ -110,6 +110,36 @@ def _table(metrics: dict, names, fams) -> str:
     return "\n".join(lines)
 
 
+def lineage(config, world: str, a_metrics: dict) -> dict:
+    """The card's `data` (rows, answers, scenes each stage trained on) and `steps`. A stage read from another base
+    (`stage_a.init_from`: the expert LM; `stage_b.init_from`: a base folder's `vlm/`, its captions and VQA) did not
+    train here: its figures are that base's card's (None where the folder has no card)."""
+    from emac_jax.experiments import base_models, pipeline
+
+    a, b, c = config.stage_a, config.stage_b, config.stage_c
+    fams = pipeline.vqa_families(config)
+    data = {"stage_a_corpus_rows": a_metrics.get("corpus_rows"), "stage_a_episode_steps": a.num_envs * a.num_steps,
+            "stage_b_caption_rows": b.steps * b.batch_size,
+            "stage_b_vqa_answers": (b.vqa_steps * b.vqa_batch_size) if fams else 0,
+            "stage_b_align_scenes": b.get("align_steps", 0) * b.get("align_batch", 0),
+            "stage_c_demo_steps": c.num_envs * c.num_steps,
+            "stage_c_vqa_answers": c.steps * c.get("vqa_replay", 0) if fams else 0}
+    steps = {"stage_a": a.steps, "stage_a_code_vqa": a.get("code_vqa_steps", 0), "stage_b_captions": b.steps,
+             "stage_b_vqa": b.vqa_steps if fams else 0, "stage_b_align": b.get("align_steps", 0), "stage_c": c.steps}
+    out = {"data": data, "steps": steps}
+    if a.get("init_from", ""):
+        src = base_models.read_card(world, pathlib.Path(a.init_from)) or {}
+        data.update({k: v for k, v in src.get("data", {}).items() if k.startswith("stage_a")})
+        steps["stage_a"] = src.get("steps", {}).get("stage_a")
+    if b.get("init_from", ""):
+        src = pathlib.Path(b.init_from).parent
+        src = (base_models.read_card(world, src.parent) if src.name == world else None) or {}
+        for part, keys in (("data", ("stage_b_caption_rows", "stage_b_vqa_answers")),
+                           ("steps", ("stage_b_captions", "stage_b_vqa"))):
+            out[part].update({k: src.get(part, {}).get(k) for k in keys})
+    return out
+
+
 def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     from emac_jax.experiments import base_models, evaluation, harness, pipeline
     from emac_jax.experiments.configs.pretrain import world_config
@@ -145,21 +175,12 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
     m = config.measure
     names = pipeline.FAMILY_NAMES[pipeline.domain_of(config)]
     fams = pipeline.vqa_families(config)
-    a, b, c = config.stage_a, config.stage_b, config.stage_c
     card = {
         "world": world, "command": " ".join(["python -m emac_jax.experiments.pretrain"] + sys.argv[1:]),
         "commit": _commit(), "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "device": str(jax.devices()[0].device_kind), "matmul_precision": pipeline.matmul_precision(),
         "dtype": "bfloat16", "config": cfg_dict,
-        "data": {"stage_a_corpus_rows": a_metrics.get("corpus_rows"),
-                 "stage_a_episode_steps": a.num_envs * a.num_steps,
-                 "stage_b_caption_rows": b.steps * b.batch_size,
-                 "stage_b_vqa_answers": (b.vqa_steps * b.vqa_batch_size) if fams else 0,
-                 "stage_c_demo_steps": c.num_envs * c.num_steps,
-                 "stage_c_vqa_answers": c.steps * c.get("vqa_replay", 0) if fams else 0},
-        "steps": {"stage_a": a.steps, "stage_a_code_vqa": a.get("code_vqa_steps", 0),
-                  "stage_b_captions": b.steps, "stage_b_vqa": b.vqa_steps if fams else 0,
-                  "stage_c": c.steps},
+        **lineage(config, world, a_metrics),
         "params": {"expert": base_models.count_params(expert), "vlm": base_models.count_params(pi_ref)},
         # (a resumed run's last call: the stages it loaded from their checkpoints count only their loading)
         "train_s_last_call": round(t_train, 1), "resumed": bool(resume), "train_metrics": {**a_metrics, **v_metrics},
@@ -168,10 +189,6 @@ def main(config, workdir: pathlib.Path, resume: bool) -> dict:
                     "pi_ref_episodes_per_family": config.eval.num_envs * config.eval.rounds // max(1, len(names)),
                     "vqa_questions": config.eval.vqa_scenes * config.eval.vqa_per_scene},
     }
-    if a.get("init_from", ""):  # stage A's LM came from another base: its data and steps are that card's
-        src = base_models.read_card(world, pathlib.Path(a.init_from)) or {}
-        card["data"].update({k: v for k, v in src.get("data", {}).items() if k.startswith("stage_a")})
-        card["steps"]["stage_a"] = src.get("steps", {}).get("stage_a")
     out = pathlib.Path(config.out) if config.out else pathlib.Path(workdir) / "base"
     # written before the scoring (its card's metrics null), so that a call stopped while scoring keeps the weights
     base_models.write_base(out, config, envs, models, expert, pi_ref, card=card)

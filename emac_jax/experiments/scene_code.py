@@ -17,6 +17,7 @@ LM given the true code answered q1-q4 at only 87 / 87 / 86 / 76% after stage A's
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import jax
@@ -238,9 +239,18 @@ def code_vqa_tuning(config, envs, models, lm_params, corpus, workdir):
     parts = {"model": config_to_dict(lm.config), "env": config_to_dict(senv.fingerprint()), "skills": skills,
              "params": stages.params_fingerprint(lm_params), "corpus": stages.params_fingerprint(data)}
     held = jax.random.key(config.seed + 29)  # scenes of other keys than the steps'
-    before = code_vqa_accuracy(lm, lm_params, senv, space, width, held)
+    root = pathlib.Path(workdir) / "stages"
+    # the scores before and after, kept beside the stage's checkpoints: a resumed call scores neither again
+    kept = stages.stage_dir("stage_a_code_vqa", cfg, parts, root) / "code_vqa_scores.json"
+    scores = json.loads(kept.read_text()) if kept.is_file() else {}
+    if "before" not in scores:
+        scores["before"] = code_vqa_accuracy(lm, lm_params, senv, space, width, held)
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        kept.write_text(json.dumps(scores))
     out, metrics, _, _ = stages.run_stage("stage_a_code_vqa", cfg, parts, stages.init_state(tx), step_fn, lm_params,
-                                          data, pathlib.Path(workdir) / "stages", True)
-    after = code_vqa_accuracy(lm, out, senv, space, width, held)
-    return out, {**metrics, **{f"code_{f} before": v for f, v in before.items()},
-                 **{f"code_{f}": v for f, v in after.items()}}
+                                          data, root, True)
+    if "after" not in scores:
+        scores["after"] = code_vqa_accuracy(lm, out, senv, space, width, held)
+        kept.write_text(json.dumps(scores))
+    return out, {**metrics, **{f"code_{f} before": v for f, v in scores["before"].items()},
+                 **{f"code_{f}": v for f, v in scores["after"].items()}}

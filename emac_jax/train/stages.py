@@ -300,6 +300,11 @@ def _regex(trainable: str) -> str:
 _METRICS_FILE = "train_metrics.json"
 
 
+def stage_dir(name, cfg, key_parts, workdir) -> pathlib.Path:
+    """The folder `run_stage(name, cfg, key_parts, ..., workdir)` trains in (and keeps what else the stage caches)."""
+    return pathlib.Path(workdir) / f"{name}-{cache_key({'stage': name, 'config': config_to_dict(cfg), **key_parts})}"
+
+
 def run_stage(name, cfg, key_parts, init_fn, step_fn, params, data, workdir, progress: bool):
     """Trains (or restores) one stage under `workdir/<name>-<cache_key>` with the host loop `train.loop.run`
     (checkpoints in `<dir>/checkpoints`, the logged steps' metrics in `<dir>/metrics.jsonl`); returns
@@ -311,7 +316,7 @@ def run_stage(name, cfg, key_parts, init_fn, step_fn, params, data, workdir, pro
     checkpoint is skipped for the one before it (`Checkpointer.latest_step`); a stage with no intact checkpoint left
     is trained again, its damaged `checkpoints` moved aside to `checkpoints.damaged`, with a warning."""
     full = {"stage": name, "config": config_to_dict(cfg), **key_parts}
-    directory = pathlib.Path(workdir) / f"{name}-{cache_key(full)}"
+    directory = stage_dir(name, cfg, key_parts, workdir)
     state, frozen = init_fn(params, _regex(cfg.trainable))
     jstep = jax.jit(step_fn, donate_argnums=0)
     key = jax.random.key(cfg.seed + 1)
