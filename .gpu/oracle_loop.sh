@@ -2,7 +2,8 @@
 # The closed loop with a perfect teacher on the device machine (the gpu preset, the shipped base models, 3 seeds,
 # EMAC+ rows only, 128 episodes per family): what an update installs in the agent, paired with its BC start.
 #   bash .gpu/oracle_loop.sh [seconds, default 560] [extra --config flags...]
-# TEACHER=lm (the LM expert), ROWS="'frozen_llm',", WORKDIR=runs/x pick another teacher, rows or run directory; the
+# TEACHER=lm (the LM expert), ROWS="'frozen_llm',", WORKDIR=runs/x pick another teacher, rows or run directory
+# (TEACHER=lm ROWS="'emac','oracle',": the method and its perfect-teacher control in one compiled program); the
 # same command again on the warm machine resumes the run (--resume). $OUT/cache.txt: which programs the persistent
 # compilation cache wrote and which it hit (JAX's compiler log), to see what a resumed call compiles again.
 source .gpu/setup.sh

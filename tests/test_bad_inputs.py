@@ -104,7 +104,7 @@ CLI = [
     # rows, seeds, base, preset, the command's own flags
     (T, "--config.rows=('bogus',)", r"config.rows=\('bogus',\): must name rows of emac, abla, frozen_llm, ce"),
     (T, "--config.rows=('emac','emac')", r"config.rows=\('emac', 'emac'\): must not repeat a row"),
-    (T, "--config.rows=()", r"config.rows=\(\): must name rows of emac, abla, frozen_llm, ce \(at least one\)"),
+    (T, "--config.rows=()", r"config.rows=\(\): must name rows of emac, abla, frozen_llm, ce, oracle \(at least one\)"),
     (T, "--config.seeds=0", r"config.seeds=0: must be an int >= 1"),
     (T, "--config.seeds=1000000", r"config.seeds=1000000: must be at most 256"),
     (T, "--config.seeds=abc", r"flag --config.seeds=abc: invalid literal for int\(\)"),

@@ -156,27 +156,38 @@ def test_the_trainable_part_is_what_moves(tiny):
         emac.validate_config(emac.emac_config(trainable="vit"))
 
 
-def test_the_oracle_teacher_labels_the_chosen_side(tiny):
-    """teacher="oracle": every pair's chosen response is the privileged expert's command (+ <eos>) in that state."""
-    teacher = "oracle"
+def test_the_oracle_teacher_labels_the_chosen_side_and_the_teacher_is_a_value(tiny):
+    """teacher="oracle": every pair's chosen response is the privileged expert's command (+ <eos>) in that state.
+    The teacher is a value of the state: one step compiled with `teachers=("oracle",)` beside the LM labels a state
+    switched to the oracle (`with_switches(teacher="oracle")`) as the oracle, and the LM's state otherwise; a
+    teacher the step does not compute is refused, naming the fix."""
     config, env, kw = tiny
-    cfg = _with(config, teacher=teacher)
+    cfg = _with(config, teacher="lm", teachers=("oracle",))
     init, _, p = emac.build_emac(cfg, env, vlm=kw["vlm"], expert=kw["expert"], world=kw["world"],
                                  expert_spec=kw.get("expert_spec"))
-    state = init(jax.random.key(0))
+    lm_state = init(jax.random.key(0))
+    state = lm_state.with_switches(teacher="oracle")
+    assert int(lm_state.teacher) == emac.TEACHERS.index("lm") and int(state.teacher) == emac.TEACHERS.index("oracle")
+    with pytest.raises(ValueError, match=r"teacher 'random' is not one this state's step computes .*"
+                                         r"teachers=\('random',\)"):
+        state.with_switches(teacher="random")
     s0, _, entries = jax.jit(p.start)(state, jax.random.key(1))
     carry = p.first_carry(s0)
     row = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
     one, expert_action = jax.jit(p.one), jax.jit(env.expert_action)
     ct, cl = env.command_table()
     eos = kw["world"].space.id("<eos>")
+    said = lambda pr: np.asarray(pr.chosen_tokens)[np.asarray(pr.chosen_response & pr.chosen_attention)]  # noqa: E731
+    differ = 0
     for i in range(cfg.num_envs):
         s = row(s0, i)
         _, rec = one(state, row(carry, i), row(entries, i), jax.random.key(2 + i))
-        pair = rec["pair"]
-        said = np.asarray(pair.chosen_tokens)[np.asarray(pair.chosen_response & pair.chosen_attention)]
         a = int(expert_action(s))
-        np.testing.assert_array_equal(said, np.append(np.asarray(ct[a])[: int(cl[a])], eos))
+        np.testing.assert_array_equal(said(rec["pair"]), np.append(np.asarray(ct[a])[: int(cl[a])], eos))
+        _, rec_lm = one(lm_state, row(carry, i), row(entries, i), jax.random.key(2 + i))
+        differ += not np.array_equal(said(rec_lm["pair"]), said(rec["pair"]))
+    assert differ >= 1  # the untrained tiny expert labels some state otherwise than the oracle
+    assert one._cache_size() == 1  # both teachers: one compiled step
 
 
 def test_own_won_keeps_a_won_episodes_commands_and_the_teachers_elsewhere(tiny):

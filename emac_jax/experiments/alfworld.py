@@ -59,7 +59,8 @@ PAPER_STEPS = {
     "Reflexion (text world)": (18.7, 17.4, 17.0, 19.4, 21.6, 16.9, 21.6),
 }
 ROW_NAMES = {"emac": "EMAC+", "ce": "EMAC+ w/ CE loss", "frozen_llm": "EMAC+ w/o LLM re-planning",
-             "abla": "EMAC+ (abla: no LM pretraining)", "pi_ref": "BC-only VLM (pi_ref)",
+             "abla": "EMAC+ (abla: no LM pretraining)", "oracle": "EMAC+ (oracle teacher: the privileged expert)",
+             "pi_ref": "BC-only VLM (pi_ref)",
              "text_expert": "text-only expert M_l (stage A)"}
 
 

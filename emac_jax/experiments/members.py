@@ -4,7 +4,8 @@
 
 Rows (the paper's Table 2): `emac` (EMAC+), `abla` (M_l without stage A: a randomly initialised LM, LoRA still
 on), `frozen_llm` (M_l never fine-tuned: no step 6), `ce` (token cross-entropy instead of DPO: a second program,
-the loss being static).
+the loss being static); beside them the perfect-teacher control `oracle` (EMAC+ with the world's privileged
+scripted expert labelling every pair: the teacher is a value, so it shares the rows' program).
 """
 
 from __future__ import annotations
@@ -32,7 +33,14 @@ ROWS = {
     # EMAC+ with token cross-entropy instead of DPO (the paper's "w/ CE loss"); the loss is static, so these rows
     # are a second compiled program (run_rows groups the rows by loss)
     "ce": dict(pretrained=True, replan=True, expert_finetune=True, loss="ce"),
+    # EMAC+ with a perfect teacher: the privileged scripted expert labels the pairs (the rest is EMAC+'s)
+    "oracle": dict(pretrained=True, replan=True, expert_finetune=True, teacher="oracle"),
 }
+
+
+def row_teacher(config, row: str) -> str:
+    """Who labels a row's pairs: its own (`ROWS[row]["teacher"]`, the oracle row's), else `config.emac.teacher`."""
+    return ROWS.get(row, {}).get("teacher") or config.get("emac", {}).get("teacher", "lm")
 
 
 # keys of an experiment's `emac` section that the experiment reads, not the EMAC+ step: VQA answers on new scenes
@@ -174,6 +182,9 @@ def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, membe
         raise ValueError("members_program: each member's key is a split of the iteration key by its row and seed "
                          "(member_key_index), which needs jax_threefry_partitionable (JAX's default); turn it on.")
     ecfg = emac_cfg(config, loss)
+    # one program computes every teacher its members' rows need (the state's value picks each member's)
+    names = tuple(dict.fromkeys(row_teacher(config, m["row"]) for m in members)) or (ecfg.teacher,)
+    ecfg.teacher, ecfg.teachers = names[0], names[1:]
     init, step = make_emac(ecfg, envs.train, vlm=(models.vlm, pi_ref), expert=(models.lm, lm_params),
                            world=envs.world, expert_spec=envs.espec)
     vstep = jax.vmap(step)
@@ -187,7 +198,8 @@ def members_program(config, envs: Envs, models: Models, lm_params, pi_ref, membe
             spec = ROWS[m["row"]]
             st = init(jax.random.key(1000 * m["seed"] + config.seed), lm if spec["pretrained"] else random_lm,
                       vlm_params=vlm, demo_data=demos)
-            st = st.with_switches(replan=spec["replan"], expert_finetune=spec["expert_finetune"])
+            st = st.with_switches(replan=spec["replan"], expert_finetune=spec["expert_finetune"],
+                                  teacher=row_teacher(config, m["row"]))
             states.append(st.with_hyper(**m.get("hyper", {})))
         return jax.tree.map(lambda *x: jnp.stack(x), *states)
 

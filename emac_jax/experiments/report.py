@@ -16,7 +16,8 @@ import numpy as np
 
 # the row labels of the one-table tabletop experiments (rt1_planning, rt1_manipulation)
 ONE_TABLE_ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla: no LM pretraining)", "frozen_llm": "EMAC+ (frozen LLM)",
-                       "ce": "EMAC+ w/ CE loss", "pi_ref": "BC start (pi_ref; the abla-1 setting)"}
+                       "ce": "EMAC+ w/ CE loss", "oracle": "EMAC+ (oracle teacher)",
+                       "pi_ref": "BC start (pi_ref; the abla-1 setting)"}
 
 __all__ = ["mean_ci", "paired_difference", "difference_rows", "difference_table", "table_rows", "markdown_table",
            "write_table", "plot_curves", "write_gif"]

@@ -24,7 +24,7 @@ PAPER = {  # Table 2 of the paper: q1, q2, q3, q4, p1, p2 (%)
     "EMAC+ (frozen LLM)": (88.4, 82.9, 82.5, 79.4, 81.6, 75.3),
 }
 ROW_NAMES = {"emac": "EMAC+", "abla": "EMAC+ (abla)", "frozen_llm": "EMAC+ (frozen LLM)", "ce": "EMAC+ w/ CE loss",
-             "pi_ref": "BC start (pi_ref)"}
+             "oracle": "EMAC+ (oracle teacher)", "pi_ref": "BC start (pi_ref)"}
 COLUMNS = ("q1", "q2", "q3", "q4", "p1", "p2")
 
 

@@ -58,7 +58,7 @@ from emac_jax.train import buffer as buf
 from emac_jax.train.dpo import DPOState, PreferenceBatch
 
 from emac_jax.train.emac_state import (HYPER_KEYS, LOSSES, PAIRS, TEACHERS, EmacState, Hyper, emac_config,
-                                       validate_config)
+                                       teachers_of, validate_config)
 from emac_jax.train.policy_update import DPO_METRICS, demo_pairs, make_policy_update
 
 __all__ = ["EmacState", "Hyper", "HYPER_KEYS", "emac_config", "validate_config", "make_emac", "build_emac",
@@ -97,6 +97,7 @@ def build_emac(config, env, *, vlm, expert, world, expert_spec=None, demos=None)
     commands_fn = env.command_table
     vocab = world.space.env_vocab
     example = _example_shapes(spec, env)
+    teachers = teachers_of(cfg)  # the teachers the step computes (the state's value picks one)
 
     def check_demos(d):
         pairs, valid = d
@@ -130,7 +131,8 @@ def build_emac(config, env, *, vlm, expert, world, expert_spec=None, demos=None)
                          buffer=buf.Buffer.create(example, cfg.buffer_capacity), demos=demo_buf,
                          iteration=jnp.zeros((), jnp.int32),
                          replan=jnp.asarray(cfg.replan, bool), expert_finetune=jnp.asarray(cfg.expert_finetune, bool),
-                         hyper=Hyper.from_config(cfg))
+                         hyper=Hyper.from_config(cfg), teacher=jnp.asarray(TEACHERS.index(cfg.teacher), jnp.int32),
+                         teachers=teachers)
 
     # ------------------------------------------------------------------------------ 1, 2, 4: rollout + labels
     def start(state: EmacState, key):
@@ -140,20 +142,29 @@ def build_emac(config, env, *, vlm, expert, world, expert_spec=None, demos=None)
         tasks = jax.vmap(env.task_id)(s0)
         return s0, tasks, gather(state.memory, tasks)
 
-    def teacher(state: EmacState, s, ct, cl, mem, ehist, k_exp, k_txt):
-        """(x_a* id int32[], its tokens int32[K]): the chosen side of the step's pair, by `cfg.teacher`."""
-        if cfg.teacher == "lm":
+    def label(name, state: EmacState, s, ct, cl, mem, ehist, k_exp, k_txt):
+        """(x_a* id int32[], its tokens int32[K]): the chosen side of the step's pair, by the teacher `name`."""
+        if name == "lm":
             text_obs = s.obs.replace(text=noise_fns.replace_tokens(k_txt, s.obs.text, s.obs.text_len,
                                                                    state.hyper.text_noise, vocab))
-            return ex.next_action(lm_model, state.lm_params, state.adapters, espec, world, text_obs, mem, k_exp,
-                                  commands=(ct, cl), temperature=cfg.expert_temperature, history=ehist)
-        if cfg.teacher == "oracle":
+            a_star, star = ex.next_action(lm_model, state.lm_params, state.adapters, espec, world, text_obs, mem,
+                                          k_exp, commands=(ct, cl), temperature=cfg.expert_temperature, history=ehist)
+            return a_star.astype(jnp.int32), star.astype(jnp.int32)
+        if name == "oracle":
             a_star = oracle(s).astype(jnp.int32)
         else:
             ok = s.obs.admissible & (cl > 0)
             a_star = jax.random.categorical(k_exp, jnp.where(ok, 0.0, -jnp.inf)).astype(jnp.int32)
         star = jnp.where(jnp.arange(k) < cl[a_star], ct[a_star], 0).astype(jnp.int32)
         return a_star, star
+
+    def teacher(state: EmacState, *args):
+        """The label of the state's teacher (`EmacState.teacher`, a value: each teacher of `teachers` computed)."""
+        out = [label(name, state, *args) for name in teachers]
+        if len(out) == 1:
+            return out[0]
+        which = [state.teacher == TEACHERS.index(name) for name in teachers]
+        return tuple(jnp.select(which, [o[i] for o in out], out[0][i]) for i in range(2))
 
     def one(state: EmacState, carry: RolloutCarry, mem, key):
         """One skill of one environment: the agent acts, the expert labels, the env steps (a live-masked update):

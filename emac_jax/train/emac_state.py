@@ -19,7 +19,8 @@ from emac_jax.nn.vlm import TRAINABLE_PARTS
 from emac_jax.train import buffer as buf
 from emac_jax.train.dpo import DPOState
 
-__all__ = ["EmacState", "Hyper", "HYPER_KEYS", "emac_config", "validate_config", "LOSSES", "TEACHERS", "PAIRS"]
+__all__ = ["EmacState", "Hyper", "HYPER_KEYS", "emac_config", "validate_config", "teachers_of", "LOSSES", "TEACHERS",
+           "PAIRS"]
 
 LOSSES = ("dpo", "ce")
 # who labels the chosen side of every pair: the LM expert M_l (the method), the world's privileged scripted expert
@@ -43,7 +44,11 @@ def emac_config(**overrides) -> ml_collections.ConfigDict:
       loss: "dpo" or "ce"; beta, dpo_loss_type, label_smoothing, nll_weight, average: DPO options (`train.dpo`;
         nll_weight: EMMA's mix of the chosen command's NLL into the loss).
       teacher: who labels the chosen side (`TEACHERS`): "lm" (M_l, the method), "oracle" (the world's privileged
-        scripted expert: a perfect teacher), "random" (a random admissible command).
+        scripted expert: a perfect teacher), "random" (a random admissible command); the state's value
+        (`EmacState.with_switches(teacher=...)`), this one at `init`.
+      teachers: the other teachers the compiled step can switch to by that value (so an oracle control and the
+        method are members of one program); only the teachers named here or in `teacher` are computed (the LM
+        expert's labelling costs a decoding of M_l at every step).
       pairs: which steps go into D (`PAIRS`): "all" live steps, only those of "failed" episodes (EMMA), or
         "own_won": the failed episodes' pairs, and every step of a won episode as an identical pair of the agent's
         own command (DPO masks it; with nll_weight > 0 its NLL keeps the command that won, where "all" would push
@@ -69,7 +74,7 @@ def emac_config(**overrides) -> ml_collections.ConfigDict:
         num_envs=8, horizon=ml_collections.FieldReference(None, field_type=int), iterations=4,
         epochs=2, batch_size=16, num_batches=4, buffer_capacity=1024,
         loss="dpo", beta=0.1, dpo_loss_type="sigmoid", label_smoothing=0.0, nll_weight=0.0, average=True,
-        teacher="lm", pairs="all", demo_batch=0, demo_weight=1.0, trust_region=0.0, track_ref=False,
+        teacher="lm", teachers=(), pairs="all", demo_batch=0, demo_weight=1.0, trust_region=0.0, track_ref=False,
         learning_rate=1e-3, warmup_steps=2, weight_decay=0.0, trainable="projection",
         history_len=2,
         replan=True, expert_finetune=True, lora_rank=8, lora_alpha=16.0, lora_targets="(q_proj|v_proj)",
@@ -95,6 +100,8 @@ def validate_config(cfg) -> None:
               "lora_steps"):
         pos(k)
     need("teacher", cfg.teacher in TEACHERS, f"must be one of {TEACHERS}")
+    need("teachers", isinstance(cfg.teachers, (tuple, list)) and all(t in TEACHERS for t in cfg.teachers),
+         f"must be a tuple of names of {TEACHERS}")
     need("trainable", cfg.trainable in TRAINABLE_PARTS, f"must be one of {TRAINABLE_PARTS}")
     need("pairs", cfg.pairs in PAIRS, f"must be one of {PAIRS}")
     need("demo_batch", isinstance(cfg.demo_batch, int) and not isinstance(cfg.demo_batch, bool)
@@ -124,6 +131,11 @@ def validate_config(cfg) -> None:
     need("lora_warmup_steps", isinstance(cfg.lora_warmup_steps, int)
          and 0 <= cfg.lora_warmup_steps <= cfg.iterations * cfg.lora_steps,
          f"must be an int in [0, iterations * lora_steps = {cfg.iterations * cfg.lora_steps}]")
+
+
+def teachers_of(cfg) -> tuple[str, ...]:
+    """The teachers a step of `cfg` computes: `cfg.teacher` first, then `cfg.teachers` (no name twice)."""
+    return tuple(dict.fromkeys((cfg.teacher, *cfg.get("teachers", ()))))
 
 
 @struct.dataclass
@@ -183,6 +195,8 @@ class EmacState:
         expert's command on both sides; empty unless `make_emac` was given some). iteration: int32[] trials done.
       replan, expert_finetune: bool[], the ablation switches as values (so the paper's rows share one compiled
         step and can be vmapped together with seeds; `init` sets them from the config, `with_switches` changes them).
+      teacher: int32[], who labels the chosen side (an index of `TEACHERS`; a switch like those). teachers: the
+        names the step computes (`teachers_of`, static): the values `with_switches(teacher=)` may take.
       hyper: `Hyper`, the hyperparameters that are values (`init` sets them from the config, `with_hyper` changes
         them).
     """
@@ -198,6 +212,8 @@ class EmacState:
     replan: jax.Array
     expert_finetune: jax.Array
     hyper: Hyper
+    teacher: jax.Array
+    teachers: tuple = struct.field(pytree_node=False, default=("lm",))
 
     def with_hyper(self, **values) -> "EmacState":
         """The state with other value hyperparameters, e.g. `with_hyper(beta=0.5, visual_noise=0.2)` (keys:
@@ -219,10 +235,21 @@ class EmacState:
             out[k] = v
         return self.replace(hyper=self.hyper.replace(**out))
 
-    def with_switches(self, *, replan: bool | None = None, expert_finetune: bool | None = None) -> "EmacState":
-        """The state with other ablation switches (e.g. the "frozen LLM" row: `expert_finetune=False`); on a stacked
-        state, one value or one per member."""
+    def with_switches(self, *, replan: bool | None = None, expert_finetune: bool | None = None,
+                      teacher: str | Any = None) -> "EmacState":
+        """The state with other ablation switches (e.g. the "frozen LLM" row: `expert_finetune=False`; the oracle
+        control: `teacher="oracle"`, one of the `teachers` its step computes); on a stacked state, one value or one
+        per member (a teacher per member: a sequence of names)."""
         out = self
+        if teacher is not None:
+            names = [teacher] if isinstance(teacher, str) else list(teacher)
+            bad = [t for t in names if t not in self.teachers]
+            if bad:
+                raise ValueError(f"with_switches: teacher {bad[0]!r} is not one this state's step computes "
+                                 f"({self.teachers}); build the step with emac_config(teachers=({bad[0]!r},)).")
+            ids = [TEACHERS.index(t) for t in names]
+            out = out.replace(teacher=member_value("with_switches", "teacher", ids[0] if isinstance(teacher, str)
+                                                   else ids, out.teacher, jnp.int32))
         if replan is not None:
             out = out.replace(replan=member_value("with_switches", "replan", replan, out.replan, bool))
         if expert_finetune is not None:
