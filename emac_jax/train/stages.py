@@ -300,9 +300,14 @@ def _regex(trainable: str) -> str:
 _METRICS_FILE = "train_metrics.json"
 
 
+def _stage_key(name, cfg, key_parts) -> dict:
+    """What a stage's cache is keyed on (and its checkpoints' config): its name, its config and `key_parts`."""
+    return {"stage": name, "config": config_to_dict(cfg), **key_parts}
+
+
 def stage_dir(name, cfg, key_parts, workdir) -> pathlib.Path:
     """The folder `run_stage(name, cfg, key_parts, ..., workdir)` trains in (and keeps what else the stage caches)."""
-    return pathlib.Path(workdir) / f"{name}-{cache_key({'stage': name, 'config': config_to_dict(cfg), **key_parts})}"
+    return pathlib.Path(workdir) / f"{name}-{cache_key(_stage_key(name, cfg, key_parts))}"
 
 
 def run_stage(name, cfg, key_parts, init_fn, step_fn, params, data, workdir, progress: bool):
@@ -315,7 +320,7 @@ def run_stage(name, cfg, key_parts, init_fn, step_fn, params, data, workdir, pro
     back from it when the stage is loaded (a cached stage reports what its training reported). A damaged latest
     checkpoint is skipped for the one before it (`Checkpointer.latest_step`); a stage with no intact checkpoint left
     is trained again, its damaged `checkpoints` moved aside to `checkpoints.damaged`, with a warning."""
-    full = {"stage": name, "config": config_to_dict(cfg), **key_parts}
+    full = _stage_key(name, cfg, key_parts)
     directory = stage_dir(name, cfg, key_parts, workdir)
     state, frozen = init_fn(params, _regex(cfg.trainable))
     jstep = jax.jit(step_fn, donate_argnums=0)
